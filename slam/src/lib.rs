@@ -1,0 +1,24 @@
+//! Pure probabilistic SLAM estimators for fleetmap.
+//!
+//! No I/O, no clock, no global RNG: time steps and random number generators are passed in.
+//! See `ARCHITECTURE.md` at the repository root for how this crate fits the product.
+//!
+//! - [`geometry`]: SE(2) poses and transforms.
+//! - [`motion`], [`measurement`]: the models, with Jacobians checked against [`numdiff`].
+//! - [`estimator`]: the interface shared by every filter, and its input types.
+
+pub mod error;
+pub mod estimator;
+pub mod geometry;
+pub mod measurement;
+pub mod motion;
+pub mod numdiff;
+
+pub use error::SlamError;
+pub use estimator::{
+    Association, Estimator, LandmarkEstimate, LandmarkId, Observation, RangeBearing,
+    UpdateReport, VelocityControl,
+};
+pub use geometry::{Pose2, wrap_angle};
+pub use measurement::RangeBearingModel;
+pub use motion::{OdometryControl, OdometryMotionModel, VelocityMotionModel};
