@@ -7,12 +7,16 @@
 //! - [`motion`], [`measurement`]: the models, with Jacobians checked against [`numdiff`].
 //! - [`estimator`]: the interface shared by every filter, and its input types.
 
+pub mod association;
+pub mod ekf;
 pub mod error;
 pub mod estimator;
 pub mod geometry;
 pub mod measurement;
+pub mod metrics;
 pub mod motion;
 pub mod numdiff;
+pub mod seif;
 
 pub use error::SlamError;
 pub use estimator::{

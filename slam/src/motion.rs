@@ -34,9 +34,10 @@ fn sinc_derivative(phi: f64) -> f64 {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VelocityMotionModel {
     /// Control noise parameters `α₁..α₄` of Probabilistic Robotics Table 5.3:
-    /// `var(v) = α₁v² + α₂ω²`, `var(ω) = α₃v² + α₄ω²`.
+    /// `std(v) = √(α₁v² + α₂ω²) + floor_v`, `std(ω) = √(α₃v² + α₄ω²) + floor_ω`.
     pub alpha: [f64; 4],
-    /// Floor on the control noise std, so a stopped robot is not certain: `[v m/s, ω rad/s]`.
+    /// Floor added to the control noise std, so a stopped robot is not certain:
+    /// `[v m/s, ω rad/s]`.
     pub min_control_std: [f64; 2],
     /// Additive pose noise std per √s `[x m, y m, θ rad]`, keeps the process noise full rank
     /// (the information filters invert it).
@@ -111,7 +112,9 @@ impl VelocityMotionModel {
         let [a1, a2, a3, a4] = self.alpha;
         let (v2, w2) = (u.v_mps * u.v_mps, u.omega_radps * u.omega_radps);
         let [min_v, min_w] = self.min_control_std;
-        Matrix2::new(a1 * v2 + a2 * w2 + min_v * min_v, 0.0, 0.0, a3 * v2 + a4 * w2 + min_w * min_w)
+        let std_v = (a1 * v2 + a2 * w2).sqrt() + min_v;
+        let std_w = (a3 * v2 + a4 * w2).sqrt() + min_w;
+        Matrix2::new(std_v * std_v, 0.0, 0.0, std_w * std_w)
     }
 
     /// State-space process noise `R = V M Vᵀ + diag(q²)Δt` (3×3).
