@@ -1,0 +1,401 @@
+//! The agent's sans-IO core: sensor data and time in, outgoing messages out.
+//!
+//! [`AgentCore`] owns one robot's local SLAM estimator and decides what to tell the server.
+//! It never blocks, never reads a clock (time is passed in as `now_s`) and performs no I/O;
+//! the shell (`shell.rs`) moves its messages over zenoh, and `eval` drives it offline.
+//!
+//! # What a message carries
+//! Each message is a [`proto::LandmarkInfo`]: the robot's *current* marginal information
+//! (`Λ = Σ⁻¹`, `η = Λμ`, robot pose marginalized out) about at most
+//! [`proto::MAX_LANDMARK_ENTRIES`] landmarks. Entries are state, not increments, so the server
+//! keeps the newest entry per (robot, landmark) and a lost, duplicated or reordered message
+//! cannot corrupt the fused map. The budget is split between
+//! - landmarks that changed since they were last sent (oldest change first), and
+//! - a fixed share ([`AgentConfig::anti_entropy_entries`]) cycling round-robin through all
+//!   landmarks, so that the server converges after losses (anti-entropy).
+//!
+//! Landmarks the estimator deleted (tentative ones never confirmed) are retracted with a
+//! zero-information entry.
+
+use fleetmap_proto as proto;
+use fleetmap_slam::{Estimator, LandmarkId, Observation, SlamError, UpdateReport, VelocityControl};
+use std::collections::{BTreeSet, HashSet, VecDeque};
+
+/// Why the core refused an input.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    /// The estimator rejected the input (non-finite value, negative time step, ...).
+    #[error("estimator rejected input: {0}")]
+    Estimator(#[from] SlamError),
+    /// Time went backwards.
+    #[error("time went backwards: {now_s} s after {last_s} s")]
+    TimeWentBackwards {
+        /// The new time.
+        now_s: f64,
+        /// The previous time.
+        last_s: f64,
+    },
+    /// The configuration is unusable.
+    #[error("invalid agent configuration: {0}")]
+    Config(String),
+}
+
+/// How an agent publishes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AgentConfig {
+    /// This robot's id (see [`proto::keys::valid_robot_id`]).
+    pub robot_id: String,
+    /// Incarnation; a new value tells the server to discard this robot's old contributions.
+    pub epoch: u64,
+    /// Minimum time between two messages [s].
+    pub publish_period_s: f64,
+    /// Entries per message (≤ [`proto::MAX_LANDMARK_ENTRIES`]).
+    pub max_entries: usize,
+    /// Entries of every message reserved for round-robin anti-entropy.
+    pub anti_entropy_entries: usize,
+    /// Id space of the estimator's landmark ids: `Global` when correspondences are known
+    /// fleet-wide (simulator known-ID mode, barcodes), `Local` when the estimator assigns ids.
+    pub scope: proto::IdScope,
+}
+
+impl Default for AgentConfig {
+    fn default() -> Self {
+        Self {
+            robot_id: "r1".into(),
+            epoch: 0,
+            publish_period_s: 0.5,
+            max_entries: proto::MAX_LANDMARK_ENTRIES,
+            anti_entropy_entries: 4,
+            scope: proto::IdScope::Global,
+        }
+    }
+}
+
+impl AgentConfig {
+    /// Checks the configuration.
+    pub fn validate(&self) -> Result<(), AgentError> {
+        if !proto::keys::valid_robot_id(&self.robot_id) {
+            return Err(AgentError::Config(format!("invalid robot id {:?}", self.robot_id)));
+        }
+        if !(self.publish_period_s.is_finite() && self.publish_period_s >= 0.0) {
+            return Err(AgentError::Config(format!("publish_period_s {} must be >= 0", self.publish_period_s)));
+        }
+        if self.max_entries == 0 || self.max_entries > proto::MAX_LANDMARK_ENTRIES {
+            return Err(AgentError::Config(format!(
+                "max_entries {} must be in 1..={}",
+                self.max_entries,
+                proto::MAX_LANDMARK_ENTRIES
+            )));
+        }
+        if self.anti_entropy_entries > self.max_entries {
+            return Err(AgentError::Config("anti_entropy_entries exceeds max_entries".into()));
+        }
+        Ok(())
+    }
+}
+
+/// One robot's local SLAM and its outbound message policy.
+pub struct AgentCore {
+    config: AgentConfig,
+    estimator: Box<dyn Estimator + Send>,
+    next_seq: u64,
+    last_time_s: Option<f64>,
+    last_publish_s: Option<f64>,
+    /// Landmarks changed since last sent, oldest change first, without duplicates.
+    dirty_queue: VecDeque<LandmarkId>,
+    dirty_set: HashSet<LandmarkId>,
+    /// Next landmark id (≥) for round-robin anti-entropy.
+    round_robin_from: LandmarkId,
+    /// Landmarks the server may hold an entry for (sent and not retracted).
+    sent: BTreeSet<LandmarkId>,
+}
+
+impl AgentCore {
+    /// Creates a core around an estimator.
+    pub fn new(config: AgentConfig, estimator: Box<dyn Estimator + Send>) -> Result<Self, AgentError> {
+        config.validate()?;
+        Ok(Self {
+            config,
+            estimator,
+            next_seq: 0,
+            last_time_s: None,
+            last_publish_s: None,
+            dirty_queue: VecDeque::new(),
+            dirty_set: HashSet::new(),
+            round_robin_from: 0,
+            sent: BTreeSet::new(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &AgentConfig {
+        &self.config
+    }
+
+    /// The local estimator (read-only).
+    pub fn estimator(&self) -> &dyn Estimator {
+        self.estimator.as_ref()
+    }
+
+    /// Sequence number the next message will carry.
+    pub fn next_seq(&self) -> u64 {
+        self.next_seq
+    }
+
+    fn advance_clock(&mut self, now_s: f64) -> Result<(), AgentError> {
+        if !now_s.is_finite() {
+            return Err(SlamError::NonFinite { what: "now_s", value: now_s }.into());
+        }
+        if let Some(last_s) = self.last_time_s
+            && now_s < last_s
+        {
+            return Err(AgentError::TimeWentBackwards { now_s, last_s });
+        }
+        self.last_time_s = Some(now_s);
+        Ok(())
+    }
+
+    /// Motion update: `control` was held for `dt_s` seconds, ending at `now_s`.
+    pub fn handle_control(&mut self, now_s: f64, control: &VelocityControl, dt_s: f64) -> Result<(), AgentError> {
+        self.advance_clock(now_s)?;
+        self.estimator.predict(control, dt_s)?;
+        Ok(())
+    }
+
+    /// Measurement update with the observations of one scan taken at `now_s`.
+    pub fn handle_observations(&mut self, now_s: f64, observations: &[Observation]) -> Result<UpdateReport, AgentError> {
+        self.advance_clock(now_s)?;
+        let report = self.estimator.update(observations)?;
+        for id in self.estimator.take_changed() {
+            if self.dirty_set.insert(id) {
+                self.dirty_queue.push_back(id);
+            }
+        }
+        Ok(report)
+    }
+
+    /// The next message to send, if one is due at `now_s`.
+    pub fn poll_outbound(&mut self, now_s: f64) -> Option<proto::Envelope> {
+        if let Some(last) = self.last_publish_s
+            && now_s - last < self.config.publish_period_s
+        {
+            return None;
+        }
+        self.last_publish_s = Some(now_s);
+        Some(self.build_message(now_s))
+    }
+
+    /// Builds a message now, regardless of the publish period.
+    pub fn build_message(&mut self, now_s: f64) -> proto::Envelope {
+        let budget = self.config.max_entries;
+        let changed_budget = budget - self.config.anti_entropy_entries;
+        let mut chosen: Vec<LandmarkId> = Vec::with_capacity(budget);
+        while chosen.len() < changed_budget {
+            let Some(id) = self.dirty_queue.pop_front() else { break };
+            self.dirty_set.remove(&id);
+            chosen.push(id);
+        }
+        // Retractions of landmarks the estimator deleted go in the changed share as well.
+        let mut retracted = Vec::new();
+        if chosen.len() < changed_budget {
+            let current: BTreeSet<LandmarkId> = self.estimator.landmark_ids().into_iter().collect();
+            for &id in self.sent.difference(&current) {
+                if chosen.len() + retracted.len() >= changed_budget {
+                    break;
+                }
+                retracted.push(id);
+            }
+        }
+        // Fill the rest round-robin over all landmarks (anti-entropy), skipping ones chosen.
+        let ids = self.estimator.landmark_ids();
+        let mut sorted = ids;
+        sorted.sort_unstable();
+        if !sorted.is_empty() {
+            let start = sorted.partition_point(|&id| id < self.round_robin_from);
+            let mut taken = 0;
+            while chosen.len() + retracted.len() < budget && taken < sorted.len() {
+                let id = sorted[(start + taken) % sorted.len()];
+                taken += 1;
+                if !chosen.contains(&id) {
+                    chosen.push(id);
+                }
+                self.round_robin_from = id.wrapping_add(1);
+            }
+        }
+
+        let mut entries = Vec::with_capacity(chosen.len() + retracted.len());
+        for id in chosen {
+            if let Some(entry) = self.estimator.landmark(id).and_then(|l| information_entry(&l, self.config.scope)) {
+                entries.push(entry);
+                self.sent.insert(id);
+            }
+        }
+        for id in retracted {
+            entries.push(proto::LandmarkEntry {
+                landmark: id,
+                scope: self.config.scope,
+                information: [0.0; 4],
+                information_vector: [0.0; 2],
+            });
+            self.sent.remove(&id);
+        }
+
+        let pose = self.estimator.pose();
+        let c = self.estimator.pose_covariance();
+        let seq = self.next_seq;
+        self.next_seq += 1;
+        proto::Envelope {
+            version: proto::WIRE_VERSION,
+            robot_id: self.config.robot_id.clone(),
+            epoch: self.config.epoch,
+            seq,
+            stamp_s: now_s,
+            body: proto::Body::LandmarkInfo(proto::LandmarkInfo {
+                pose: proto::PoseEstimate {
+                    pose: [pose.x, pose.y, pose.theta],
+                    cov: [c[(0, 0)], c[(0, 1)], c[(0, 2)], c[(1, 1)], c[(1, 2)], c[(2, 2)]],
+                },
+                landmarks_total: u32::try_from(self.estimator.landmark_count()).unwrap_or(u32::MAX),
+                entries,
+            }),
+        }
+    }
+}
+
+/// Converts a landmark marginal into an information-form entry; `None` if the covariance is
+/// not positive definite (the estimator never produces one, but a bad entry must not go out).
+pub fn information_entry(landmark: &fleetmap_slam::LandmarkEstimate, scope: proto::IdScope) -> Option<proto::LandmarkEntry> {
+    let information = landmark.cov.try_inverse()?;
+    // Symmetrize: the inverse of a symmetric matrix is symmetric up to rounding.
+    let information = (information + information.transpose()) * 0.5;
+    if information[(0, 0)] <= 0.0 || information.determinant() <= 0.0 {
+        return None;
+    }
+    let eta = information * landmark.mean;
+    let entry = proto::LandmarkEntry {
+        landmark: landmark.id,
+        scope,
+        information: [information[(0, 0)], information[(0, 1)], information[(1, 0)], information[(1, 1)]],
+        information_vector: [eta.x, eta.y],
+    };
+    entry.information.iter().chain(&entry.information_vector).all(|v| v.is_finite()).then_some(entry)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::filters::{FilterKind, FilterParams, build_estimator};
+    use fleetmap_slam::{Pose2, RangeBearing, RangeBearingModel, VelocityMotionModel};
+
+    fn params() -> FilterParams {
+        FilterParams {
+            motion: VelocityMotionModel::default(),
+            sensor: RangeBearingModel::default(),
+            initial_pose: Pose2::identity(),
+            seif_active_landmarks: 8,
+        }
+    }
+
+    /// A stationary robot that has observed `n` landmarks on a spiral, 10 per scan.
+    fn agent_with_landmarks(kind: FilterKind, n: u32) -> AgentCore {
+        let estimator = build_estimator(kind, &params()).unwrap();
+        let mut agent = AgentCore::new(AgentConfig::default(), estimator).unwrap();
+        let mut t = 0.0;
+        for chunk in (0..n).collect::<Vec<_>>().chunks(10) {
+            t += 0.1;
+            agent.handle_control(t, &VelocityControl::default(), 0.1).unwrap();
+            let obs: Vec<Observation> = chunk
+                .iter()
+                .map(|&id| Observation {
+                    z: RangeBearing { range_m: 2.0 + 0.01 * id as f64, bearing_rad: fleetmap_slam::wrap_angle(id as f64 * 2.4) },
+                    id: Some(id),
+                })
+                .collect();
+            agent.handle_observations(t, &obs).unwrap();
+        }
+        agent
+    }
+
+    #[test]
+    fn message_size_does_not_grow_with_the_map() {
+        let mut largest = Vec::new();
+        for n in [100, 10_000] {
+            let mut agent = agent_with_landmarks(FilterKind::Seif, n);
+            assert_eq!(agent.estimator().landmark_count(), n as usize);
+            let mut max_bytes = 0;
+            for k in 0..5 {
+                let envelope = agent.build_message(100.0 + k as f64);
+                let proto::Body::LandmarkInfo(info) = &envelope.body;
+                assert_eq!(info.entries.len(), proto::MAX_LANDMARK_ENTRIES, "a full budget is used");
+                max_bytes = max_bytes.max(proto::encode(&envelope).unwrap().len());
+            }
+            assert!(max_bytes <= proto::MAX_ENVELOPE_BYTES_WORST_CASE);
+            largest.push(max_bytes);
+        }
+        // Ids of different varint widths may differ by a few bytes; the bound is the same.
+        assert!(largest[1].abs_diff(largest[0]) <= 2 * proto::MAX_LANDMARK_ENTRIES, "{largest:?}");
+    }
+
+    #[test]
+    fn changed_landmarks_go_first_and_round_robin_covers_every_landmark() {
+        let mut agent = agent_with_landmarks(FilterKind::Ekf, 60);
+        let mut seen = BTreeSet::new();
+        let changed_share = proto::MAX_LANDMARK_ENTRIES - AgentConfig::default().anti_entropy_entries;
+        let first = agent.build_message(1.0);
+        let proto::Body::LandmarkInfo(info) = &first.body;
+        // The oldest changes first: landmarks 0.. were created first.
+        let ids: Vec<u32> = info.entries.iter().take(changed_share).map(|e| e.landmark).collect();
+        assert_eq!(ids, (0..changed_share as u32).collect::<Vec<_>>());
+        // After the changed queue drains, every landmark is re-sent within ⌈N / budget⌉ + ⌈N / 4⌉.
+        for k in 0..(60 / 4 + 60 / 12 + 2) {
+            let envelope = agent.build_message(2.0 + k as f64);
+            let proto::Body::LandmarkInfo(info) = &envelope.body;
+            seen.extend(info.entries.iter().map(|e| e.landmark));
+        }
+        assert_eq!(seen.len(), 60);
+        assert_eq!(agent.next_seq(), 1 + 60 / 4 + 60 / 12 + 2);
+    }
+
+    #[test]
+    fn entries_carry_the_marginal_in_information_form() {
+        let mut agent = agent_with_landmarks(FilterKind::Ekf, 5);
+        let envelope = agent.build_message(1.0);
+        proto::validate(&envelope).unwrap();
+        let proto::Body::LandmarkInfo(info) = &envelope.body;
+        for entry in &info.entries {
+            let est = agent.estimator().landmark(entry.landmark).unwrap();
+            let lambda = nalgebra::Matrix2::from_row_slice(&entry.information);
+            let mean = lambda.try_inverse().unwrap() * nalgebra::Vector2::from(entry.information_vector);
+            assert!((mean - est.mean).norm() < 1e-9);
+            assert!((lambda * est.cov - nalgebra::Matrix2::identity()).abs().max() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn publish_period_and_sequence_numbers() {
+        let estimator = build_estimator(FilterKind::Ekf, &params()).unwrap();
+        let config = AgentConfig { publish_period_s: 0.5, ..AgentConfig::default() };
+        let mut agent = AgentCore::new(config, estimator).unwrap();
+        assert_eq!(agent.poll_outbound(0.0).map(|e| e.seq), Some(0));
+        assert!(agent.poll_outbound(0.2).is_none());
+        assert_eq!(agent.poll_outbound(0.5).map(|e| e.seq), Some(1));
+    }
+
+    #[test]
+    fn bad_input_is_rejected_and_changes_nothing() {
+        let mut agent = agent_with_landmarks(FilterKind::Ekf, 5);
+        let before = agent.estimator().landmarks();
+        let nan = VelocityControl { v_mps: f64::NAN, omega_radps: 0.0 };
+        assert!(agent.handle_control(10.0, &nan, 0.1).is_err());
+        assert!(agent.handle_control(10.0, &VelocityControl::default(), -0.1).is_err());
+        let bad = Observation { z: RangeBearing { range_m: f64::NAN, bearing_rad: 0.0 }, id: Some(1) };
+        assert!(agent.handle_observations(10.0, &[bad]).is_err());
+        assert!(matches!(
+            agent.handle_control(0.0, &VelocityControl::default(), 0.1),
+            Err(AgentError::TimeWentBackwards { .. })
+        ));
+        assert_eq!(agent.estimator().landmarks(), before);
+        let bad_config = AgentConfig { robot_id: "no/slashes".into(), ..AgentConfig::default() };
+        assert!(AgentCore::new(bad_config, build_estimator(FilterKind::Ekf, &params()).unwrap()).is_err());
+    }
+}

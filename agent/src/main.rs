@@ -1,0 +1,119 @@
+//! `fleetmap-agent`: run a robot agent online (`run`) or evaluate a filter offline (`eval`).
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use fleetmap_agent::FilterKind;
+use fleetmap_agent::eval_dataset::{DatasetEvalArgs, DatasetKind};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(name = "fleetmap-agent", version, about = "fleetmap robot agent")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run one robot online: local SLAM, messages to the server over zenoh.
+    Run(fleetmap_agent::shell::RunArgs),
+    /// Run one robot offline through the agent core and report accuracy and speed: a simulated
+    /// scenario (`--scenario`) or a real dataset (`--dataset mrclam|victoria --path DIR`).
+    Eval(EvalCli),
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Run(args) => {
+            init_tracing();
+            let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+            runtime.block_on(fleetmap_agent::shell::run(args))
+        }
+        Command::Eval(cli) => {
+            init_tracing();
+            cli.run()
+        }
+    }
+}
+
+/// `eval` takes either a simulated scenario or a dataset; the two share most flags.
+#[derive(clap::Args)]
+struct EvalCli {
+    /// Simulated scenario: a TOML file or a shipped scenario name (e.g. `single_20`).
+    #[arg(long, required_unless_present = "dataset", conflicts_with = "dataset")]
+    scenario: Option<String>,
+    /// Real dataset format.
+    #[arg(long, value_enum, requires = "path")]
+    dataset: Option<DatasetKind>,
+    /// Dataset directory (`.../MRCLAM_Dataset6`, `.../victoria_park/ascii`).
+    #[arg(long)]
+    path: Option<PathBuf>,
+    /// Robot: a scenario robot name (default `r1`) or an MR.CLAM robot number 1-5 (default 1).
+    #[arg(long)]
+    robot: Option<String>,
+    /// Local filter.
+    #[arg(long, value_enum)]
+    filter: Option<FilterKind>,
+    /// Simulator seed (default: the scenario's own).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Particles, for particle filters.
+    #[arg(long, default_value_t = 100)]
+    particles: usize,
+    /// SEIF: most active landmarks after sparsification.
+    #[arg(long, default_value_t = 8)]
+    active_landmarks: usize,
+    /// Print one JSON object on stdout instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Datasets: also write `DIR/metrics.json` and `DIR/trajectory.png`.
+    #[arg(long, value_name = "DIR")]
+    report: Option<PathBuf>,
+    /// Datasets: replay at most this many seconds from the start.
+    #[arg(long, value_name = "S")]
+    max_seconds: Option<f64>,
+}
+
+impl EvalCli {
+    fn run(self) -> anyhow::Result<()> {
+        if let Some(scenario) = self.scenario {
+            anyhow::ensure!(self.report.is_none() && self.max_seconds.is_none(), "--report and --max-seconds apply to --dataset runs");
+            let args = fleetmap_agent::eval::EvalArgs {
+                scenario,
+                filter: self.filter.unwrap_or(FilterKind::Seif),
+                seed: self.seed,
+                robot: self.robot.unwrap_or_else(|| "r1".into()),
+                active_landmarks: self.active_landmarks,
+                json: self.json,
+            };
+            return fleetmap_agent::eval::run(&args);
+        }
+        let (Some(dataset), Some(path)) = (self.dataset, self.path) else {
+            anyhow::bail!("give --scenario FILE, or --dataset KIND --path DIR");
+        };
+        let robot = match self.robot.as_deref() {
+            None => 1,
+            Some(r) => r.trim_start_matches('r').parse::<u8>().ok().filter(|k| (1..=5).contains(k))
+                .with_context(|| format!("--robot {r:?}: MR.CLAM robots are 1-5"))?,
+        };
+        let args = DatasetEvalArgs {
+            robot,
+            filter: self.filter.unwrap_or(FilterKind::Ekf),
+            particles: self.particles,
+            active_landmarks: self.active_landmarks,
+            json: self.json,
+            report: self.report,
+            max_seconds: self.max_seconds,
+            ..DatasetEvalArgs::new(dataset, path)
+        };
+        fleetmap_agent::eval_dataset::run(&args)
+    }
+}
+
+fn init_tracing() {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info,zenoh=warn"));
+    // Logs go to stderr so that `--json` output on stdout stays machine-readable.
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+}

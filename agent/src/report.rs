@@ -1,0 +1,425 @@
+//! `--report DIR` of the dataset evaluation: `DIR/metrics.json` (the report as JSON) and
+//! `DIR/trajectory.png`, a plot of the estimated against the reference trajectory (ground
+//! truth or GPS), dead reckoning, and the estimated against the surveyed landmarks, with a
+//! colour key and axes in metres at equal scale.
+//!
+//! The plot is drawn with `plotters`' bitmap backend, built without any font feature so that
+//! it needs no system library (fontconfig/freetype). Text — title, tick labels, key — is drawn
+//! with the small built-in 5×7 pixel font below.
+
+use crate::eval_dataset::DatasetEvalReport;
+use anyhow::Context;
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use std::path::Path;
+
+/// What the trajectory plot shows; all coordinates are in the reference frame [m].
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PlotData {
+    /// Title line (ASCII).
+    pub title: String,
+    /// Estimated robot path.
+    pub estimate: Vec<[f64; 2]>,
+    /// Reference path (ground truth or GPS fixes).
+    pub reference: Vec<[f64; 2]>,
+    /// Name of the reference in the key.
+    pub reference_label: String,
+    /// Draw the reference as dots (noisy GPS fixes) rather than a line.
+    pub reference_as_points: bool,
+    /// Dead-reckoned path over the same controls.
+    pub dead_reckoning: Vec<[f64; 2]>,
+    /// Estimated landmark positions.
+    pub estimated_landmarks: Vec<[f64; 2]>,
+    /// Surveyed landmark positions.
+    pub true_landmarks: Vec<[f64; 2]>,
+}
+
+/// Writes `dir/metrics.json` and `dir/trajectory.png` for `report` (creating `dir`).
+pub fn write_report(dir: &Path, report: &DatasetEvalReport) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating report directory {}", dir.display()))?;
+    let json = serde_json::to_string_pretty(report)?;
+    let metrics = dir.join("metrics.json");
+    std::fs::write(&metrics, json + "\n").with_context(|| format!("writing {}", metrics.display()))?;
+    plot_trajectory(&dir.join("trajectory.png"), &report.plot)
+}
+
+/// Image size [px].
+const WIDTH_PX: u32 = 1400;
+const HEIGHT_PX: u32 = 1000;
+/// Space around the plotting area [px]: left for y tick labels, right for the key.
+const MARGIN_LEFT_PX: i32 = 90;
+const MARGIN_RIGHT_PX: i32 = 300;
+const MARGIN_TOP_PX: i32 = 60;
+const MARGIN_BOTTOM_PX: i32 = 70;
+/// Most points per drawn line (longer series are thinned evenly; 60 Hz odometry over 15 min
+/// would otherwise be ~60,000 segments per line).
+const MAX_LINE_POINTS: usize = 20_000;
+
+const ESTIMATE: RGBColor = RGBColor(31, 119, 180);
+const REFERENCE: RGBColor = RGBColor(40, 40, 40);
+const DEAD_RECKONING: RGBColor = RGBColor(255, 160, 60);
+const ESTIMATED_LANDMARK: RGBColor = RGBColor(214, 39, 40);
+const TRUE_LANDMARK: RGBColor = RGBColor(44, 160, 44);
+const GRID: RGBColor = RGBColor(225, 225, 225);
+const TEXT: RGBColor = RGBColor(0, 0, 0);
+
+/// Draws `plot` into a PNG at `path`.
+pub fn plot_trajectory(path: &Path, plot: &PlotData) -> anyhow::Result<()> {
+    draw(path, plot).map_err(|e| anyhow::anyhow!("drawing {}: {e}", path.display()))
+}
+
+type DrawResult<T> = Result<T, Box<dyn std::error::Error>>;
+
+fn draw(path: &Path, plot: &PlotData) -> DrawResult<()> {
+    let root = BitMapBackend::new(path, (WIDTH_PX, HEIGHT_PX)).into_drawing_area();
+    root.fill(&WHITE)?;
+    draw_text(&root, &plot.title, WIDTH_PX as i32 / 2, 20, 2, &TEXT, Anchor::Centre)?;
+
+    // Equal scale on both axes: 1 m is the same number of pixels in x and y.
+    let area_w = WIDTH_PX as i32 - MARGIN_LEFT_PX - MARGIN_RIGHT_PX;
+    let area_h = HEIGHT_PX as i32 - MARGIN_TOP_PX - MARGIN_BOTTOM_PX;
+    let all = plot
+        .estimate
+        .iter()
+        .chain(&plot.reference)
+        .chain(&plot.dead_reckoning)
+        .chain(&plot.estimated_landmarks)
+        .chain(&plot.true_landmarks)
+        .filter(|p| p[0].is_finite() && p[1].is_finite());
+    let (mut x0, mut x1, mut y0, mut y1) =
+        (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    for p in all {
+        (x0, x1, y0, y1) = (x0.min(p[0]), x1.max(p[0]), y0.min(p[1]), y1.max(p[1]));
+    }
+    if !(x0.is_finite() && y0.is_finite()) {
+        (x0, x1, y0, y1) = (-1.0, 1.0, -1.0, 1.0);
+    }
+    let pad = 0.05 * (x1 - x0).max(y1 - y0).max(1.0);
+    let (x0, x1, y0, y1) = (x0 - pad, x1 + pad, y0 - pad, y1 + pad);
+    let m_per_px = ((x1 - x0) / f64::from(area_w)).max((y1 - y0) / f64::from(area_h));
+    let (cx, cy) = (0.5 * (x0 + x1), 0.5 * (y0 + y1));
+    let (half_w, half_h) = (0.5 * m_per_px * f64::from(area_w), 0.5 * m_per_px * f64::from(area_h));
+    let (xr, yr) = ((cx - half_w)..(cx + half_w), (cy - half_h)..(cy + half_h));
+
+    let mut chart = ChartBuilder::on(&root)
+        .margin_left(MARGIN_LEFT_PX as u32)
+        .margin_right(MARGIN_RIGHT_PX as u32)
+        .margin_top(MARGIN_TOP_PX as u32)
+        .margin_bottom(MARGIN_BOTTOM_PX as u32)
+        .build_cartesian_2d(xr.clone(), yr.clone())?;
+
+    // Grid and tick labels at one "nice" step for both axes.
+    let step = nice_step((xr.end - xr.start).max(yr.end - yr.start) / 10.0);
+    let decimals = if step >= 1.0 { 0 } else { (-step.log10().floor()) as usize };
+    let ticks = |range: &std::ops::Range<f64>| {
+        let first = (range.start / step).ceil() as i64;
+        let last = (range.end / step).floor() as i64;
+        (first..=last).map(|k| k as f64 * step).collect::<Vec<_>>()
+    };
+    let (x_ticks, y_ticks) = (ticks(&xr), ticks(&yr));
+    // Pixel positions first: `chart` is borrowed mutably by every `draw_series`.
+    let (left, bottom) = chart.backend_coord(&(xr.start, yr.start));
+    let (right, top) = chart.backend_coord(&(xr.end, yr.end));
+    let x_px: Vec<i32> = x_ticks.iter().map(|&x| chart.backend_coord(&(x, yr.start)).0).collect();
+    let y_px: Vec<i32> = y_ticks.iter().map(|&y| chart.backend_coord(&(xr.start, y)).1).collect();
+    for &x in &x_ticks {
+        chart.draw_series(LineSeries::new([(x, yr.start), (x, yr.end)], &GRID))?;
+    }
+    for &y in &y_ticks {
+        chart.draw_series(LineSeries::new([(xr.start, y), (xr.end, y)], &GRID))?;
+    }
+    root.draw(&Rectangle::new([(left, top), (right, bottom)], TEXT.stroke_width(1)))?;
+    for (&x, &px) in x_ticks.iter().zip(&x_px) {
+        root.draw(&PathElement::new([(px, bottom), (px, bottom + 6)], TEXT))?;
+        draw_text(&root, &format_tick(x, decimals), px, bottom + 12, 2, &TEXT, Anchor::Centre)?;
+    }
+    for (&y, &py) in y_ticks.iter().zip(&y_px) {
+        root.draw(&PathElement::new([(left - 6, py), (left, py)], TEXT))?;
+        draw_text(&root, &format_tick(y, decimals), left - 10, py - 7, 2, &TEXT, Anchor::Right)?;
+    }
+    draw_text(&root, "x [m]", (left + right) / 2, bottom + 42, 2, &TEXT, Anchor::Centre)?;
+    draw_text(&root, "y [m]", left, top - 26, 2, &TEXT, Anchor::Centre)?;
+
+    // Data, back to front.
+    let line = |points: &[[f64; 2]]| {
+        let stride = points.len().div_ceil(MAX_LINE_POINTS).max(1);
+        points.iter().step_by(stride).chain(points.last()).map(|p| (p[0], p[1])).collect::<Vec<_>>()
+    };
+    if !plot.dead_reckoning.is_empty() {
+        chart.draw_series(LineSeries::new(line(&plot.dead_reckoning), DEAD_RECKONING.stroke_width(2)))?;
+    }
+    if plot.reference_as_points {
+        chart.draw_series(plot.reference.iter().map(|p| Circle::new((p[0], p[1]), 1, REFERENCE.filled())))?;
+    } else if !plot.reference.is_empty() {
+        chart.draw_series(LineSeries::new(line(&plot.reference), REFERENCE.stroke_width(2)))?;
+    }
+    if !plot.estimate.is_empty() {
+        chart.draw_series(LineSeries::new(line(&plot.estimate), ESTIMATE.stroke_width(2)))?;
+    }
+    chart.draw_series(
+        plot.true_landmarks.iter().map(|p| Circle::new((p[0], p[1]), 7, TRUE_LANDMARK.stroke_width(3))),
+    )?;
+    chart.draw_series(
+        plot.estimated_landmarks
+            .iter()
+            .map(|p| Cross::new((p[0], p[1]), 5, ESTIMATED_LANDMARK.stroke_width(3))),
+    )?;
+    if let Some(start) = plot.estimate.first() {
+        chart.draw_series([TriangleMarker::new((start[0], start[1]), 8, ESTIMATE.filled())])?;
+    }
+
+    // Colour key, right of the plot.
+    let mut entries: Vec<(&str, Swatch)> = Vec::new();
+    if !plot.estimate.is_empty() {
+        entries.push(("estimate", Swatch::Line(ESTIMATE)));
+    }
+    if !plot.reference.is_empty() {
+        let swatch = if plot.reference_as_points { Swatch::Dots(REFERENCE) } else { Swatch::Line(REFERENCE) };
+        entries.push((&plot.reference_label, swatch));
+    }
+    if !plot.dead_reckoning.is_empty() {
+        entries.push(("dead reckoning", Swatch::Line(DEAD_RECKONING)));
+    }
+    if !plot.estimated_landmarks.is_empty() {
+        entries.push(("landmark, estimated", Swatch::Cross(ESTIMATED_LANDMARK)));
+    }
+    if !plot.true_landmarks.is_empty() {
+        entries.push(("landmark, surveyed", Swatch::Ring(TRUE_LANDMARK)));
+    }
+    if !plot.estimate.is_empty() {
+        entries.push(("start", Swatch::Triangle(ESTIMATE)));
+    }
+    let key_x = right + 24;
+    let mut key_y = top + 10;
+    for (label, swatch) in entries {
+        let (x, y) = (key_x + 16, key_y + 7);
+        match swatch {
+            Swatch::Line(color) => {
+                root.draw(&PathElement::new([(x - 14, y), (x + 14, y)], color.stroke_width(3)))?
+            }
+            Swatch::Dots(color) => {
+                for dx in [-11, -4, 3, 10] {
+                    root.draw(&Circle::new((x + dx, y), 2, color.filled()))?;
+                }
+            }
+            Swatch::Cross(color) => root.draw(&Cross::new((x, y), 5, color.stroke_width(3)))?,
+            Swatch::Ring(color) => root.draw(&Circle::new((x, y), 7, color.stroke_width(3)))?,
+            Swatch::Triangle(color) => root.draw(&TriangleMarker::new((x, y), 8, color.filled()))?,
+        }
+        draw_text(&root, label, key_x + 40, key_y, 2, &TEXT, Anchor::Left)?;
+        key_y += 34;
+    }
+    draw_text(
+        &root,
+        &format!("grid: {} m", format_tick(step, decimals)),
+        key_x,
+        key_y + 10,
+        2,
+        &TEXT,
+        Anchor::Left,
+    )?;
+
+    root.present()?;
+    Ok(())
+}
+
+/// How an entry of the colour key is drawn.
+#[derive(Debug, Clone, Copy)]
+enum Swatch {
+    Line(RGBColor),
+    Dots(RGBColor),
+    Cross(RGBColor),
+    Ring(RGBColor),
+    Triangle(RGBColor),
+}
+
+/// The smallest 1, 2 or 5 × 10ᵏ that is at least `raw`.
+fn nice_step(raw: f64) -> f64 {
+    if !(raw.is_finite() && raw > 0.0) {
+        return 1.0;
+    }
+    let magnitude = 10f64.powf(raw.log10().floor());
+    [1.0, 2.0, 5.0, 10.0].into_iter().map(|m| m * magnitude).find(|&s| s >= raw).unwrap_or(10.0 * magnitude)
+}
+
+fn format_tick(value: f64, decimals: usize) -> String {
+    let text = format!("{value:.decimals$}");
+    // "-0" reads oddly on an axis.
+    if text.trim_start_matches('-').chars().all(|c| c == '0' || c == '.') {
+        text.trim_start_matches('-').to_string()
+    } else {
+        text
+    }
+}
+
+/// Where a text's reference point is, horizontally (vertically it is always the top).
+#[derive(Debug, Clone, Copy)]
+enum Anchor {
+    Left,
+    Centre,
+    Right,
+}
+
+/// Glyph cell of the built-in font, before scaling [px]: 5 columns + 1 spacing, 7 rows
+/// above the baseline + 2 for descenders.
+const GLYPH_ADVANCE_PX: i32 = 6;
+
+/// Draws `text` with the built-in pixel font, each font pixel `scale`×`scale` screen pixels,
+/// top edge at `y`.
+fn draw_text(
+    area: &DrawingArea<BitMapBackend<'_>, Shift>,
+    text: &str,
+    x: i32,
+    y: i32,
+    scale: i32,
+    color: &RGBColor,
+    anchor: Anchor,
+) -> DrawResult<()> {
+    let width = text.chars().count() as i32 * GLYPH_ADVANCE_PX * scale;
+    let mut pen_x = match anchor {
+        Anchor::Left => x,
+        Anchor::Centre => x - width / 2,
+        Anchor::Right => x - width,
+    };
+    for c in text.chars() {
+        for (row, bits) in glyph(c).split('|').enumerate() {
+            for (col, bit) in bits.bytes().enumerate() {
+                if bit == b'#' {
+                    let px = pen_x + col as i32 * scale;
+                    let py = y + row as i32 * scale;
+                    area.draw(&Rectangle::new([(px, py), (px + scale - 1, py + scale - 1)], color.filled()))?;
+                }
+            }
+        }
+        pen_x += GLYPH_ADVANCE_PX * scale;
+    }
+    Ok(())
+}
+
+/// The built-in 5×7 font (rows top to bottom, `#` = ink; lowercase descenders use two more
+/// rows). Drawn for this module; covers printable ASCII, anything else shows as `?`.
+fn glyph(c: char) -> &'static str {
+    match c {
+        ' ' => "",
+        '!' => "..#..|..#..|..#..|..#..|..#..|.....|..#..",
+        '"' => ".#.#.|.#.#.|.#.#.",
+        '#' => ".#.#.|.#.#.|#####|.#.#.|#####|.#.#.|.#.#.",
+        '$' => "..#..|.####|#.#..|.###.|..#.#|####.|..#..",
+        '%' => "##...|##..#|...#.|..#..|.#...|#..##|...##",
+        '&' => ".##..|#..#.|#.#..|.#...|#.#.#|#..#.|.##.#",
+        '\'' => "..#..|..#..|.#...",
+        '(' => "...#.|..#..|.#...|.#...|.#...|..#..|...#.",
+        ')' => ".#...|..#..|...#.|...#.|...#.|..#..|.#...",
+        '*' => ".....|..#..|#.#.#|.###.|#.#.#|..#..",
+        '+' => ".....|..#..|..#..|#####|..#..|..#..",
+        ',' => ".....|.....|.....|.....|.....|.##..|.##..|..#..|.#...",
+        '-' => ".....|.....|.....|.###.",
+        '.' => ".....|.....|.....|.....|.....|.##..|.##..",
+        '/' => ".....|....#|...#.|..#..|.#...|#....",
+        '0' => ".###.|#...#|#..##|#.#.#|##..#|#...#|.###.",
+        '1' => "..#..|.##..|..#..|..#..|..#..|..#..|.###.",
+        '2' => ".###.|#...#|....#|...#.|..#..|.#...|#####",
+        '3' => "#####|...#.|..#..|...#.|....#|#...#|.###.",
+        '4' => "...#.|..##.|.#.#.|#..#.|#####|...#.|...#.",
+        '5' => "#####|#....|####.|....#|....#|#...#|.###.",
+        '6' => "..##.|.#...|#....|####.|#...#|#...#|.###.",
+        '7' => "#####|....#|...#.|..#..|.#...|.#...|.#...",
+        '8' => ".###.|#...#|#...#|.###.|#...#|#...#|.###.",
+        '9' => ".###.|#...#|#...#|.####|....#|...#.|.##..",
+        ':' => ".....|.##..|.##..|.....|.##..|.##..",
+        ';' => ".....|.##..|.##..|.....|.##..|.##..|..#..|.#...",
+        '<' => "...#.|..#..|.#...|#....|.#...|..#..|...#.",
+        '=' => ".....|.....|#####|.....|#####",
+        '>' => ".#...|..#..|...#.|....#|...#.|..#..|.#...",
+        '?' => ".###.|#...#|....#|...#.|..#..|.....|..#..",
+        '@' => ".###.|#...#|....#|.##.#|#.#.#|#.#.#|.###.",
+        'A' => ".###.|#...#|#...#|#####|#...#|#...#|#...#",
+        'B' => "####.|#...#|#...#|####.|#...#|#...#|####.",
+        'C' => ".###.|#...#|#....|#....|#....|#...#|.###.",
+        'D' => "###..|#..#.|#...#|#...#|#...#|#..#.|###..",
+        'E' => "#####|#....|#....|####.|#....|#....|#####",
+        'F' => "#####|#....|#....|####.|#....|#....|#....",
+        'G' => ".###.|#...#|#....|#.###|#...#|#...#|.####",
+        'H' => "#...#|#...#|#...#|#####|#...#|#...#|#...#",
+        'I' => ".###.|..#..|..#..|..#..|..#..|..#..|.###.",
+        'J' => "..###|...#.|...#.|...#.|...#.|#..#.|.##..",
+        'K' => "#...#|#..#.|#.#..|##...|#.#..|#..#.|#...#",
+        'L' => "#....|#....|#....|#....|#....|#....|#####",
+        'M' => "#...#|##.##|#.#.#|#.#.#|#...#|#...#|#...#",
+        'N' => "#...#|#...#|##..#|#.#.#|#..##|#...#|#...#",
+        'O' => ".###.|#...#|#...#|#...#|#...#|#...#|.###.",
+        'P' => "####.|#...#|#...#|####.|#....|#....|#....",
+        'Q' => ".###.|#...#|#...#|#...#|#.#.#|#..#.|.##.#",
+        'R' => "####.|#...#|#...#|####.|#.#..|#..#.|#...#",
+        'S' => ".####|#....|#....|.###.|....#|....#|####.",
+        'T' => "#####|..#..|..#..|..#..|..#..|..#..|..#..",
+        'U' => "#...#|#...#|#...#|#...#|#...#|#...#|.###.",
+        'V' => "#...#|#...#|#...#|#...#|#...#|.#.#.|..#..",
+        'W' => "#...#|#...#|#...#|#.#.#|#.#.#|#.#.#|.#.#.",
+        'X' => "#...#|#...#|.#.#.|..#..|.#.#.|#...#|#...#",
+        'Y' => "#...#|#...#|.#.#.|..#..|..#..|..#..|..#..",
+        'Z' => "#####|....#|...#.|..#..|.#...|#....|#####",
+        '[' => ".###.|.#...|.#...|.#...|.#...|.#...|.###.",
+        '\\' => ".....|#....|.#...|..#..|...#.|....#",
+        ']' => ".###.|...#.|...#.|...#.|...#.|...#.|.###.",
+        '^' => "..#..|.#.#.|#...#",
+        '_' => ".....|.....|.....|.....|.....|.....|#####",
+        '`' => ".#...|..#..",
+        'a' => ".....|.....|.###.|....#|.####|#...#|.####",
+        'b' => "#....|#....|####.|#...#|#...#|#...#|####.",
+        'c' => ".....|.....|.###.|#....|#....|#...#|.###.",
+        'd' => "....#|....#|.####|#...#|#...#|#...#|.####",
+        'e' => ".....|.....|.###.|#...#|#####|#....|.###.",
+        'f' => "..##.|.#..#|.#...|###..|.#...|.#...|.#...",
+        'g' => ".....|.....|.####|#...#|#...#|#...#|.####|....#|.###.",
+        'h' => "#....|#....|#.##.|##..#|#...#|#...#|#...#",
+        'i' => "..#..|.....|.##..|..#..|..#..|..#..|.###.",
+        'j' => "...#.|.....|..##.|...#.|...#.|...#.|...#.|#..#.|.##..",
+        'k' => "#....|#....|#..#.|#.#..|##...|#.#..|#..#.",
+        'l' => ".##..|..#..|..#..|..#..|..#..|..#..|.###.",
+        'm' => ".....|.....|##.#.|#.#.#|#.#.#|#.#.#|#.#.#",
+        'n' => ".....|.....|#.##.|##..#|#...#|#...#|#...#",
+        'o' => ".....|.....|.###.|#...#|#...#|#...#|.###.",
+        'p' => ".....|.....|####.|#...#|#...#|#...#|####.|#....|#....",
+        'q' => ".....|.....|.####|#...#|#...#|#...#|.####|....#|....#",
+        'r' => ".....|.....|#.##.|##..#|#....|#....|#....",
+        's' => ".....|.....|.####|#....|.###.|....#|####.",
+        't' => ".#...|.#...|###..|.#...|.#...|.#..#|..##.",
+        'u' => ".....|.....|#...#|#...#|#...#|#..##|.##.#",
+        'v' => ".....|.....|#...#|#...#|#...#|.#.#.|..#..",
+        'w' => ".....|.....|#...#|#...#|#.#.#|#.#.#|.#.#.",
+        'x' => ".....|.....|#...#|.#.#.|..#..|.#.#.|#...#",
+        'y' => ".....|.....|#...#|#...#|#...#|#...#|.####|....#|.###.",
+        'z' => ".....|.....|#####|...#.|..#..|.#...|#####",
+        '{' => "...#.|..#..|..#..|.#...|..#..|..#..|...#.",
+        '|' => "..#..|..#..|..#..|..#..|..#..|..#..|..#..",
+        '}' => ".#...|..#..|..#..|...#.|..#..|..#..|.#...",
+        '~' => ".....|.....|.#...|#.#.#|...#.",
+        _ => ".###.|#...#|....#|...#.|..#..|.....|..#..",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nice_steps() {
+        assert_eq!(nice_step(0.7), 1.0);
+        assert_eq!(nice_step(1.2), 2.0);
+        assert_eq!(nice_step(3.0), 5.0);
+        assert_eq!(nice_step(42.0), 50.0);
+        assert!((nice_step(0.013) - 0.02).abs() < 1e-12);
+        assert_eq!(format_tick(-0.0, 0), "0");
+        assert_eq!(format_tick(-2.5, 1), "-2.5");
+    }
+
+    #[test]
+    fn every_glyph_fits_its_cell() {
+        for c in (32u8..127).map(char::from) {
+            let rows: Vec<&str> = glyph(c).split('|').filter(|r| !r.is_empty()).collect();
+            assert!(rows.len() <= 9, "{c:?}");
+            assert!(rows.iter().all(|r| r.len() == 5 && r.bytes().all(|b| b == b'#' || b == b'.')), "{c:?}");
+        }
+    }
+}

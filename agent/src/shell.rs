@@ -1,0 +1,465 @@
+//! The thin tokio + zenoh shell that runs an [`AgentCore`] online (`fleetmap-agent run`).
+//!
+//! Three pieces, reusable on their own (the server's `demo` runs many agents in one process
+//! with them, each over its own zenoh session):
+//!
+//! - [`client_config`] / [`open_client`]: a zenoh *client* session to the server's router.
+//!   Connecting retries forever (`connect/timeout_ms = -1`), so an agent can start before
+//!   the server; multicast and gossip scouting are off (the endpoint is explicit).
+//! - [`Link`]: a bounded queue in front of a zenoh publisher on
+//!   [`robot_topic`](proto::keys::robot_topic)`(fleet, robot, Landmarks)`. Its task waits for
+//!   the session (however long opening takes), then publishes every queued message with
+//!   reliability `Reliable` (zenoh's default; its setter is behind zenoh's `unstable`
+//!   feature) and congestion control `Drop` (messages are state: the next one
+//!   supersedes a lost one, and anti-entropy repairs the rest). The SLAM loop never waits on
+//!   the network: when the queue is full, the message is dropped and counted.
+//! - [`drive`]: the agent loop. It steps a [`RobotAgent`] (an [`AgentCore`] and its
+//!   [`SimRobotSource`]) through the scenario paced at `speed` simulated seconds per wall
+//!   second, hands every due message to the link, and at the end flushes the whole final map
+//!   (enough messages for the round-robin share to cover every landmark).
+
+use std::future::Future;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use fleetmap_proto as proto;
+use fleetmap_sim::Scenario;
+use tokio::sync::mpsc;
+use tokio::task::JoinHandle;
+
+use crate::core::{AgentConfig, AgentCore};
+use crate::filters::{FilterKind, build_estimator, params_for_scenario};
+use crate::source::{SimRobotSource, load_scenario};
+
+/// Arguments of `fleetmap-agent run`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// Zenoh endpoint of the server's router (repeatable).
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    pub connect: Vec<String>,
+    /// This robot's id; must be a robot of the scenario (`r1`, `r2`, ...).
+    #[arg(long)]
+    pub robot_id: String,
+    /// Scenario: a TOML file, or the name of a shipped scenario (e.g. `fleet_4_200`).
+    #[arg(long)]
+    pub scenario: String,
+    /// Local filter.
+    #[arg(long, value_enum, default_value = "seif")]
+    pub filter: FilterKind,
+    /// Simulator seed (default: the scenario's own). Every agent of a fleet must use the same.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Simulated seconds per wall-clock second; 0 runs as fast as possible.
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Fleet name (first key chunk after `fleetmap/`).
+    #[arg(long, default_value = proto::keys::DEFAULT_FLEET)]
+    pub fleet: String,
+    /// Agent incarnation (default: milliseconds since the Unix epoch, so a restart without
+    /// state supersedes the previous run).
+    #[arg(long)]
+    pub epoch: Option<u64>,
+    /// Exit once the scenario is done and the final map is flushed, instead of re-sending
+    /// the final map every publish period until Ctrl-C.
+    #[arg(long)]
+    pub exit_when_done: bool,
+}
+
+/// Runs `fleetmap-agent run` until the scenario is done (and, without
+/// [`RunArgs::exit_when_done`], until Ctrl-C).
+pub async fn run(args: RunArgs) -> anyhow::Result<()> {
+    if !proto::keys::valid_fleet(&args.fleet) {
+        anyhow::bail!("invalid fleet name {:?}", args.fleet);
+    }
+    if !(args.speed.is_finite() && args.speed >= 0.0) {
+        anyhow::bail!("--speed must be a finite number >= 0, not {}", args.speed);
+    }
+    let scenario = load_scenario(&args.scenario)?;
+    let seed = args.seed.unwrap_or(scenario.seed);
+    let epoch = args.epoch.unwrap_or_else(default_epoch);
+    let mut agent = RobotAgent::new(&scenario, seed, &args.robot_id, args.filter, epoch)?;
+    let config = client_config(&args.connect)?;
+    tracing::info!(robot = %args.robot_id, connect = ?args.connect, epoch, "agent starting; connecting in the background");
+    let link = Link::spawn(open_client(config), &args.fleet, &args.robot_id, Link::DEFAULT_CAPACITY);
+
+    let options = DriveOptions { speed: args.speed, ..DriveOptions::default() };
+    let interrupted = tokio::select! {
+        report = drive(&mut agent, &link, &options) => {
+            let report = report?;
+            tracing::info!(?report, "scenario done");
+            false
+        }
+        _ = tokio::signal::ctrl_c() => true,
+    };
+    if !interrupted && !args.exit_when_done {
+        tracing::info!("re-sending the final map every publish period until Ctrl-C");
+        tokio::select! {
+            result = heartbeat(&mut agent, &link) => result?,
+            _ = tokio::signal::ctrl_c() => {}
+        }
+    }
+    let summary = link.finish(Duration::from_secs(2)).await?;
+    tracing::info!(?summary, "agent stopped");
+    Ok(())
+}
+
+/// Milliseconds since the Unix epoch: a fresh epoch for each start of an agent.
+pub fn default_epoch() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX))
+}
+
+/// A zenoh client configuration connecting to `endpoints`: retries forever (so `open` waits
+/// for a router that is not up yet, and reconnects after it restarts), no scouting.
+pub fn client_config(endpoints: &[String]) -> anyhow::Result<zenoh::Config> {
+    if endpoints.is_empty() {
+        anyhow::bail!("no zenoh endpoint to connect to");
+    }
+    let config = serde_json::json!({
+        "mode": "client",
+        "connect": {
+            "endpoints": endpoints,
+            "timeout_ms": -1,
+            "exit_on_failure": false,
+            "retry": { "period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2.0 },
+        },
+        "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
+    });
+    zenoh::Config::from_json5(&config.to_string())
+        .map_err(|e| anyhow::anyhow!("zenoh client config {config}: {e}"))
+}
+
+/// Opens a zenoh session with `config`; with [`client_config`] this waits until a router
+/// is reachable.
+pub async fn open_client(config: zenoh::Config) -> anyhow::Result<zenoh::Session> {
+    zenoh::open(config).await.map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))
+}
+
+/// One simulated robot: its agent core and its data source.
+pub struct RobotAgent {
+    core: AgentCore,
+    source: SimRobotSource,
+}
+
+impl RobotAgent {
+    /// Robot `robot_id` of `scenario` (simulated with `seed`) running a `filter` estimator
+    /// from its known start pose, publishing as incarnation `epoch`. Landmark ids are
+    /// `Global` in known-id scenarios, `Local` in anonymous ones.
+    pub fn new(
+        scenario: &Scenario,
+        seed: u64,
+        robot_id: &str,
+        filter: FilterKind,
+        epoch: u64,
+    ) -> anyhow::Result<Self> {
+        let source = SimRobotSource::new(scenario, seed, robot_id)?;
+        let params =
+            params_for_scenario(source.simulation(), source.robot_index()).context("robot start pose")?;
+        let estimator = build_estimator(filter, &params)?;
+        let anonymous = matches!(source.simulation().sensor().config().mode, fleetmap_sim::IdMode::Anonymous);
+        let config = AgentConfig {
+            robot_id: robot_id.to_owned(),
+            epoch,
+            scope: if anonymous { proto::IdScope::Local } else { proto::IdScope::Global },
+            ..AgentConfig::default()
+        };
+        Ok(Self { core: AgentCore::new(config, estimator)?, source })
+    }
+
+    /// Wraps an existing core and source.
+    pub fn from_parts(core: AgentCore, source: SimRobotSource) -> Self {
+        Self { core, source }
+    }
+
+    /// The agent core.
+    pub fn core(&self) -> &AgentCore {
+        &self.core
+    }
+
+    /// The data source (simulator truth).
+    pub fn source(&self) -> &SimRobotSource {
+        &self.source
+    }
+
+    /// The robot id.
+    pub fn robot_id(&self) -> &str {
+        &self.core.config().robot_id
+    }
+}
+
+/// How [`drive`] runs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DriveOptions {
+    /// Simulated seconds per wall-clock second; 0 runs as fast as possible.
+    pub speed: f64,
+    /// Publish the whole final map once the scenario is done.
+    pub final_flush: bool,
+    /// Log progress every this many simulated seconds (0: never).
+    pub progress_every_s: f64,
+}
+
+impl Default for DriveOptions {
+    fn default() -> Self {
+        Self { speed: 1.0, final_flush: true, progress_every_s: 10.0 }
+    }
+}
+
+/// What [`drive`] did.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct DriveReport {
+    /// Robot id.
+    pub robot_id: String,
+    /// Simulation steps run.
+    pub steps: u64,
+    /// Simulated time at the end \[s\].
+    pub t_s: f64,
+    /// Messages handed to the link (including the final flush).
+    pub messages: u64,
+    /// Messages the link's queue refused (full: not connected yet, or network too slow).
+    pub dropped: u64,
+    /// Sequence number of the last message (`None` if none was sent).
+    pub last_seq: Option<u64>,
+    /// Largest encoded message \[bytes\].
+    pub max_message_bytes: usize,
+    /// Encoded bytes of all messages.
+    pub bytes_total: u64,
+    /// Landmarks in the robot's final map.
+    pub landmarks: usize,
+    /// Wall-clock time \[s\].
+    pub wall_s: f64,
+}
+
+/// Runs `agent` through the rest of its scenario, sending its messages through `link`.
+///
+/// Each step is `handle_control` then `handle_observations`, then `poll_outbound`; the loop
+/// sleeps to keep `speed`, and yields every step it is behind (always at speed 0), so other
+/// tasks keep running.
+/// With [`DriveOptions::final_flush`], the final map is then sent in full: enough messages
+/// for the round-robin share to pass over every landmark once after the last change.
+pub async fn drive(
+    agent: &mut RobotAgent,
+    link: &Link,
+    options: &DriveOptions,
+) -> anyhow::Result<DriveReport> {
+    let started = Instant::now();
+    let mut report = DriveReport { robot_id: agent.robot_id().to_owned(), ..DriveReport::default() };
+    let mut next_progress_s = options.progress_every_s;
+    while let Some(sample) = agent.source.next_sample() {
+        let due =
+            (options.speed > 0.0).then(|| started + Duration::from_secs_f64(sample.t_s / options.speed));
+        if let Some(due) = due.filter(|&due| due > Instant::now()) {
+            tokio::time::sleep_until(due.into()).await;
+        } else {
+            // Behind schedule (or unpaced): yield every step, so that a CPU-bound agent
+            // cannot starve the other tasks of its runtime (an already expired sleep does not
+            // yield until tokio's cooperative budget runs out, ~128 steps later).
+            tokio::task::yield_now().await;
+        }
+        let core = &mut agent.core;
+        core.handle_control(sample.t_s, &sample.control, sample.dt_s)?;
+        if !sample.observations.is_empty() {
+            core.handle_observations(sample.t_s, &sample.observations)?;
+        }
+        if let Some(envelope) = core.poll_outbound(sample.t_s) {
+            send(link, &envelope, &mut report)?;
+        }
+        report.steps += 1;
+        report.t_s = sample.t_s;
+        if options.progress_every_s > 0.0 && sample.t_s >= next_progress_s {
+            next_progress_s += options.progress_every_s;
+            tracing::info!(
+                robot = %report.robot_id,
+                t_s = sample.t_s,
+                landmarks = core.estimator().landmark_count(),
+                messages = report.messages,
+                dropped = report.dropped,
+                "progress"
+            );
+        }
+    }
+    if options.final_flush {
+        for _ in 0..flush_message_count(&agent.core) {
+            let envelope = agent.core.build_message(report.t_s);
+            send(link, &envelope, &mut report)?;
+            // Let the publisher task drain the queue between messages.
+            tokio::task::yield_now().await;
+        }
+    }
+    report.landmarks = agent.core.estimator().landmark_count();
+    report.wall_s = started.elapsed().as_secs_f64();
+    Ok(report)
+}
+
+/// Re-sends the final map forever: one message per publish period (each with the
+/// round-robin share), so a server that comes up or restarts later still gets it.
+pub async fn heartbeat(agent: &mut RobotAgent, link: &Link) -> anyhow::Result<()> {
+    let period = Duration::from_secs_f64(agent.core.config().publish_period_s.max(0.05));
+    let mut report = DriveReport::default();
+    let mut t_s = agent.source.simulation().t_s();
+    let mut ticker = tokio::time::interval(period);
+    loop {
+        ticker.tick().await;
+        t_s += period.as_secs_f64();
+        let envelope = agent.core.build_message(t_s);
+        send(link, &envelope, &mut report)?;
+    }
+}
+
+/// Messages after which the round-robin share has passed over every landmark once: each
+/// message carries at least [`AgentConfig::anti_entropy_entries`] round-robin entries.
+fn flush_message_count(core: &AgentCore) -> usize {
+    let share = core.config().anti_entropy_entries.max(1);
+    core.estimator().landmark_count().div_ceil(share) + 1
+}
+
+fn send(link: &Link, envelope: &proto::Envelope, report: &mut DriveReport) -> anyhow::Result<()> {
+    let bytes = proto::encode(envelope).context("encoding an outbound message")?;
+    report.max_message_bytes = report.max_message_bytes.max(bytes.len());
+    report.bytes_total += bytes.len() as u64;
+    report.messages += 1;
+    report.last_seq = Some(envelope.seq);
+    if !link.try_send(bytes) {
+        report.dropped += 1;
+    }
+    Ok(())
+}
+
+/// What a [`Link`] did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct LinkSummary {
+    /// Whether the session was ever open.
+    pub connected: bool,
+    /// Messages handed to zenoh.
+    pub published: u64,
+    /// Messages zenoh refused with an error.
+    pub failed: u64,
+}
+
+/// A bounded outbound queue drained by a zenoh publisher task. See the [module docs](self).
+pub struct Link {
+    tx: mpsc::Sender<Vec<u8>>,
+    task: JoinHandle<anyhow::Result<LinkSummary>>,
+    connected: Arc<AtomicBool>,
+    published: Arc<AtomicU64>,
+}
+
+impl Link {
+    /// Default queue capacity \[messages\].
+    pub const DEFAULT_CAPACITY: usize = 256;
+
+    /// Spawns the publisher task: it awaits `session`, declares the publisher on robot
+    /// `robot_id`'s landmarks topic of `fleet`, publishes every queued message and closes the
+    /// session when the link is finished.
+    pub fn spawn<F>(session: F, fleet: &str, robot_id: &str, capacity: usize) -> Self
+    where
+        F: Future<Output = anyhow::Result<zenoh::Session>> + Send + 'static,
+    {
+        let (tx, mut rx) = mpsc::channel::<Vec<u8>>(capacity.max(1));
+        let key = proto::keys::robot_topic(fleet, robot_id, proto::keys::TopicKind::Landmarks);
+        let connected = Arc::new(AtomicBool::new(false));
+        let published = Arc::new(AtomicU64::new(0));
+        let (connected2, published2) = (connected.clone(), published.clone());
+        let task = tokio::spawn(async move {
+            let session = session.await?;
+            let publisher = session
+                .declare_publisher(key.clone())
+                .congestion_control(zenoh::qos::CongestionControl::Drop)
+                .await
+                .map_err(|e| anyhow::anyhow!("declaring the publisher on {key}: {e}"))?;
+            connected2.store(true, Ordering::Relaxed);
+            tracing::info!(%key, "zenoh session open, publishing");
+            let mut summary = LinkSummary { connected: true, ..LinkSummary::default() };
+            while let Some(bytes) = rx.recv().await {
+                match publisher.put(bytes).await {
+                    Ok(()) => {
+                        summary.published += 1;
+                        published2.fetch_add(1, Ordering::Relaxed);
+                    }
+                    Err(e) => {
+                        if summary.failed == 0 {
+                            tracing::warn!(%key, "publishing failed: {e}");
+                        }
+                        summary.failed += 1;
+                    }
+                }
+            }
+            // Queue closed and drained: give the transport a moment to flush, then close.
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            drop(publisher);
+            if let Err(e) = session.close().await {
+                tracing::warn!("closing the zenoh session: {e}");
+            }
+            Ok(summary)
+        });
+        Self { tx, task, connected, published }
+    }
+
+    /// Queues one encoded message; `false` (message dropped) if the queue is full.
+    pub fn try_send(&self, bytes: Vec<u8>) -> bool {
+        self.tx.try_send(bytes).is_ok()
+    }
+
+    /// Whether the session is open and the publisher declared.
+    pub fn is_connected(&self) -> bool {
+        self.connected.load(Ordering::Relaxed)
+    }
+
+    /// Messages handed to zenoh so far.
+    pub fn published(&self) -> u64 {
+        self.published.load(Ordering::Relaxed)
+    }
+
+    /// Closes the queue and waits up to `timeout` for the task to publish what is queued and
+    /// close the session; after that (e.g. never connected) the task is aborted.
+    pub async fn finish(self, timeout: Duration) -> anyhow::Result<LinkSummary> {
+        drop(self.tx);
+        let mut task = self.task;
+        match tokio::time::timeout(timeout, &mut task).await {
+            Ok(joined) => joined.context("the publisher task panicked")?,
+            Err(_) => {
+                task.abort();
+                Ok(LinkSummary {
+                    connected: self.connected.load(Ordering::Relaxed),
+                    published: self.published.load(Ordering::Relaxed),
+                    failed: 0,
+                })
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn client_config_is_accepted_by_zenoh() {
+        let config = client_config(&["tcp/127.0.0.1:7447".to_owned()]).unwrap();
+        let json = format!("{config}");
+        assert!(json.contains("client"), "{json}");
+        assert!(client_config(&[]).is_err());
+    }
+
+    #[test]
+    fn the_flush_covers_every_landmark() {
+        let scenario = fleetmap_sim::scenarios::load("single_20").unwrap();
+        let mut agent = RobotAgent::new(&scenario, 1, "r1", FilterKind::Ekf, 1).unwrap();
+        for _ in 0..300 {
+            let sample = agent.source.next_sample().unwrap();
+            agent.core.handle_control(sample.t_s, &sample.control, sample.dt_s).unwrap();
+            agent.core.handle_observations(sample.t_s, &sample.observations).unwrap();
+        }
+        let count = agent.core.estimator().landmark_count();
+        assert!(count > 5);
+        let mut seen = std::collections::BTreeSet::new();
+        for _ in 0..flush_message_count(&agent.core) {
+            let envelope = agent.core.build_message(30.0);
+            let proto::Body::LandmarkInfo(info) = envelope.body;
+            seen.extend(info.entries.iter().map(|e| e.landmark));
+        }
+        assert_eq!(seen.len(), count);
+    }
+}
