@@ -78,7 +78,10 @@ impl AgentConfig {
             return Err(AgentError::Config(format!("invalid robot id {:?}", self.robot_id)));
         }
         if !(self.publish_period_s.is_finite() && self.publish_period_s >= 0.0) {
-            return Err(AgentError::Config(format!("publish_period_s {} must be >= 0", self.publish_period_s)));
+            return Err(AgentError::Config(format!(
+                "publish_period_s {} must be >= 0",
+                self.publish_period_s
+            )));
         }
         if self.max_entries == 0 || self.max_entries > proto::MAX_LANDMARK_ENTRIES {
             return Err(AgentError::Config(format!(
@@ -156,14 +159,23 @@ impl AgentCore {
     }
 
     /// Motion update: `control` was held for `dt_s` seconds, ending at `now_s`.
-    pub fn handle_control(&mut self, now_s: f64, control: &VelocityControl, dt_s: f64) -> Result<(), AgentError> {
+    pub fn handle_control(
+        &mut self,
+        now_s: f64,
+        control: &VelocityControl,
+        dt_s: f64,
+    ) -> Result<(), AgentError> {
         self.advance_clock(now_s)?;
         self.estimator.predict(control, dt_s)?;
         Ok(())
     }
 
     /// Measurement update with the observations of one scan taken at `now_s`.
-    pub fn handle_observations(&mut self, now_s: f64, observations: &[Observation]) -> Result<UpdateReport, AgentError> {
+    pub fn handle_observations(
+        &mut self,
+        now_s: f64,
+        observations: &[Observation],
+    ) -> Result<UpdateReport, AgentError> {
         self.advance_clock(now_s)?;
         let report = self.estimator.update(observations)?;
         for id in self.estimator.take_changed() {
@@ -225,7 +237,9 @@ impl AgentCore {
 
         let mut entries = Vec::with_capacity(chosen.len() + retracted.len());
         for id in chosen {
-            if let Some(entry) = self.estimator.landmark(id).and_then(|l| information_entry(&l, self.config.scope)) {
+            if let Some(entry) =
+                self.estimator.landmark(id).and_then(|l| information_entry(&l, self.config.scope))
+            {
                 entries.push(entry);
                 self.sent.insert(id);
             }
@@ -264,7 +278,10 @@ impl AgentCore {
 
 /// Converts a landmark marginal into an information-form entry; `None` if the covariance is
 /// not positive definite (the estimator never produces one, but a bad entry must not go out).
-pub fn information_entry(landmark: &fleetmap_slam::LandmarkEstimate, scope: proto::IdScope) -> Option<proto::LandmarkEntry> {
+pub fn information_entry(
+    landmark: &fleetmap_slam::LandmarkEstimate,
+    scope: proto::IdScope,
+) -> Option<proto::LandmarkEntry> {
     let information = landmark.cov.try_inverse()?;
     // Symmetrize: the inverse of a symmetric matrix is symmetric up to rounding.
     let information = (information + information.transpose()) * 0.5;
@@ -307,7 +324,10 @@ mod tests {
             let obs: Vec<Observation> = chunk
                 .iter()
                 .map(|&id| Observation {
-                    z: RangeBearing { range_m: 2.0 + 0.01 * id as f64, bearing_rad: fleetmap_slam::wrap_angle(id as f64 * 2.4) },
+                    z: RangeBearing {
+                        range_m: 2.0 + 0.01 * id as f64,
+                        bearing_rad: fleetmap_slam::wrap_angle(id as f64 * 2.4),
+                    },
                     id: Some(id),
                 })
                 .collect();

@@ -101,7 +101,8 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalReport> {
     let scenario = load_scenario(&args.scenario)?;
     let seed = args.seed.unwrap_or(scenario.seed);
     let mut source = SimRobotSource::new(&scenario, seed, &args.robot)?;
-    let mut params = params_for_scenario(source.simulation(), source.robot_index()).context("robot start pose")?;
+    let mut params =
+        params_for_scenario(source.simulation(), source.robot_index()).context("robot start pose")?;
     params.seif_active_landmarks = args.active_landmarks;
     let estimator = build_estimator(args.filter, &params)?;
     let anonymous = matches!(source.simulation().sensor().config().mode, fleetmap_sim::IdMode::Anonymous);
@@ -159,13 +160,16 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalReport> {
     // Which true landmark each estimated landmark represents.
     let representative: HashMap<LandmarkId, Option<LandmarkId>> = votes
         .iter()
-        .map(|(est, v)| (*est, v.iter().max_by_key(|(t, n)| (**n, std::cmp::Reverse(**t))).and_then(|(t, _)| *t)))
+        .map(|(est, v)| {
+            (*est, v.iter().max_by_key(|(t, n)| (**n, std::cmp::Reverse(**t))).and_then(|(t, _)| *t))
+        })
         .collect();
     let estimator = agent.estimator();
     let mut landmark_rmse = Rmse::default();
     let mut spurious = 0;
     for estimate in estimator.landmarks() {
-        let true_id = if anonymous { representative.get(&estimate.id).copied().flatten() } else { Some(estimate.id) };
+        let true_id =
+            if anonymous { representative.get(&estimate.id).copied().flatten() } else { Some(estimate.id) };
         match true_id.and_then(|t| world.get(&t)) {
             Some(truth) => landmark_rmse.add((estimate.mean - truth).norm()),
             None => spurious += 1,
@@ -203,7 +207,10 @@ fn print_table(r: &EvalReport) {
     println!("filter              {}", r.filter);
     println!("robot / seed        {} / {}", r.robot, r.seed);
     println!("steps               {}", r.steps);
-    println!("landmarks           {} (seen {}, spurious {})", r.landmarks, r.landmarks_seen, r.spurious_landmarks);
+    println!(
+        "landmarks           {} (seen {}, spurious {})",
+        r.landmarks, r.landmarks_seen, r.spurious_landmarks
+    );
     println!("ATE RMSE            {} m", opt(r.ate_rmse_m, 4));
     println!("landmark RMSE       {} m", opt(r.landmark_rmse_m, 4));
     println!("NEES mean (3 dof)   {}", opt(r.nees_mean, 3));
@@ -224,8 +231,13 @@ struct Progress {
 impl Progress {
     fn new(total: u64, quiet: bool) -> Self {
         let bar = (!quiet).then(|| {
-            let bar = indicatif::ProgressBar::with_draw_target(Some(total), indicatif::ProgressDrawTarget::hidden());
-            if let Ok(style) = indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} steps ({per_sec}, eta {eta})") {
+            let bar = indicatif::ProgressBar::with_draw_target(
+                Some(total),
+                indicatif::ProgressDrawTarget::hidden(),
+            );
+            if let Ok(style) =
+                indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} steps ({per_sec}, eta {eta})")
+            {
                 bar.set_style(style);
             }
             bar

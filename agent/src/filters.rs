@@ -61,7 +61,10 @@ pub fn params_for_scenario(sim: &fleetmap_sim::Simulation, robot_index: usize) -
 }
 
 /// Builds an estimator of `kind` with `params`.
-pub fn build_estimator(kind: FilterKind, params: &FilterParams) -> Result<Box<dyn Estimator + Send>, SlamError> {
+pub fn build_estimator(
+    kind: FilterKind,
+    params: &FilterParams,
+) -> Result<Box<dyn Estimator + Send>, SlamError> {
     Ok(match kind {
         FilterKind::Ekf => Box::new(EkfSlam::new(EkfConfig {
             motion: params.motion,

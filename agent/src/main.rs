@@ -78,7 +78,10 @@ struct EvalCli {
 impl EvalCli {
     fn run(self) -> anyhow::Result<()> {
         if let Some(scenario) = self.scenario {
-            anyhow::ensure!(self.report.is_none() && self.max_seconds.is_none(), "--report and --max-seconds apply to --dataset runs");
+            anyhow::ensure!(
+                self.report.is_none() && self.max_seconds.is_none(),
+                "--report and --max-seconds apply to --dataset runs"
+            );
             let args = fleetmap_agent::eval::EvalArgs {
                 scenario,
                 filter: self.filter.unwrap_or(FilterKind::Seif),
@@ -94,7 +97,11 @@ impl EvalCli {
         };
         let robot = match self.robot.as_deref() {
             None => 1,
-            Some(r) => r.trim_start_matches('r').parse::<u8>().ok().filter(|k| (1..=5).contains(k))
+            Some(r) => r
+                .trim_start_matches('r')
+                .parse::<u8>()
+                .ok()
+                .filter(|k| (1..=5).contains(k))
                 .with_context(|| format!("--robot {r:?}: MR.CLAM robots are 1-5"))?,
         };
         let args = DatasetEvalArgs {

@@ -15,8 +15,10 @@ use std::path::Path;
 pub fn load_scenario(path_or_name: &str) -> anyhow::Result<Scenario> {
     let path = Path::new(path_or_name);
     if path.exists() {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading scenario file {}", path.display()))?;
-        return Scenario::from_toml_str(&text).with_context(|| format!("in scenario file {}", path.display()));
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading scenario file {}", path.display()))?;
+        return Scenario::from_toml_str(&text)
+            .with_context(|| format!("in scenario file {}", path.display()));
     }
     if fleetmap_sim::scenarios::builtin(path_or_name).is_some() {
         return Ok(fleetmap_sim::scenarios::load(path_or_name)?);
@@ -54,11 +56,9 @@ impl SimRobotSource {
     /// The robot named `robot_id` (`r1`, `r2`, ...) of `scenario`, simulated with `seed`.
     pub fn new(scenario: &Scenario, seed: u64, robot_id: &str) -> anyhow::Result<Self> {
         let sim = Simulation::new(scenario, seed)?;
-        let robot_index = sim
-            .robot_names()
-            .iter()
-            .position(|n| *n == robot_id)
-            .with_context(|| format!("scenario {:?} has no robot {robot_id:?} (it has {:?})", sim.name(), sim.robot_names()))?;
+        let robot_index = sim.robot_names().iter().position(|n| *n == robot_id).with_context(|| {
+            format!("scenario {:?} has no robot {robot_id:?} (it has {:?})", sim.name(), sim.robot_names())
+        })?;
         Ok(Self { sim, robot_index })
     }
 

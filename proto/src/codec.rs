@@ -18,9 +18,7 @@
 use bincode::config::{self, Configuration, Limit};
 use bincode::error::{DecodeError as BincodeDecodeError, EncodeError as BincodeEncodeError};
 
-use crate::types::{
-    Body, Envelope, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES, MAX_ROBOT_ID_LEN, WIRE_VERSION,
-};
+use crate::types::{Body, Envelope, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES, MAX_ROBOT_ID_LEN, WIRE_VERSION};
 
 /// The exact encoded size of the largest envelope [`encode`] accepts \[bytes\]: a
 /// [`MAX_ROBOT_ID_LEN`]-byte robot id, `u64::MAX` epoch and seq, `u32::MAX` landmark total and
@@ -57,8 +55,7 @@ const fn varint_len(value: u64) -> usize {
 }
 
 /// The bincode configuration of the wire format, with the decoding limit.
-const fn wire_config()
--> Configuration<config::LittleEndian, config::Varint, Limit<MAX_MESSAGE_BYTES>> {
+const fn wire_config() -> Configuration<config::LittleEndian, config::Varint, Limit<MAX_MESSAGE_BYTES>> {
     config::standard().with_limit::<MAX_MESSAGE_BYTES>()
 }
 
@@ -194,12 +191,10 @@ impl From<BincodeDecodeError> for DecodeError {
     fn from(e: BincodeDecodeError) -> Self {
         match e {
             BincodeDecodeError::UnexpectedEnd { additional } => Self::Truncated { additional },
-            BincodeDecodeError::LimitExceeded => Self::LimitExceeded {
-                max: MAX_MESSAGE_BYTES,
-            },
-            BincodeDecodeError::UnexpectedVariant {
-                type_name, found, ..
-            } => Self::UnknownVariant { type_name, found },
+            BincodeDecodeError::LimitExceeded => Self::LimitExceeded { max: MAX_MESSAGE_BYTES },
+            BincodeDecodeError::UnexpectedVariant { type_name, found, .. } => {
+                Self::UnknownVariant { type_name, found }
+            }
             BincodeDecodeError::Utf8 { inner } => Self::InvalidUtf8(inner.to_string()),
             other => Self::Malformed(other.to_string()),
         }
@@ -210,34 +205,22 @@ impl From<BincodeDecodeError> for DecodeError {
 /// [module docs](self)). The result is at most [`MAX_ENVELOPE_BYTES_WORST_CASE`] bytes.
 pub fn encode(envelope: &Envelope) -> Result<Vec<u8>, EncodeError> {
     if envelope.version != WIRE_VERSION {
-        return Err(EncodeError::WrongVersion {
-            found: envelope.version,
-            expected: WIRE_VERSION,
-        });
+        return Err(EncodeError::WrongVersion { found: envelope.version, expected: WIRE_VERSION });
     }
     match envelope.robot_id.len() {
         0 => return Err(EncodeError::EmptyRobotId),
         len if len > MAX_ROBOT_ID_LEN => {
-            return Err(EncodeError::RobotIdTooLong {
-                len,
-                max: MAX_ROBOT_ID_LEN,
-            });
+            return Err(EncodeError::RobotIdTooLong { len, max: MAX_ROBOT_ID_LEN });
         }
         _ => {}
     }
     let count = entry_count(&envelope.body);
     if count > MAX_LANDMARK_ENTRIES {
-        return Err(EncodeError::TooManyEntries {
-            count,
-            max: MAX_LANDMARK_ENTRIES,
-        });
+        return Err(EncodeError::TooManyEntries { count, max: MAX_LANDMARK_ENTRIES });
     }
     let bytes = bincode::encode_to_vec(envelope, wire_config())?;
     if bytes.len() > MAX_MESSAGE_BYTES {
-        return Err(EncodeError::TooLarge {
-            len: bytes.len(),
-            max: MAX_MESSAGE_BYTES,
-        });
+        return Err(EncodeError::TooLarge { len: bytes.len(), max: MAX_MESSAGE_BYTES });
     }
     Ok(bytes)
 }
@@ -251,40 +234,26 @@ pub fn encode(envelope: &Envelope) -> Result<Vec<u8>, EncodeError> {
 /// [`validate`](crate::validate()) before trusting the result.
 pub fn decode(bytes: &[u8]) -> Result<Envelope, DecodeError> {
     if bytes.len() > MAX_MESSAGE_BYTES {
-        return Err(DecodeError::TooLong {
-            len: bytes.len(),
-            max: MAX_MESSAGE_BYTES,
-        });
+        return Err(DecodeError::TooLong { len: bytes.len(), max: MAX_MESSAGE_BYTES });
     }
     let (found, _): (u16, usize) = bincode::decode_from_slice(bytes, wire_config())?;
     if found != WIRE_VERSION {
-        return Err(DecodeError::WrongVersion {
-            found,
-            expected: WIRE_VERSION,
-        });
+        return Err(DecodeError::WrongVersion { found, expected: WIRE_VERSION });
     }
     let (envelope, read): (Envelope, usize) = bincode::decode_from_slice(bytes, wire_config())?;
     if read < bytes.len() {
-        return Err(DecodeError::TrailingBytes {
-            extra: bytes.len() - read,
-        });
+        return Err(DecodeError::TrailingBytes { extra: bytes.len() - read });
     }
     match envelope.robot_id.len() {
         0 => return Err(DecodeError::EmptyRobotId),
         len if len > MAX_ROBOT_ID_LEN => {
-            return Err(DecodeError::RobotIdTooLong {
-                len,
-                max: MAX_ROBOT_ID_LEN,
-            });
+            return Err(DecodeError::RobotIdTooLong { len, max: MAX_ROBOT_ID_LEN });
         }
         _ => {}
     }
     let count = entry_count(&envelope.body);
     if count > MAX_LANDMARK_ENTRIES {
-        return Err(DecodeError::TooManyEntries {
-            count,
-            max: MAX_LANDMARK_ENTRIES,
-        });
+        return Err(DecodeError::TooManyEntries { count, max: MAX_LANDMARK_ENTRIES });
     }
     let mut canonical = [0u8; MAX_MESSAGE_BYTES];
     match bincode::encode_into_slice(&envelope, &mut canonical, wire_config()) {
@@ -306,17 +275,7 @@ mod tests {
 
     #[test]
     fn varint_lengths_match_bincode() {
-        for v in [
-            0,
-            1,
-            250,
-            251,
-            65_535,
-            65_536,
-            u32::MAX as u64,
-            u32::MAX as u64 + 1,
-            u64::MAX,
-        ] {
+        for v in [0, 1, 250, 251, 65_535, 65_536, u32::MAX as u64, u32::MAX as u64 + 1, u64::MAX] {
             let bytes = bincode::encode_to_vec(v, config::standard()).unwrap();
             assert_eq!(bytes.len(), varint_len(v), "value {v}");
         }

@@ -52,10 +52,7 @@ impl TopicKind {
 
     /// The kind whose key chunk is `chunk`.
     pub fn from_chunk(chunk: &str) -> Option<Self> {
-        Self::ALL
-            .iter()
-            .copied()
-            .find(|kind| kind.as_str() == chunk)
+        Self::ALL.iter().copied().find(|kind| kind.as_str() == chunk)
     }
 }
 
@@ -81,11 +78,8 @@ pub fn robots_wildcard(fleet: &str) -> String {
 /// Splits a key of `fleet` into its robot id and kind. `None` if the key belongs to another
 /// fleet, has another shape, an invalid robot id or an unknown kind.
 pub fn parse_robot_key<'k>(fleet: &str, key: &'k str) -> Option<(&'k str, TopicKind)> {
-    let rest = key
-        .strip_prefix(KEY_PREFIX)?
-        .strip_prefix('/')?
-        .strip_prefix(fleet)?
-        .strip_prefix("/robots/")?;
+    let rest =
+        key.strip_prefix(KEY_PREFIX)?.strip_prefix('/')?.strip_prefix(fleet)?.strip_prefix("/robots/")?;
     let (robot_id, kind) = rest.split_once('/')?;
     if !valid_robot_id(robot_id) {
         return None;
@@ -96,9 +90,7 @@ pub fn parse_robot_key<'k>(fleet: &str, key: &'k str) -> Option<(&'k str, TopicK
 /// Whether `id` is 1..=[`MAX_ROBOT_ID_LEN`] bytes of `[A-Za-z0-9_-]`.
 pub fn valid_robot_id(id: &str) -> bool {
     (1..=MAX_ROBOT_ID_LEN).contains(&id.len())
-        && id
-            .bytes()
-            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+        && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
 }
 
 /// Whether `fleet` is a valid fleet name: the same rule as [`valid_robot_id`].
@@ -157,15 +149,7 @@ mod tests {
 
     #[test]
     fn robot_id_rule() {
-        for ok in [
-            "a",
-            "R2-D2",
-            "robot_01",
-            "0",
-            "-",
-            "_",
-            &"x".repeat(MAX_ROBOT_ID_LEN),
-        ] {
+        for ok in ["a", "R2-D2", "robot_01", "0", "-", "_", &"x".repeat(MAX_ROBOT_ID_LEN)] {
             assert!(valid_robot_id(ok), "{ok:?}");
         }
         for bad in [

@@ -202,9 +202,7 @@ pub enum EntryError {
         det: f64,
     },
     /// The implied mean `Λ⁻¹η` is farther than [`MAX_COORDINATE_M`] from the origin.
-    #[error(
-        "implied landmark mean ({x:?}, {y:?}) is more than {MAX_COORDINATE_M:e} m from the origin"
-    )]
+    #[error("implied landmark mean ({x:?}, {y:?}) is more than {MAX_COORDINATE_M:e} m from the origin")]
     MeanOutOfRange {
         /// x \[m\].
         x: f64,
@@ -223,29 +221,20 @@ pub enum EntryError {
 /// returned.
 pub fn validate(envelope: &Envelope) -> Result<(), ValidationError> {
     if envelope.version != WIRE_VERSION {
-        return Err(ValidationError::WrongVersion {
-            found: envelope.version,
-            expected: WIRE_VERSION,
-        });
+        return Err(ValidationError::WrongVersion { found: envelope.version, expected: WIRE_VERSION });
     }
     if !valid_robot_id(&envelope.robot_id) {
-        return Err(ValidationError::InvalidRobotId {
-            robot_id: envelope.robot_id.clone(),
-        });
+        return Err(ValidationError::InvalidRobotId { robot_id: envelope.robot_id.clone() });
     }
     if !envelope.stamp_s.is_finite() {
-        return Err(ValidationError::NonFiniteStamp {
-            value: envelope.stamp_s,
-        });
+        return Err(ValidationError::NonFiniteStamp { value: envelope.stamp_s });
     }
     match &envelope.body {
         Body::LandmarkInfo(info) => {
             validate_pose(&info.pose).map_err(ValidationError::Pose)?;
             let entries = &info.entries;
             if entries.len() > MAX_LANDMARK_ENTRIES {
-                return Err(ValidationError::TooManyEntries {
-                    count: entries.len(),
-                });
+                return Err(ValidationError::TooManyEntries { count: entries.len() });
             }
             for (index, entry) in entries.iter().enumerate() {
                 validate_entry(entry).map_err(|error| ValidationError::Entry {
@@ -255,10 +244,7 @@ pub fn validate(envelope: &Envelope) -> Result<(), ValidationError> {
                     error,
                 })?;
                 let key = (entry.landmark, entry.scope);
-                if let Some(first) = entries[..index]
-                    .iter()
-                    .position(|e| (e.landmark, e.scope) == key)
-                {
+                if let Some(first) = entries[..index].iter().position(|e| (e.landmark, e.scope) == key) {
                     return Err(ValidationError::DuplicateEntry {
                         index,
                         first,
@@ -274,11 +260,7 @@ pub fn validate(envelope: &Envelope) -> Result<(), ValidationError> {
 
 /// Index of the first non-finite element of `values`.
 fn first_non_finite(values: &[f64]) -> Option<(usize, f64)> {
-    values
-        .iter()
-        .copied()
-        .enumerate()
-        .find(|(_, v)| !v.is_finite())
+    values.iter().copied().enumerate().find(|(_, v)| !v.is_finite())
 }
 
 fn validate_pose(pose: &PoseEstimate) -> Result<(), PoseError> {
@@ -313,18 +295,10 @@ fn validate_entry(entry: &LandmarkEntry) -> Result<(), EntryError> {
     if let Some((index, value)) = first_non_finite(&eta) {
         return Err(EntryError::NonFiniteInformationVector { index, value });
     }
-    if let Some((index, &value)) = info
-        .iter()
-        .enumerate()
-        .find(|(_, v)| v.abs() > MAX_INFORMATION)
-    {
+    if let Some((index, &value)) = info.iter().enumerate().find(|(_, v)| v.abs() > MAX_INFORMATION) {
         return Err(EntryError::InformationTooLarge { index, value });
     }
-    if let Some((index, &value)) = eta
-        .iter()
-        .enumerate()
-        .find(|(_, v)| v.abs() > MAX_INFORMATION_VECTOR)
-    {
+    if let Some((index, &value)) = eta.iter().enumerate().find(|(_, v)| v.abs() > MAX_INFORMATION_VECTOR) {
         return Err(EntryError::InformationVectorTooLarge { index, value });
     }
 
@@ -332,11 +306,7 @@ fn validate_entry(entry: &LandmarkEntry) -> Result<(), EntryError> {
     let scale = info.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
     if scale == 0.0 {
         // Retraction.
-        return if eta == [0.0, 0.0] {
-            Ok(())
-        } else {
-            Err(EntryError::RetractionWithInformation { eta })
-        };
+        return if eta == [0.0, 0.0] { Ok(()) } else { Err(EntryError::RetractionWithInformation { eta }) };
     }
     // Work on `Λ / scale` (largest element ±1) so that no product under- or overflows.
     let [a, b, c, d] = info.map(|v| v / scale);
@@ -346,11 +316,7 @@ fn validate_entry(entry: &LandmarkEntry) -> Result<(), EntryError> {
     let off = 0.5 * (b + c);
     let det = a * d - off * off;
     if xx < 0.0 || yy < 0.0 || det < -TOLERANCE {
-        return Err(EntryError::NotPositiveSemidefinite {
-            xx,
-            yy,
-            det: det * scale * scale,
-        });
+        return Err(EntryError::NotPositiveSemidefinite { xx, yy, det: det * scale * scale });
     }
     if det > RCOND {
         // Λ⁻¹η = (Λ/scale)⁻¹ η / scale.
@@ -388,10 +354,7 @@ mod tests {
             seq: 2,
             stamp_s: 3.5,
             body: Body::LandmarkInfo(LandmarkInfo {
-                pose: PoseEstimate {
-                    pose: [1.0, -2.0, 0.5],
-                    cov: [0.1, 0.01, 0.0, 0.2, 0.0, 0.05],
-                },
+                pose: PoseEstimate { pose: [1.0, -2.0, 0.5], cov: [0.1, 0.01, 0.0, 0.2, 0.0, 0.05] },
                 landmarks_total: 10,
                 entries,
             }),
@@ -406,9 +369,7 @@ mod tests {
 
     fn entry_error(e: LandmarkEntry) -> EntryError {
         match validate(&envelope(vec![e])) {
-            Err(ValidationError::Entry {
-                index: 0, error, ..
-            }) => error,
+            Err(ValidationError::Entry { index: 0, error, .. }) => error,
             other => panic!("expected an entry error, got {other:?}"),
         }
     }
@@ -423,10 +384,7 @@ mod tests {
             // Retraction.
             entry(3, [0.0; 4], [0.0, 0.0]),
             // Same id, other scope.
-            LandmarkEntry {
-                scope: IdScope::Local,
-                ..entry(0, [1.0, 0.0, 0.0, 1.0], [0.0, 0.0])
-            },
+            LandmarkEntry { scope: IdScope::Local, ..entry(0, [1.0, 0.0, 0.0, 1.0], [0.0, 0.0]) },
         ];
         assert_eq!(validate(&envelope(entries)), Ok(()));
         let mut env = envelope(vec![]);
@@ -438,27 +396,15 @@ mod tests {
     fn envelope_errors() {
         let mut env = envelope(vec![]);
         env.robot_id = "a/b".into();
-        assert!(matches!(
-            validate(&env),
-            Err(ValidationError::InvalidRobotId { .. })
-        ));
+        assert!(matches!(validate(&env), Err(ValidationError::InvalidRobotId { .. })));
         let mut env = envelope(vec![]);
         env.version = 2;
-        assert!(matches!(
-            validate(&env),
-            Err(ValidationError::WrongVersion { found: 2, .. })
-        ));
+        assert!(matches!(validate(&env), Err(ValidationError::WrongVersion { found: 2, .. })));
         let mut env = envelope(vec![]);
         env.stamp_s = f64::NAN;
-        assert!(matches!(
-            validate(&env),
-            Err(ValidationError::NonFiniteStamp { .. })
-        ));
+        assert!(matches!(validate(&env), Err(ValidationError::NonFiniteStamp { .. })));
         let env = envelope(vec![entry(0, [1.0, 0.0, 0.0, 1.0], [0.0; 2]); 17]);
-        assert_eq!(
-            validate(&env),
-            Err(ValidationError::TooManyEntries { count: 17 })
-        );
+        assert_eq!(validate(&env), Err(ValidationError::TooManyEntries { count: 17 }));
     }
 
     #[test]
@@ -471,26 +417,11 @@ mod tests {
                 other => panic!("expected a pose error, got {other:?}"),
             }
         };
-        assert!(matches!(
-            check(|p| p.pose[1] = f64::INFINITY),
-            PoseError::NonFinitePose { index: 1, .. }
-        ));
-        assert!(matches!(
-            check(|p| p.cov[4] = f64::NAN),
-            PoseError::NonFiniteCov { index: 4, .. }
-        ));
-        assert!(matches!(
-            check(|p| p.pose[0] = 1.1e6),
-            PoseError::PositionOutOfRange { .. }
-        ));
-        assert!(matches!(
-            check(|p| p.pose[2] = 7.0),
-            PoseError::ThetaOutOfRange { .. }
-        ));
-        assert!(matches!(
-            check(|p| p.cov[5] = -1e-3),
-            PoseError::NegativeVariance { index: 5, .. }
-        ));
+        assert!(matches!(check(|p| p.pose[1] = f64::INFINITY), PoseError::NonFinitePose { index: 1, .. }));
+        assert!(matches!(check(|p| p.cov[4] = f64::NAN), PoseError::NonFiniteCov { index: 4, .. }));
+        assert!(matches!(check(|p| p.pose[0] = 1.1e6), PoseError::PositionOutOfRange { .. }));
+        assert!(matches!(check(|p| p.pose[2] = 7.0), PoseError::ThetaOutOfRange { .. }));
+        assert!(matches!(check(|p| p.cov[5] = -1e-3), PoseError::NegativeVariance { index: 5, .. }));
         // Off-diagonal covariance may be negative.
         let mut env = envelope(vec![]);
         pose_mut(&mut env).cov[1] = -0.05;
@@ -511,20 +442,14 @@ mod tests {
         ));
         let mut e = entry(0, [1.0, 0.0, 0.0, 1.0], [0.0; 2]);
         e.information_vector[1] = f64::NEG_INFINITY;
-        assert!(matches!(
-            entry_error(e),
-            EntryError::NonFiniteInformationVector { index: 1, .. }
-        ));
+        assert!(matches!(entry_error(e), EntryError::NonFiniteInformationVector { index: 1, .. }));
         assert!(matches!(
             entry_error(entry(0, [2e12, 0.0, 0.0, 1.0], [0.0; 2])),
             EntryError::InformationTooLarge { index: 0, .. }
         ));
         let mut e = entry(0, [1.0, 1.0, 1.0, 1.0], [0.0; 2]);
         e.information_vector = [3e18, 3e18];
-        assert!(matches!(
-            entry_error(e),
-            EntryError::InformationVectorTooLarge { index: 0, .. }
-        ));
+        assert!(matches!(entry_error(e), EntryError::InformationVectorTooLarge { index: 0, .. }));
         assert!(matches!(
             entry_error(entry(0, [-1.0, 0.0, 0.0, 1.0], [0.0; 2])),
             EntryError::NotPositiveSemidefinite { .. }
@@ -539,10 +464,7 @@ mod tests {
         ));
         let mut e = entry(0, [0.0; 4], [0.0; 2]);
         e.information_vector = [0.0, 1e-3];
-        assert!(matches!(
-            entry_error(e),
-            EntryError::RetractionWithInformation { .. }
-        ));
+        assert!(matches!(entry_error(e), EntryError::RetractionWithInformation { .. }));
     }
 
     #[test]
@@ -552,10 +474,7 @@ mod tests {
             let ok = entry(0, [s, 0.5 * s, 0.5 * s * (1.0 + 1e-10), s], [0.0; 2]);
             assert_eq!(validate(&envelope(vec![ok])), Ok(()), "scale {s}");
             let bad = entry(0, [s, 0.5 * s, 0.5 * s * (1.0 + 1e-8), s], [0.0; 2]);
-            assert!(
-                matches!(entry_error(bad), EntryError::NotSymmetric { .. }),
-                "scale {s}"
-            );
+            assert!(matches!(entry_error(bad), EntryError::NotSymmetric { .. }), "scale {s}");
         }
         // A tiny but well-conditioned `Λ` whose mean overflows is rejected, not accepted.
         let mut e = entry(0, [1e-200, 0.0, 0.0, 1e-200], [0.0; 2]);
@@ -569,12 +488,7 @@ mod tests {
         let other = entry(6, [1.0, 0.0, 0.0, 1.0], [0.0; 2]);
         assert_eq!(
             validate(&envelope(vec![e, other, e])),
-            Err(ValidationError::DuplicateEntry {
-                index: 2,
-                first: 0,
-                landmark: 5,
-                scope: IdScope::Global
-            })
+            Err(ValidationError::DuplicateEntry { index: 2, first: 0, landmark: 5, scope: IdScope::Global })
         );
     }
 }

@@ -4,8 +4,8 @@ use std::time::{Duration, Instant};
 
 use fleetmap_proto::{
     Body, DecodeError, EncodeError, Envelope, IdScope, LandmarkEntry, LandmarkInfo,
-    MAX_ENVELOPE_BYTES_WORST_CASE, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES, MAX_ROBOT_ID_LEN,
-    PoseEstimate, WIRE_VERSION, decode, encode,
+    MAX_ENVELOPE_BYTES_WORST_CASE, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES, MAX_ROBOT_ID_LEN, PoseEstimate,
+    WIRE_VERSION, decode, encode,
 };
 use proptest::prelude::*;
 
@@ -15,12 +15,7 @@ fn raw_encode(envelope: &Envelope) -> Vec<u8> {
 }
 
 fn entry(landmark: u32, scope: IdScope) -> LandmarkEntry {
-    LandmarkEntry {
-        landmark,
-        scope,
-        information: [2.0, 0.5, 0.5, 3.0],
-        information_vector: [1.0, -1.0],
-    }
+    LandmarkEntry { landmark, scope, information: [2.0, 0.5, 0.5, 3.0], information_vector: [1.0, -1.0] }
 }
 
 /// `"r1"`, epoch and seq 0: every integer is one byte, so offsets are known (see [`at`]).
@@ -32,10 +27,7 @@ fn sample(entries: Vec<LandmarkEntry>) -> Envelope {
         seq: 0,
         stamp_s: 1.5,
         body: Body::LandmarkInfo(LandmarkInfo {
-            pose: PoseEstimate {
-                pose: [1.0, 2.0, 0.5],
-                cov: [0.1, 0.0, 0.0, 0.1, 0.0, 0.01],
-            },
+            pose: PoseEstimate { pose: [1.0, 2.0, 0.5], cov: [0.1, 0.0, 0.0, 0.1, 0.0, 0.01] },
             landmarks_total: 2,
             entries,
         }),
@@ -52,11 +44,7 @@ mod at {
 }
 
 fn sample_bytes() -> Vec<u8> {
-    encode(&sample(vec![
-        entry(3, IdScope::Global),
-        entry(4, IdScope::Local),
-    ]))
-    .unwrap()
+    encode(&sample(vec![entry(3, IdScope::Global), entry(4, IdScope::Local)])).unwrap()
 }
 
 fn with_entries(mut envelope: Envelope, entries: Vec<LandmarkEntry>) -> Envelope {
@@ -82,9 +70,7 @@ fn sample_layout_is_as_documented() {
 #[test]
 fn worst_case_size_is_exact_and_within_the_limit() {
     let robot_id = "x".repeat(MAX_ROBOT_ID_LEN);
-    let entries = (0..MAX_LANDMARK_ENTRIES)
-        .map(|_| entry(u32::MAX, IdScope::Local))
-        .collect();
+    let entries = (0..MAX_LANDMARK_ENTRIES).map(|_| entry(u32::MAX, IdScope::Local)).collect();
     let mut envelope = with_entries(sample(vec![]), entries);
     envelope.robot_id = robot_id;
     envelope.epoch = u64::MAX;
@@ -108,27 +94,15 @@ fn worst_case_size_is_exact_and_within_the_limit() {
 fn encode_refuses_out_of_bounds_envelopes() {
     let mut e = sample(vec![]);
     e.version = WIRE_VERSION + 1;
-    assert_eq!(
-        encode(&e),
-        Err(EncodeError::WrongVersion {
-            found: 2,
-            expected: 1
-        })
-    );
+    assert_eq!(encode(&e), Err(EncodeError::WrongVersion { found: 2, expected: 1 }));
     let mut e = sample(vec![]);
     e.robot_id.clear();
     assert_eq!(encode(&e), Err(EncodeError::EmptyRobotId));
     let mut e = sample(vec![]);
     e.robot_id = "é".repeat(33);
-    assert_eq!(
-        encode(&e),
-        Err(EncodeError::RobotIdTooLong { len: 66, max: 64 })
-    );
+    assert_eq!(encode(&e), Err(EncodeError::RobotIdTooLong { len: 66, max: 64 }));
     let e = sample(vec![entry(0, IdScope::Global); MAX_LANDMARK_ENTRIES + 1]);
-    assert_eq!(
-        encode(&e),
-        Err(EncodeError::TooManyEntries { count: 17, max: 16 })
-    );
+    assert_eq!(encode(&e), Err(EncodeError::TooManyEntries { count: 17, max: 16 }));
 }
 
 #[test]
@@ -141,10 +115,7 @@ fn every_truncation_is_an_error() {
     let bytes = sample_bytes();
     for len in 0..bytes.len() {
         let result = decode(&bytes[..len]);
-        assert!(
-            matches!(result, Err(DecodeError::Truncated { .. })),
-            "len {len}: {result:?}"
-        );
+        assert!(matches!(result, Err(DecodeError::Truncated { .. })), "len {len}: {result:?}");
     }
     assert!(decode(&bytes).is_ok());
 }
@@ -156,12 +127,7 @@ fn huge_length_prefixes_fail_fast_without_allocating() {
     ten.extend_from_slice(&(1u64 << 60).to_le_bytes());
     assert_eq!(ten.len(), 10);
     let start = Instant::now();
-    assert_eq!(
-        decode(&ten),
-        Err(DecodeError::LimitExceeded {
-            max: MAX_MESSAGE_BYTES
-        })
-    );
+    assert_eq!(decode(&ten), Err(DecodeError::LimitExceeded { max: MAX_MESSAGE_BYTES }));
 
     // A valid header, then an entry vector claiming 2^60 elements, or just too many for the
     // limit (1000 × 56 in-memory bytes).
@@ -174,60 +140,28 @@ fn huge_length_prefixes_fail_fast_without_allocating() {
             252 => u32::MAX.to_le_bytes().to_vec(),
             _ => 1000u16.to_le_bytes().to_vec(),
         });
-        assert_eq!(
-            decode(&bytes),
-            Err(DecodeError::LimitExceeded {
-                max: MAX_MESSAGE_BYTES
-            })
-        );
+        assert_eq!(decode(&bytes), Err(DecodeError::LimitExceeded { max: MAX_MESSAGE_BYTES }));
     }
-    assert!(
-        start.elapsed() < Duration::from_secs(1),
-        "took {:?}",
-        start.elapsed()
-    );
+    assert!(start.elapsed() < Duration::from_secs(1), "took {:?}", start.elapsed());
 }
 
 #[test]
 fn bad_enum_tags_are_unknown_variants() {
     let mut bytes = sample_bytes();
     bytes[at::BODY_TAG] = 1;
-    assert_eq!(
-        decode(&bytes),
-        Err(DecodeError::UnknownVariant {
-            type_name: "Body",
-            found: 1
-        })
-    );
+    assert_eq!(decode(&bytes), Err(DecodeError::UnknownVariant { type_name: "Body", found: 1 }));
     let mut bytes = sample_bytes();
     bytes[at::FIRST_SCOPE] = 2;
-    assert_eq!(
-        decode(&bytes),
-        Err(DecodeError::UnknownVariant {
-            type_name: "IdScope",
-            found: 2
-        })
-    );
+    assert_eq!(decode(&bytes), Err(DecodeError::UnknownVariant { type_name: "IdScope", found: 2 }));
 }
 
 #[test]
 fn wrong_versions_are_refused_before_the_body() {
-    for (version, prefix) in [
-        (0u16, vec![0u8]),
-        (2, vec![2]),
-        (250, vec![250]),
-        (256, vec![251, 0, 1]),
-    ] {
+    for (version, prefix) in [(0u16, vec![0u8]), (2, vec![2]), (250, vec![250]), (256, vec![251, 0, 1])] {
         // The body is garbage: the version check must come first.
         let mut bytes = prefix;
         bytes.extend_from_slice(&[0xff; 40]);
-        assert_eq!(
-            decode(&bytes),
-            Err(DecodeError::WrongVersion {
-                found: version,
-                expected: WIRE_VERSION
-            })
-        );
+        assert_eq!(decode(&bytes), Err(DecodeError::WrongVersion { found: version, expected: WIRE_VERSION }));
     }
     // A varint marker too wide for a u16.
     let mut bytes = sample_bytes();
@@ -241,10 +175,7 @@ fn trailing_bytes_are_refused() {
     bytes.push(0);
     assert_eq!(decode(&bytes), Err(DecodeError::TrailingBytes { extra: 1 }));
     bytes.extend_from_slice(&[7; 9]);
-    assert_eq!(
-        decode(&bytes),
-        Err(DecodeError::TrailingBytes { extra: 10 })
-    );
+    assert_eq!(decode(&bytes), Err(DecodeError::TrailingBytes { extra: 10 }));
 }
 
 #[test]
@@ -253,10 +184,7 @@ fn over_long_input_is_refused_unread() {
     bytes.resize(MAX_MESSAGE_BYTES + 1, 0);
     assert_eq!(
         decode(&bytes),
-        Err(DecodeError::TooLong {
-            len: MAX_MESSAGE_BYTES + 1,
-            max: MAX_MESSAGE_BYTES
-        })
+        Err(DecodeError::TooLong { len: MAX_MESSAGE_BYTES + 1, max: MAX_MESSAGE_BYTES })
     );
     // Even with a wrong version: length is checked first.
     bytes[0] = 9;
@@ -273,16 +201,10 @@ fn invalid_utf8_robot_id_is_refused() {
 #[test]
 fn decode_enforces_the_structural_bounds() {
     let e = sample(vec![entry(1, IdScope::Global); MAX_LANDMARK_ENTRIES + 1]);
-    assert_eq!(
-        decode(&raw_encode(&e)),
-        Err(DecodeError::TooManyEntries { count: 17, max: 16 })
-    );
+    assert_eq!(decode(&raw_encode(&e)), Err(DecodeError::TooManyEntries { count: 17, max: 16 }));
     let mut e = sample(vec![]);
     e.robot_id = "a".repeat(MAX_ROBOT_ID_LEN + 1);
-    assert_eq!(
-        decode(&raw_encode(&e)),
-        Err(DecodeError::RobotIdTooLong { len: 65, max: 64 })
-    );
+    assert_eq!(decode(&raw_encode(&e)), Err(DecodeError::RobotIdTooLong { len: 65, max: 64 }));
     e.robot_id.clear();
     assert_eq!(decode(&raw_encode(&e)), Err(DecodeError::EmptyRobotId));
 }
@@ -305,17 +227,10 @@ fn non_canonical_varints_are_refused() {
 #[test]
 fn errors_have_clear_messages() {
     assert_eq!(
-        DecodeError::WrongVersion {
-            found: 2,
-            expected: 1
-        }
-        .to_string(),
+        DecodeError::WrongVersion { found: 2, expected: 1 }.to_string(),
         "message has wire version 2, this build reads version 1"
     );
-    assert_eq!(
-        DecodeError::TrailingBytes { extra: 3 }.to_string(),
-        "3 trailing bytes after the envelope"
-    );
+    assert_eq!(DecodeError::TrailingBytes { extra: 3 }.to_string(), "3 trailing bytes after the envelope");
     assert_eq!(
         EncodeError::TooManyEntries { count: 17, max: 16 }.to_string(),
         "17 landmark entries, at most 16 are allowed"
@@ -351,44 +266,26 @@ fn envelope_with(float: impl Strategy<Value = f64> + Clone) -> impl Strategy<Val
         [float.clone(), float.clone(), float.clone(), float.clone()],
         [float.clone(), float.clone()],
     )
-        .prop_map(
-            |(landmark, scope, information, information_vector)| LandmarkEntry {
-                landmark,
-                scope,
-                information,
-                information_vector,
-            },
-        );
-    let pose = (
-        [float.clone(), float.clone(), float.clone()],
-        prop::array::uniform6(float.clone()),
-    )
-        .prop_map(|(pose, cov)| PoseEstimate { pose, cov });
-    let info = (
-        pose,
-        any::<u32>(),
-        prop::collection::vec(entry, 0..=MAX_LANDMARK_ENTRIES),
-    )
-        .prop_map(|(pose, landmarks_total, entries)| LandmarkInfo {
-            pose,
-            landmarks_total,
-            entries,
+        .prop_map(|(landmark, scope, information, information_vector)| LandmarkEntry {
+            landmark,
+            scope,
+            information,
+            information_vector,
         });
-    (
-        robot_id(),
-        small_or_any_u64(),
-        small_or_any_u64(),
-        float,
-        info,
-    )
-        .prop_map(|(robot_id, epoch, seq, stamp_s, info)| Envelope {
+    let pose = ([float.clone(), float.clone(), float.clone()], prop::array::uniform6(float.clone()))
+        .prop_map(|(pose, cov)| PoseEstimate { pose, cov });
+    let info = (pose, any::<u32>(), prop::collection::vec(entry, 0..=MAX_LANDMARK_ENTRIES))
+        .prop_map(|(pose, landmarks_total, entries)| LandmarkInfo { pose, landmarks_total, entries });
+    (robot_id(), small_or_any_u64(), small_or_any_u64(), float, info).prop_map(
+        |(robot_id, epoch, seq, stamp_s, info)| Envelope {
             version: WIRE_VERSION,
             robot_id,
             epoch,
             seq,
             stamp_s,
             body: Body::LandmarkInfo(info),
-        })
+        },
+    )
 }
 
 proptest! {

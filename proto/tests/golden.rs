@@ -41,10 +41,7 @@ fn envelope(robot_id: &str, epoch: u64, seq: u64, stamp_s: f64, info: LandmarkIn
 }
 
 fn pose() -> PoseEstimate {
-    PoseEstimate {
-        pose: [12.5, -3.25, 1.5],
-        cov: [0.04, -0.001, 0.002, 0.09, 0.0, 0.01],
-    }
+    PoseEstimate { pose: [12.5, -3.25, 1.5], cov: [0.04, -0.001, 0.002, 0.09, 0.0, 0.01] }
 }
 
 /// An entry with information `diag(a, b)` plus off-diagonal `c`, for landmark mean `mean`.
@@ -60,10 +57,7 @@ fn entry(landmark: u32, scope: IdScope, [a, b, c]: [f64; 3], mean: [f64; 2]) -> 
 /// No entries: a robot that has not mapped anything yet (small varints everywhere).
 fn empty_entries() -> Envelope {
     let info = LandmarkInfo {
-        pose: PoseEstimate {
-            pose: [0.0, 0.0, 0.0],
-            cov: [0.0; 6],
-        },
+        pose: PoseEstimate { pose: [0.0, 0.0, 0.0], cov: [0.0; 6] },
         landmarks_total: 0,
         entries: vec![],
     };
@@ -75,11 +69,7 @@ fn full_16_entries() -> Envelope {
     let ids = [0, 1, 250, 251, 1_000, 65_535, 65_536, 1_000_000];
     let entries = (0..MAX_LANDMARK_ENTRIES as u32)
         .map(|i| {
-            let landmark = if (i as usize) < ids.len() {
-                ids[i as usize]
-            } else {
-                u32::MAX - i
-            };
+            let landmark = if (i as usize) < ids.len() { ids[i as usize] } else { u32::MAX - i };
             let f = f64::from(i);
             entry(
                 landmark,
@@ -89,11 +79,7 @@ fn full_16_entries() -> Envelope {
             )
         })
         .collect();
-    let info = LandmarkInfo {
-        pose: pose(),
-        landmarks_total: 300,
-        entries,
-    };
+    let info = LandmarkInfo { pose: pose(), landmarks_total: 300, entries };
     envelope("Robot_A7", 3, 1_234_567, 1_700_000_000.125, info)
 }
 
@@ -131,24 +117,15 @@ fn retraction() -> Envelope {
 
 /// The largest envelope `encode` accepts: exactly [`MAX_ENVELOPE_BYTES_WORST_CASE`] bytes.
 fn worst_case() -> Envelope {
-    let robot_id: String = (0..MAX_ROBOT_ID_LEN)
-        .map(|i| char::from(b"abcdefghijklmnopqrstuvwxyz0123456789"[i % 36]))
-        .collect();
+    let robot_id: String =
+        (0..MAX_ROBOT_ID_LEN).map(|i| char::from(b"abcdefghijklmnopqrstuvwxyz0123456789"[i % 36])).collect();
     let entries = (0..MAX_LANDMARK_ENTRIES as u32)
         .map(|i| {
-            let scope = if i % 2 == 0 {
-                IdScope::Global
-            } else {
-                IdScope::Local
-            };
+            let scope = if i % 2 == 0 { IdScope::Global } else { IdScope::Local };
             entry(u32::MAX - i / 2, scope, [1e6, 1e6, 0.0], [-0.5, 0.5])
         })
         .collect();
-    let info = LandmarkInfo {
-        pose: pose(),
-        landmarks_total: u32::MAX,
-        entries,
-    };
+    let info = LandmarkInfo { pose: pose(), landmarks_total: u32::MAX, entries };
     envelope(&robot_id, u64::MAX, u64::MAX, f64::MAX, info)
 }
 
@@ -161,29 +138,14 @@ fn fixtures_match_constructors() {
         let bytes = encode(&envelope).unwrap_or_else(|e| panic!("{name}: {e}"));
         let path = dir().join(format!("{name}.bin"));
         if !path.exists() {
-            assert!(
-                bless,
-                "fixture {} is missing: run with FLEETMAP_BLESS=1 to create it",
-                path.display()
-            );
+            assert!(bless, "fixture {} is missing: run with FLEETMAP_BLESS=1 to create it", path.display());
             fs::create_dir_all(dir()).unwrap();
             fs::write(&path, &bytes).unwrap();
-            eprintln!(
-                "blessed new fixture {} ({} bytes)",
-                path.display(),
-                bytes.len()
-            );
+            eprintln!("blessed new fixture {} ({} bytes)", path.display(), bytes.len());
         }
         let file = fs::read(&path).unwrap();
-        assert_eq!(
-            decode(&file).as_ref(),
-            Ok(&envelope),
-            "{name}: decode(file)"
-        );
-        assert!(
-            bytes == file,
-            "{name}: encode(constructor()) differs from the fixture"
-        );
+        assert_eq!(decode(&file).as_ref(), Ok(&envelope), "{name}: decode(file)");
+        assert!(bytes == file, "{name}: encode(constructor()) differs from the fixture");
     }
 }
 
@@ -191,13 +153,9 @@ fn fixtures_match_constructors() {
 fn every_fixture_file_has_a_constructor() {
     for file in fs::read_dir(dir()).unwrap() {
         let path = file.unwrap().path();
-        let stem = path
-            .file_stem()
-            .and_then(|s| s.to_str())
-            .unwrap_or_default();
+        let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or_default();
         assert!(
-            path.extension().is_some_and(|e| e == "bin")
-                && FIXTURES.iter().any(|&(name, _)| name == stem),
+            path.extension().is_some_and(|e| e == "bin") && FIXTURES.iter().any(|&(name, _)| name == stem),
             "{} has no constructor in tests/golden.rs",
             path.display()
         );
@@ -206,8 +164,5 @@ fn every_fixture_file_has_a_constructor() {
 
 #[test]
 fn worst_case_fixture_has_the_worst_case_size() {
-    assert_eq!(
-        encode(&worst_case()).unwrap().len(),
-        MAX_ENVELOPE_BYTES_WORST_CASE
-    );
+    assert_eq!(encode(&worst_case()).unwrap().len(), MAX_ENVELOPE_BYTES_WORST_CASE);
 }

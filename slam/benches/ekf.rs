@@ -22,7 +22,10 @@ const DT_S: f64 = 0.1;
 /// Landmark `k` of `n` on a ring-shaped spiral around the start pose [range m, bearing rad].
 fn placement(k: usize, n: usize) -> RangeBearing {
     let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
-    RangeBearing { range_m: 5.0 + 45.0 * (k as f64 / n as f64).sqrt(), bearing_rad: fleetmap_slam::wrap_angle(k as f64 * golden) }
+    RangeBearing {
+        range_m: 5.0 + 45.0 * (k as f64 / n as f64).sqrt(),
+        bearing_rad: fleetmap_slam::wrap_angle(k as f64 * golden),
+    }
 }
 
 /// Exact measurements of 13 landmarks spread over the map, from the current mean.
@@ -40,7 +43,8 @@ fn observations(ekf: &EkfSlam, n: usize, round: usize) -> Vec<Observation> {
 
 fn build(n: usize) -> EkfSlam {
     let mut ekf = EkfSlam::new(EkfConfig::default()).unwrap();
-    let first: Vec<Observation> = (0..n).map(|k| Observation { z: placement(k, n), id: Some(k as u32) }).collect();
+    let first: Vec<Observation> =
+        (0..n).map(|k| Observation { z: placement(k, n), id: Some(k as u32) }).collect();
     ekf.update(&first).unwrap();
     for round in 0..3 {
         ekf.predict(&CONTROL, DT_S).unwrap();

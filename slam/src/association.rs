@@ -101,7 +101,10 @@ impl AssociationConfig {
             return bad("gate_chi2", format!("{} must be finite and > 0", self.gate_chi2));
         }
         if !(self.new_landmark_chi2.is_finite() && self.new_landmark_chi2 >= self.gate_chi2) {
-            return bad("new_landmark_chi2", format!("{} must be finite and >= gate_chi2", self.new_landmark_chi2));
+            return bad(
+                "new_landmark_chi2",
+                format!("{} must be finite and >= gate_chi2", self.new_landmark_chi2),
+            );
         }
         if !(self.ambiguity_ratio.is_finite() && self.ambiguity_ratio >= 1.0) {
             return bad("ambiguity_ratio", format!("{} must be finite and >= 1", self.ambiguity_ratio));
@@ -116,7 +119,10 @@ impl AssociationConfig {
             return bad("search_slack_m", format!("{} must be finite and >= 0", self.search_slack_m));
         }
         if !(self.joint_gate_probability > 0.0 && self.joint_gate_probability <= 1.0) {
-            return bad("joint_gate_probability", format!("{} must be in (0, 1]", self.joint_gate_probability));
+            return bad(
+                "joint_gate_probability",
+                format!("{} must be in (0, 1]", self.joint_gate_probability),
+            );
         }
         Ok(())
     }
@@ -211,7 +217,10 @@ impl LandmarkGrid {
     /// An empty grid with square cells of side `cell_m` \[m\].
     pub fn new(cell_m: f64) -> Result<Self, SlamError> {
         if !(cell_m.is_finite() && cell_m > 0.0) {
-            return Err(SlamError::InvalidParameter { name: "grid_cell_m", reason: format!("{cell_m} must be finite and > 0") });
+            return Err(SlamError::InvalidParameter {
+                name: "grid_cell_m",
+                reason: format!("{cell_m} must be finite and > 0"),
+            });
         }
         Ok(Self { cell_m, cells: HashMap::new(), len: 0 })
     }
@@ -258,11 +267,14 @@ impl LandmarkGrid {
         }
         let r2 = radius_m * radius_m;
         let mut push_cell = |entries: &Vec<GridEntry>| {
-            out.extend(entries.iter().filter(|(_, p)| (p - center_m).norm_squared() <= r2).map(|(id, _)| *id));
+            out.extend(
+                entries.iter().filter(|(_, p)| (p - center_m).norm_squared() <= r2).map(|(id, _)| *id),
+            );
         };
         let (x0, y0) = self.cell_of(&(center_m - Vector2::repeat(radius_m)));
         let (x1, y1) = self.cell_of(&(center_m + Vector2::repeat(radius_m)));
-        let span = (x1.saturating_sub(x0).saturating_add(1) as f64) * (y1.saturating_sub(y0).saturating_add(1) as f64);
+        let span = (x1.saturating_sub(x0).saturating_add(1) as f64)
+            * (y1.saturating_sub(y0).saturating_add(1) as f64);
         if span > self.cells.len() as f64 {
             // A huge radius (very uncertain robot): visiting every occupied cell is cheaper than
             // the bounding box. Sort the keys so the output order does not depend on hashing.
@@ -362,7 +374,13 @@ pub fn associate(
         let Decision::Matched { landmark, .. } = original[i] else { continue };
         let log_l = plausible_of[i].iter().find(|c| c.0 == landmark).map_or(f64::NEG_INFINITY, |c| c.2);
         let (mut contested, mut beaten) = (false, false);
-        for c in plausible_of.iter().enumerate().filter(|(j, _)| *j != i).flat_map(|(_, p)| p).filter(|c| c.0 == landmark) {
+        for c in plausible_of
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| *j != i)
+            .flat_map(|(_, p)| p)
+            .filter(|c| c.0 == landmark)
+        {
             if c.2 > log_l + ln_ratio {
                 beaten = true;
             } else if c.2 >= log_l - ln_ratio {
@@ -377,8 +395,11 @@ pub fn associate(
     }
 
     // Exclusivity, greedy by increasing Mahalanobis distance (ties: input order).
-    let mut order: Vec<usize> = (0..decisions.len()).filter(|&i| matches!(decisions[i], Decision::Matched { .. })).collect();
-    let d2_of = |d: &Decision| if let Decision::Matched { mahalanobis_sq, .. } = d { *mahalanobis_sq } else { f64::INFINITY };
+    let mut order: Vec<usize> =
+        (0..decisions.len()).filter(|&i| matches!(decisions[i], Decision::Matched { .. })).collect();
+    let d2_of = |d: &Decision| {
+        if let Decision::Matched { mahalanobis_sq, .. } = d { *mahalanobis_sq } else { f64::INFINITY }
+    };
     order.sort_by(|&a, &b| d2_of(&decisions[a]).total_cmp(&d2_of(&decisions[b])).then(a.cmp(&b)));
     let mut taken: Vec<LandmarkId> = claimed.to_vec();
     for i in order {
@@ -401,7 +422,8 @@ pub fn associate(
             let dp = queries[i].point_in_map - queries[j].point_in_map;
             let cov = queries[i].sensor_cov_in_map + queries[j].sensor_cov_in_map;
             // A singular sum (zero sensor noise) means the points are exact: only equal is close.
-            cov.cholesky().map_or(dp.norm_squared() == 0.0, |c| dp.dot(&c.solve(&dp)) <= config.new_landmark_chi2)
+            cov.cholesky()
+                .map_or(dp.norm_squared() == 0.0, |c| dp.dot(&c.solve(&dp)) <= config.new_landmark_chi2)
         });
         if duplicate {
             decisions[i] = Decision::Rejected(RejectReason::DuplicateInScan);
@@ -429,7 +451,10 @@ pub fn prune_jointly_incompatible(
     probability: f64,
 ) -> Vec<usize> {
     let k = removable.len();
-    assert!(s.nrows() == 2 * k && s.ncols() == 2 * k && nu.len() == 2 * k, "prune_jointly_incompatible: sizes");
+    assert!(
+        s.nrows() == 2 * k && s.ncols() == 2 * k && nu.len() == 2 * k,
+        "prune_jointly_incompatible: sizes"
+    );
     let mut dropped = Vec::new();
     if probability >= 1.0 || k == 0 {
         return dropped;
@@ -452,7 +477,8 @@ pub fn prune_jointly_incompatible(
             .enumerate()
             .filter(|&(_, &r)| removable[r])
             .filter_map(|(pos, _)| {
-                let without: Vec<usize> = kept.iter().enumerate().filter(|&(q, _)| q != pos).map(|(_, &r)| r).collect();
+                let without: Vec<usize> =
+                    kept.iter().enumerate().filter(|&(q, _)| q != pos).map(|(_, &r)| r).collect();
                 let nis = if without.is_empty() { 0.0 } else { nis_of(&without)? };
                 Some((pos, nis))
             })
@@ -533,7 +559,11 @@ pub fn chi2_quantile(p: f64, dof: f64) -> f64 {
     }
     for _ in 0..200 {
         let mid = 0.5 * (lo + hi);
-        if chi2_cdf(mid, dof) < p { lo = mid } else { hi = mid }
+        if chi2_cdf(mid, dof) < p {
+            lo = mid
+        } else {
+            hi = mid
+        }
         if hi - lo <= 1e-12 * hi {
             break;
         }
@@ -656,8 +686,9 @@ mod tests {
     #[test]
     fn grid_query_equals_brute_force() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        let points: Vec<Vector2<f64>> =
-            (0..500).map(|_| Vector2::new(rng.random_range(-50.0..50.0), rng.random_range(-50.0..50.0))).collect();
+        let points: Vec<Vector2<f64>> = (0..500)
+            .map(|_| Vector2::new(rng.random_range(-50.0..50.0), rng.random_range(-50.0..50.0)))
+            .collect();
         let mut grid = LandmarkGrid::new(3.0).unwrap();
         for (i, p) in points.iter().enumerate() {
             grid.insert(i as LandmarkId, *p);
@@ -691,8 +722,11 @@ mod tests {
         let landmarks = [(1, Vector2::new(0.0, 0.0), 0.01), (2, Vector2::new(10.0, 0.0), 0.01)];
         // d² = 0.2²/0.01 = 4 → match; d² = 0.4²/0.01 = 16 → between gates; far → new.
         let queries = [query(0.2, 0.0, 5.0), query(10.0, 0.4, 5.0), query(5.0, 5.0, 5.0)];
-        let decisions = associate(&config, &grid_of(&landmarks), &queries, &[], positional(&landmarks, &queries));
-        assert!(matches!(decisions[0], Decision::Matched { landmark: 1, mahalanobis_sq } if (mahalanobis_sq - 4.0).abs() < 1e-9));
+        let decisions =
+            associate(&config, &grid_of(&landmarks), &queries, &[], positional(&landmarks, &queries));
+        assert!(
+            matches!(decisions[0], Decision::Matched { landmark: 1, mahalanobis_sq } if (mahalanobis_sq - 4.0).abs() < 1e-9)
+        );
         assert_eq!(decisions[1], Decision::Rejected(RejectReason::BetweenGates));
         assert_eq!(decisions[2], Decision::New);
     }
@@ -703,11 +737,13 @@ mod tests {
         // Two landmarks 0.3 m apart; an observation midway is equally likely from both.
         let landmarks = [(1, Vector2::new(0.0, 0.0), 0.01), (2, Vector2::new(0.3, 0.0), 0.01)];
         let queries = [query(0.15, 0.0, 5.0)];
-        let decisions = associate(&config, &grid_of(&landmarks), &queries, &[], positional(&landmarks, &queries));
+        let decisions =
+            associate(&config, &grid_of(&landmarks), &queries, &[], positional(&landmarks, &queries));
         assert_eq!(decisions[0], Decision::Rejected(RejectReason::Ambiguous));
         // d²₁ = 0.25, d²₂ = 12.25: likelihood ratio e^6 > 10 → unambiguous.
         let queries = [query(-0.05, 0.0, 5.0)];
-        let decisions = associate(&config, &grid_of(&landmarks), &queries, &[], positional(&landmarks, &queries));
+        let decisions =
+            associate(&config, &grid_of(&landmarks), &queries, &[], positional(&landmarks, &queries));
         assert!(matches!(decisions[0], Decision::Matched { landmark: 1, .. }));
     }
 
@@ -717,16 +753,19 @@ mod tests {
         let landmarks = [(1, Vector2::new(0.0, 0.0), 0.01)];
         // d² = 6.25 and 0.0025: the second is e^3.1 ≈ 22 times more likely → it wins.
         let queries = [query(0.25, 0.0, 5.0), query(0.0, 0.005, 5.0)];
-        let decisions = associate(&config, &grid_of(&landmarks), &queries, &[], positional(&landmarks, &queries));
+        let decisions =
+            associate(&config, &grid_of(&landmarks), &queries, &[], positional(&landmarks, &queries));
         assert_eq!(decisions[0], Decision::Rejected(RejectReason::Conflict));
         assert!(matches!(decisions[1], Decision::Matched { landmark: 1, .. }));
         // d² = 1 and 0.25: a likelihood ratio of 1.45 — contested, neither is used.
         let queries = [query(0.1, 0.0, 5.0), query(0.0, 0.05, 5.0)];
-        let decisions = associate(&config, &grid_of(&landmarks), &queries, &[], positional(&landmarks, &queries));
+        let decisions =
+            associate(&config, &grid_of(&landmarks), &queries, &[], positional(&landmarks, &queries));
         assert_eq!(decisions, vec![Decision::Rejected(RejectReason::Ambiguous); 2]);
         // A landmark claimed by a known-id observation is not available at all.
         let queries = [query(0.0, 0.005, 5.0)];
-        let decisions = associate(&config, &grid_of(&landmarks), &queries, &[1], positional(&landmarks, &queries));
+        let decisions =
+            associate(&config, &grid_of(&landmarks), &queries, &[1], positional(&landmarks, &queries));
         assert_eq!(decisions, vec![Decision::Rejected(RejectReason::Conflict)]);
     }
 
@@ -755,7 +794,14 @@ mod tests {
     #[test]
     fn chi2_quantiles_match_tables() {
         // Critical values from standard χ² tables.
-        for (p, dof, want) in [(0.99, 2.0, 9.2103), (0.975, 3.0, 9.3484), (0.025, 3.0, 0.2158), (0.95, 10.0, 18.307), (0.05, 100.0, 77.929), (0.99, 26.0, 45.642)] {
+        for (p, dof, want) in [
+            (0.99, 2.0, 9.2103),
+            (0.975, 3.0, 9.3484),
+            (0.025, 3.0, 0.2158),
+            (0.95, 10.0, 18.307),
+            (0.05, 100.0, 77.929),
+            (0.99, 26.0, 45.642),
+        ] {
             let got = chi2_quantile(p, dof);
             assert!((got - want).abs() < 1e-3 * want, "χ²({dof}) quantile {p}: {got} vs {want}");
         }
@@ -770,8 +816,12 @@ mod tests {
         // implausible) must not take landmark 1 just because j was dropped.
         let landmarks = [(1, Vector2::new(0.0, 0.0), 0.01), (2, Vector2::new(0.3, 0.0), 0.01)];
         let queries = [query(0.15, 0.0, 5.0), query(-0.28, 0.0, 5.0)];
-        let decisions = associate(&config, &grid_of(&landmarks), &queries, &[], positional(&landmarks, &queries));
-        assert_eq!(decisions, vec![Decision::Rejected(RejectReason::Ambiguous), Decision::Rejected(RejectReason::Conflict)]);
+        let decisions =
+            associate(&config, &grid_of(&landmarks), &queries, &[], positional(&landmarks, &queries));
+        assert_eq!(
+            decisions,
+            vec![Decision::Rejected(RejectReason::Ambiguous), Decision::Rejected(RejectReason::Conflict)]
+        );
     }
 
     #[test]
@@ -779,7 +829,10 @@ mod tests {
         let config = AssociationConfig::default();
         let queries = [query(5.0, 5.0, 5.0), query(5.1, 5.0, 5.0), query(9.0, 5.0, 5.0)];
         let decisions = associate(&config, &grid_of(&[]), &queries, &[], |_, _| None);
-        assert_eq!(decisions, vec![Decision::New, Decision::Rejected(RejectReason::DuplicateInScan), Decision::New]);
+        assert_eq!(
+            decisions,
+            vec![Decision::New, Decision::Rejected(RejectReason::DuplicateInScan), Decision::New]
+        );
     }
 
     #[test]

@@ -62,9 +62,14 @@
 //! one expires it is marginalized out (its rows and columns deleted) and its id is reported by
 //! [`Estimator::take_changed`], after which [`Estimator::landmark`] returns `None` for it.
 
-use crate::association::{self, AssociationConfig, Decision, LandmarkGrid, ObservationQuery, TentativeTracker};
+use crate::association::{
+    self, AssociationConfig, Decision, LandmarkGrid, ObservationQuery, TentativeTracker,
+};
 use crate::error::SlamError;
-use crate::estimator::{Association, Estimator, LandmarkEstimate, LandmarkId, Observation, RangeBearing, UpdateReport, VelocityControl};
+use crate::estimator::{
+    Association, Estimator, LandmarkEstimate, LandmarkId, Observation, RangeBearing, UpdateReport,
+    VelocityControl,
+};
 use crate::geometry::{Pose2, wrap_angle};
 use crate::measurement::{MIN_RANGE_M, RangeBearingModel};
 use crate::motion::VelocityMotionModel;
@@ -195,7 +200,10 @@ impl EkfSlam {
         config.sensor.validate()?;
         config.association.validate()?;
         if !config.initial_pose.is_finite() {
-            return Err(SlamError::InvalidParameter { name: "initial_pose", reason: "must be finite".into() });
+            return Err(SlamError::InvalidParameter {
+                name: "initial_pose",
+                reason: "must be finite".into(),
+            });
         }
         let p0 = config.initial_pose_cov;
         let scale = p0.abs().max().max(f64::MIN_POSITIVE);
@@ -287,7 +295,12 @@ impl EkfSlam {
 
     /// Innovation and its covariance for measuring `z` of landmark `slot` from the current
     /// mean: `S = H_x P_rr H_xᵀ + H_x P_rm H_mᵀ + H_m P_mr H_xᵀ + H_m P_mm H_mᵀ + Q`.
-    fn innovation_against(&self, pose: &Pose2, z: &RangeBearing, slot: usize) -> Option<association::Innovation> {
+    fn innovation_against(
+        &self,
+        pose: &Pose2,
+        z: &RangeBearing,
+        slot: usize,
+    ) -> Option<association::Innovation> {
         let m = self.landmark_mean(slot);
         let (h_x, h_m) = self.config.sensor.jacobians(pose, &m)?;
         let i = POSE_DIM + 2 * slot;
@@ -430,7 +443,9 @@ impl EkfSlam {
         }
 
         // Unknown correspondences.
-        let anonymous: Vec<usize> = (0..observations.len()).filter(|&i| observations[i].id.is_none() && usable(&observations[i])).collect();
+        let anonymous: Vec<usize> = (0..observations.len())
+            .filter(|&i| observations[i].id.is_none() && usable(&observations[i]))
+            .collect();
         if anonymous.is_empty() {
             return Ok(plan);
         }
@@ -459,7 +474,8 @@ impl EkfSlam {
                 ObservationQuery {
                     point_in_map: sensor.inverse(pose, z),
                     sensor_cov_in_map,
-                    search_radius_m: (assoc_config.new_landmark_chi2 * bound).sqrt() + assoc_config.search_slack_m,
+                    search_radius_m: (assoc_config.new_landmark_chi2 * bound).sqrt()
+                        + assoc_config.search_slack_m,
                 }
             })
             .collect();
@@ -476,11 +492,16 @@ impl EkfSlam {
                 }
                 Decision::New => {
                     let id = plan.next_anonymous_id;
-                    plan.next_anonymous_id = id.checked_add(1).ok_or_else(|| SlamError::InvalidParameter {
-                        name: "first_anonymous_id",
-                        reason: "estimator-assigned landmark ids exhausted".into(),
-                    })?;
-                    plan.new_landmarks.push(new_landmark(id, assoc_config.tentative_min_sightings > 1, &observations[i].z));
+                    plan.next_anonymous_id =
+                        id.checked_add(1).ok_or_else(|| SlamError::InvalidParameter {
+                            name: "first_anonymous_id",
+                            reason: "estimator-assigned landmark ids exhausted".into(),
+                        })?;
+                    plan.new_landmarks.push(new_landmark(
+                        id,
+                        assoc_config.tentative_min_sightings > 1,
+                        &observations[i].z,
+                    ));
                     plan.report[i] = Association::New(id);
                 }
                 Decision::Rejected(_) => {}
@@ -536,7 +557,12 @@ impl EkfSlam {
         let (mut w, mut s, mut nu) = self.stacked_innovation(&rows, n);
         let removable: Vec<bool> = rows.iter().map(|r| r.anonymous).collect();
         if removable.contains(&true) {
-            let dropped = association::prune_jointly_incompatible(&s, &nu, &removable, self.config.association.joint_gate_probability);
+            let dropped = association::prune_jointly_incompatible(
+                &s,
+                &nu,
+                &removable,
+                self.config.association.joint_gate_probability,
+            );
             if !dropped.is_empty() {
                 for &r in &dropped {
                     report[rows[r].obs] = Association::Rejected;
@@ -558,7 +584,11 @@ impl EkfSlam {
     /// For the stacked linearized measurements `rows` over the first `n` state dimensions:
     /// `W = P Hᵀ` (n × 2k), `S = H P Hᵀ + Q` (2k × 2k) and `ν` (2k), from `H`'s nonzero blocks
     /// only — O(n·k) for `W`, O(k²) for `S`.
-    fn stacked_innovation(&self, rows: &[Linearized], n: usize) -> (DMatrix<f64>, DMatrix<f64>, DVector<f64>) {
+    fn stacked_innovation(
+        &self,
+        rows: &[Linearized],
+        n: usize,
+    ) -> (DMatrix<f64>, DMatrix<f64>, DVector<f64>) {
         let m = 2 * rows.len();
         // W: column 2r+a combines the 3 robot columns and landmark r's 2 columns of P.
         let robot = self.full_columns::<3>(0, n);
@@ -614,7 +644,8 @@ impl EkfSlam {
         mean: &mut DVector<f64>,
     ) -> Result<DMatrix<f64>, SlamError> {
         let (n, m) = w.shape();
-        let l = s.cholesky().ok_or(SlamError::NotPositiveDefinite("innovation covariance S = H P Hᵀ + Q"))?.l();
+        let l =
+            s.cholesky().ok_or(SlamError::NotPositiveDefinite("innovation covariance S = H P Hᵀ + Q"))?.l();
         let mut vt = w.transpose();
         if !l.solve_lower_triangular_mut(&mut vt) || !l.solve_lower_triangular_mut(&mut nu) {
             return Err(SlamError::NotPositiveDefinite("innovation covariance S = H P Hᵀ + Q"));
@@ -727,7 +758,8 @@ impl Estimator for EkfSlam {
             }
         }
         let pose = self.pose();
-        let Plan { mut report, new_landmarks, targets, next_anonymous_id } = self.plan(observations, &pose)?;
+        let Plan { mut report, new_landmarks, targets, next_anonymous_id } =
+            self.plan(observations, &pose)?;
         let n_old = self.dim;
         let n = n_old + 2 * new_landmarks.len();
         let rows = self.linearize(observations, &pose, &targets, &new_landmarks, &mut report);
@@ -773,8 +805,12 @@ impl Estimator for EkfSlam {
                 Association::Rejected => {}
             }
         }
-        let expired: Vec<usize> =
-            self.tentative.expired(assoc_config.tentative_timeout_updates).iter().map(|id| self.slots[id]).collect();
+        let expired: Vec<usize> = self
+            .tentative
+            .expired(assoc_config.tentative_timeout_updates)
+            .iter()
+            .map(|id| self.slots[id])
+            .collect();
         self.remove_slots(&expired);
         Ok(UpdateReport { associations: report })
     }

@@ -58,10 +58,7 @@ impl Observation {
         check_finite("range_m", self.z.range_m)?;
         check_finite("bearing_rad", self.z.bearing_rad)?;
         if self.z.range_m < 0.0 {
-            return Err(SlamError::InvalidMeasurement(format!(
-                "negative range_m {}",
-                self.z.range_m
-            )));
+            return Err(SlamError::InvalidMeasurement(format!("negative range_m {}", self.z.range_m)));
         }
         Ok(())
     }

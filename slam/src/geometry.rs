@@ -108,9 +108,7 @@ mod tests {
     use super::*;
 
     fn close(a: &Pose2, b: &Pose2) -> bool {
-        (a.x - b.x).abs() < 1e-12
-            && (a.y - b.y).abs() < 1e-12
-            && wrap_angle(a.theta - b.theta).abs() < 1e-12
+        (a.x - b.x).abs() < 1e-12 && (a.y - b.y).abs() < 1e-12 && wrap_angle(a.theta - b.theta).abs() < 1e-12
     }
 
     #[test]
@@ -119,7 +117,10 @@ mod tests {
             let a = k as f64 * 0.37;
             let w = wrap_angle(a);
             assert!((-PI..PI).contains(&w), "{a} -> {w}");
-            assert!(((a - w) / (2.0 * PI)).fract().abs() < 1e-9 || ((a - w) / (2.0 * PI)).fract().abs() > 1.0 - 1e-9);
+            assert!(
+                ((a - w) / (2.0 * PI)).fract().abs() < 1e-9
+                    || ((a - w) / (2.0 * PI)).fract().abs() > 1.0 - 1e-9
+            );
         }
         assert_eq!(wrap_angle(PI), -PI);
     }

@@ -33,7 +33,10 @@ impl RangeBearingModel {
     pub fn validate(&self) -> Result<(), SlamError> {
         for (name, p) in [("range_std_m", self.range_std_m), ("bearing_std_rad", self.bearing_std_rad)] {
             if !(p.is_finite() && p > 0.0) {
-                return Err(SlamError::InvalidParameter { name, reason: format!("{p} must be finite and > 0") });
+                return Err(SlamError::InvalidParameter {
+                    name,
+                    reason: format!("{p} must be finite and > 0"),
+                });
             }
         }
         Ok(())
@@ -78,10 +81,7 @@ impl RangeBearingModel {
     pub fn inverse_jacobians(&self, pose: &Pose2, z: &RangeBearing) -> (Matrix2x3<f64>, Matrix2<f64>) {
         let (s, c) = (pose.theta + z.bearing_rad).sin_cos();
         let r = z.range_m;
-        (
-            Matrix2x3::new(1.0, 0.0, -r * s, 0.0, 1.0, r * c),
-            Matrix2::new(c, -r * s, s, r * c),
-        )
+        (Matrix2x3::new(1.0, 0.0, -r * s, 0.0, 1.0, r * c), Matrix2::new(c, -r * s, s, r * c))
     }
 }
 

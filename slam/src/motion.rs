@@ -74,11 +74,7 @@ impl VelocityMotionModel {
         let phi = 0.5 * u.omega_radps * dt_s;
         let chord_m = u.v_mps * dt_s * sinc(phi);
         let heading = pose.theta + phi;
-        Pose2::new(
-            pose.x + chord_m * heading.cos(),
-            pose.y + chord_m * heading.sin(),
-            pose.theta + 2.0 * phi,
-        )
+        Pose2::new(pose.x + chord_m * heading.cos(), pose.y + chord_m * heading.sin(), pose.theta + 2.0 * phi)
     }
 
     /// `G = ∂g/∂x` (3×3).
@@ -121,8 +117,7 @@ impl VelocityMotionModel {
     pub fn process_covariance(&self, pose: &Pose2, u: &VelocityControl, dt_s: f64) -> Matrix3<f64> {
         let v = self.jacobian_control(pose, u, dt_s);
         let q = Vector3::from(self.pose_std_per_sqrt_s);
-        v * self.control_covariance(u) * v.transpose()
-            + Matrix3::from_diagonal(&q.component_mul(&q)) * dt_s
+        v * self.control_covariance(u) * v.transpose() + Matrix3::from_diagonal(&q.component_mul(&q)) * dt_s
     }
 
     /// Validates the control and time step.

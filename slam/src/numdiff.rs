@@ -32,5 +32,8 @@ pub fn assert_jacobian_close<const R: usize, const C: usize>(
     what: &str,
 ) {
     let err = (analytic - numeric).abs().max();
-    assert!(err <= tol, "{what}: analytic vs numeric Jacobian differ by {err:e}\nanalytic = {analytic}\nnumeric = {numeric}");
+    assert!(
+        err <= tol,
+        "{what}: analytic vs numeric Jacobian differ by {err:e}\nanalytic = {analytic}\nnumeric = {numeric}"
+    );
 }

@@ -21,7 +21,10 @@ mod ekf_support;
 
 use ekf_support::{Sim, SimConfig, Truth, scatter_landmarks};
 use fleetmap_slam::ekf::{EkfConfig, EkfSlam};
-use fleetmap_slam::{Association, Estimator, LandmarkId, Observation, Pose2, RangeBearingModel, VelocityControl, VelocityMotionModel};
+use fleetmap_slam::{
+    Association, Estimator, LandmarkId, Observation, Pose2, RangeBearingModel, VelocityControl,
+    VelocityMotionModel,
+};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::HashMap;
@@ -58,9 +61,13 @@ fn run(seed: u64, tally: &mut Tally) {
         known_ids: false,
     };
     let mut sim = Sim::new(config.clone(), landmarks.clone(), START, seed + 1);
-    let mut ekf =
-        EkfSlam::new(EkfConfig { motion: config.motion, sensor: config.sensor, initial_pose: START, ..EkfConfig::default() })
-            .unwrap();
+    let mut ekf = EkfSlam::new(EkfConfig {
+        motion: config.motion,
+        sensor: config.sensor,
+        initial_pose: START,
+        ..EkfConfig::default()
+    })
+    .unwrap();
 
     // Every decision, and per estimator landmark the truths of its sightings.
     let mut decisions: Vec<(Truth, Association)> = Vec::new();
@@ -74,7 +81,8 @@ fn run(seed: u64, tally: &mut Tally) {
         }
         let scan = sim.scan();
         let obs: Vec<Observation> = scan.iter().map(|(o, _)| *o).collect();
-        let before: Vec<(LandmarkId, nalgebra::Vector2<f64>, nalgebra::Matrix2<f64>)> = ekf.landmarks().iter().map(|l| (l.id, l.mean, l.cov)).collect();
+        let before: Vec<(LandmarkId, nalgebra::Vector2<f64>, nalgebra::Matrix2<f64>)> =
+            ekf.landmarks().iter().map(|l| (l.id, l.mean, l.cov)).collect();
         let pose_before = ekf.pose();
         let pcov = ekf.pose_covariance();
         let report = ekf.update(&obs).unwrap();
@@ -83,7 +91,12 @@ fn run(seed: u64, tally: &mut Tally) {
                 let p = config.sensor.inverse(&pose_before, &o.z);
                 for (lid, m, c) in &before {
                     if (m - landmarks[*j]).norm() < 1.5 {
-                        eprintln!("DEBUG seed {seed} step {step} new {id} for truth {j} at {p:?} but landmark {lid} at {m:?} dist {:.3} cov {c:?} tentative {} pose cov diag {:?}", (m - p).norm(), ekf.is_tentative(*lid), pcov.diagonal());
+                        eprintln!(
+                            "DEBUG seed {seed} step {step} new {id} for truth {j} at {p:?} but landmark {lid} at {m:?} dist {:.3} cov {c:?} tentative {} pose cov diag {:?}",
+                            (m - p).norm(),
+                            ekf.is_tentative(*lid),
+                            pcov.diagonal()
+                        );
                     }
                 }
             }
@@ -173,9 +186,16 @@ fn unknown_association_in_clutter() {
     assert!(accuracy >= 0.95, "association accuracy {accuracy:.4}");
     // Rejections are the price of the ambiguity and between-gates rules; with landmarks many
     // σ apart they should be rare (≈1 % of true matches fall between χ²₂ 9.21 and 25).
-    assert!(t.rejected_real as f64 <= 0.05 * t.real_detections as f64, "{} real detections rejected", t.rejected_real);
+    assert!(
+        t.rejected_real as f64 <= 0.05 * t.real_detections as f64,
+        "{} real detections rejected",
+        t.rejected_real
+    );
     assert_eq!(t.duplicate_confirmed, 0, "well-separated landmarks must not be duplicated");
-    assert_eq!(t.true_landmarks_confirmed, t.true_landmarks_seen_often, "frequently seen landmarks must be confirmed");
+    assert_eq!(
+        t.true_landmarks_confirmed, t.true_landmarks_seen_often,
+        "frequently seen landmarks must be confirmed"
+    );
     // Clutter may start tentative landmarks but must (almost) never make it into the map: with
     // a gate area of ~1 m² and a clutter density of 0.5 / 100 m² per scan, a clutter landmark
     // gets two more hits within its 20-update timeout with probability ≈ 10⁻³.

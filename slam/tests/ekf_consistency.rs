@@ -17,7 +17,9 @@ mod ekf_support;
 
 use ekf_support::{Sim, SimConfig, chi2_quantile, nees, scatter_landmarks};
 use fleetmap_slam::ekf::{EkfConfig, EkfSlam};
-use fleetmap_slam::{Estimator, Observation, Pose2, RangeBearingModel, VelocityControl, VelocityMotionModel, wrap_angle};
+use fleetmap_slam::{
+    Estimator, Observation, Pose2, RangeBearingModel, VelocityControl, VelocityMotionModel, wrap_angle,
+};
 use nalgebra::{DMatrix, DVector};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -61,11 +63,22 @@ fn pose_error(truth: &Pose2, est: &Pose2) -> DVector<f64> {
 fn run(landmarks: &[nalgebra::Vector2<f64>], seed: u64) -> RunResult {
     let config = sim_config();
     let mut sim = Sim::new(config.clone(), landmarks.to_vec(), START, seed);
-    let ekf_config = EkfConfig { motion: config.motion, sensor: config.sensor, initial_pose: START, ..EkfConfig::default() };
+    let ekf_config = EkfConfig {
+        motion: config.motion,
+        sensor: config.sensor,
+        initial_pose: START,
+        ..EkfConfig::default()
+    };
     let mut ekf = EkfSlam::new(ekf_config).unwrap();
     // Dead reckoning: the same filter, never updated.
     let mut odometry = EkfSlam::new(ekf_config).unwrap();
-    let mut out = RunResult { pose_nees: Vec::new(), final_pose_nees: 0.0, landmark_nees: (0.0, 0), ekf_sq_err: 0.0, odometry_sq_err: 0.0 };
+    let mut out = RunResult {
+        pose_nees: Vec::new(),
+        final_pose_nees: 0.0,
+        landmark_nees: (0.0, 0),
+        ekf_sq_err: 0.0,
+        odometry_sq_err: 0.0,
+    };
     for step in 1..=STEPS {
         let (u, dt) = sim.step_motion();
         ekf.predict(&u, dt).unwrap();
@@ -83,10 +96,13 @@ fn run(landmarks: &[nalgebra::Vector2<f64>], seed: u64) -> RunResult {
     // Joint landmark NEES with the full joint covariance of all landmark coordinates.
     let full = ekf.covariance();
     let ids = ekf.landmark_ids();
-    let idx: Vec<usize> = ids.iter().flat_map(|&id| {
-        let i = ekf.state_index(id).unwrap();
-        [i, i + 1]
-    }).collect();
+    let idx: Vec<usize> = ids
+        .iter()
+        .flat_map(|&id| {
+            let i = ekf.state_index(id).unwrap();
+            [i, i + 1]
+        })
+        .collect();
     let cov = DMatrix::from_fn(idx.len(), idx.len(), |a, b| full[(idx[a], idx[b])]);
     let mean = ekf.mean();
     let err = DVector::from_iterator(
@@ -106,7 +122,13 @@ fn run(landmarks: &[nalgebra::Vector2<f64>], seed: u64) -> RunResult {
 #[test]
 fn chi2_quantiles_match_tables() {
     // Reference values: e.g. NIST/SEMATECH e-Handbook, table of χ² critical values.
-    for (p, dof, want) in [(0.99, 2.0, 9.2103), (0.975, 3.0, 9.3484), (0.025, 3.0, 0.2158), (0.95, 10.0, 18.307), (0.05, 100.0, 77.929)] {
+    for (p, dof, want) in [
+        (0.99, 2.0, 9.2103),
+        (0.975, 3.0, 9.3484),
+        (0.025, 3.0, 0.2158),
+        (0.95, 10.0, 18.307),
+        (0.05, 100.0, 77.929),
+    ] {
         let got = chi2_quantile(p, dof);
         assert!((got - want).abs() < 1e-3 * want, "χ²({dof}) quantile {p}: {got} vs {want}");
     }
@@ -122,12 +144,18 @@ fn nees_is_consistent_over_50_runs() {
     // (1) Monte Carlo average per checked step.
     let (lo, hi) = (chi2_quantile(0.025, 3.0 * m) / m, chi2_quantile(0.975, 3.0 * m) / m);
     let checks = results[0].pose_nees.len();
-    let averages: Vec<f64> = (0..checks).map(|k| results.iter().map(|r| r.pose_nees[k]).sum::<f64>() / m).collect();
+    let averages: Vec<f64> =
+        (0..checks).map(|k| results.iter().map(|r| r.pose_nees[k]).sum::<f64>() / m).collect();
     let inside = averages.iter().filter(|&&a| a >= lo && a <= hi).count();
     let overall = averages.iter().sum::<f64>() / checks as f64;
-    println!("MC-averaged pose NEES: band [{lo:.3}, {hi:.3}], {inside}/{checks} steps inside, mean {overall:.3}");
+    println!(
+        "MC-averaged pose NEES: band [{lo:.3}, {hi:.3}], {inside}/{checks} steps inside, mean {overall:.3}"
+    );
     println!("  per step: {:?}", averages.iter().map(|a| (a * 100.0).round() / 100.0).collect::<Vec<_>>());
-    assert!(inside as f64 >= 0.9 * checks as f64, "only {inside}/{checks} MC-averaged NEES values in [{lo:.3}, {hi:.3}]");
+    assert!(
+        inside as f64 >= 0.9 * checks as f64,
+        "only {inside}/{checks} MC-averaged NEES values in [{lo:.3}, {hi:.3}]"
+    );
 
     // (2) Per run, final pose NEES and joint landmark NEES.
     let (plo, phi) = (chi2_quantile(0.025, 3.0), chi2_quantile(0.975, 3.0));

@@ -13,7 +13,9 @@
 //!     entering with zero information — the convention SEIF relies on.
 
 use fleetmap_slam::ekf::{EkfConfig, EkfSlam};
-use fleetmap_slam::{Estimator, Observation, Pose2, RangeBearing, RangeBearingModel, VelocityControl, wrap_angle};
+use fleetmap_slam::{
+    Estimator, Observation, Pose2, RangeBearing, RangeBearingModel, VelocityControl, wrap_angle,
+};
 use nalgebra::{DMatrix, DVector, Matrix3, Vector2};
 
 fn rb(range_m: f64, bearing_deg: f64) -> RangeBearing {
@@ -33,10 +35,15 @@ fn seasoned_filter() -> EkfSlam {
         ..EkfConfig::default()
     })
     .unwrap();
-    ekf.update(&[known(0, 4.0, 10.0), known(1, 6.0, -40.0), known(2, 3.0, 100.0), known(3, 7.5, 170.0)]).unwrap();
+    ekf.update(&[known(0, 4.0, 10.0), known(1, 6.0, -40.0), known(2, 3.0, 100.0), known(3, 7.5, 170.0)])
+        .unwrap();
     for k in 0..5 {
         ekf.predict(&VelocityControl { v_mps: 0.8, omega_radps: 0.2 }, 0.5).unwrap();
-        ekf.update(&[known(0, 3.7 - 0.1 * k as f64, 5.0 - 3.0 * k as f64), known(2, 3.1, 95.0 - 4.0 * k as f64)]).unwrap();
+        ekf.update(&[
+            known(0, 3.7 - 0.1 * k as f64, 5.0 - 3.0 * k as f64),
+            known(2, 3.1, 95.0 - 4.0 * k as f64),
+        ])
+        .unwrap();
     }
     ekf
 }
@@ -84,7 +91,10 @@ fn prediction_equals_dense_g_p_gt_plus_r() {
     let (mu2, p2) = snapshot(&ekf);
     assert_close(&p2, &expected, 1e-13, "predicted covariance");
     let moved = model.predict(&pose, &u, dt);
-    assert!(mean_error(&mu2.rows(0, 3).into_owned(), &DVector::from_column_slice(moved.to_vector().as_slice())) < 1e-15);
+    assert!(
+        mean_error(&mu2.rows(0, 3).into_owned(), &DVector::from_column_slice(moved.to_vector().as_slice()))
+            < 1e-15
+    );
     // The landmark block and means are untouched (the O(N) claim, bit for bit).
     assert_eq!(p2.view((3, 3), (n - 3, n - 3)), p.view((3, 3), (n - 3, n - 3)));
     assert_eq!(mu2.rows(3, n - 3), mu.rows(3, n - 3));
@@ -185,13 +195,19 @@ fn initialization_equals_linearized_inverse_model() {
     joint.view_mut((n, n), (2, 2)).copy_from(&q);
     let expected = &j * joint * j.transpose();
 
-    let report = ekf.update(&[Observation { z: RangeBearing { range_m: z[0], bearing_rad: z[1] }, id: Some(42) }]).unwrap();
+    let report = ekf
+        .update(&[Observation { z: RangeBearing { range_m: z[0], bearing_rad: z[1] }, id: Some(42) }])
+        .unwrap();
     assert_eq!(report.associations, vec![fleetmap_slam::Association::New(42)]);
     let (mu2, p2) = snapshot(&ekf);
     assert_eq!(ekf.state_index(42), Some(n));
     // Central differences of a smooth function: ~1e-10 accuracy.
     assert_close(&p2, &expected, 1e-8, "augmented covariance");
-    assert_eq!(p2.view((0, 0), (n, n)), p.view((0, 0), (n, n)), "initialization must not change the old state");
+    assert_eq!(
+        p2.view((0, 0), (n, n)),
+        p.view((0, 0), (n, n)),
+        "initialization must not change the old state"
+    );
     assert_eq!(mu2.rows(0, n), mu.rows(0, n));
     let m = inverse_model(&x, &z);
     assert!((mu2[n] - m[0]).abs() < 1e-12 && (mu2[n + 1] - m[1]).abs() < 1e-12);
@@ -202,13 +218,17 @@ fn initialization_equals_linearized_inverse_model() {
 #[test]
 fn initialization_at_known_pose_has_closed_form_covariance() {
     let theta: f64 = 0.4;
-    let mut ekf = EkfSlam::new(EkfConfig { initial_pose: Pose2::new(2.0, 3.0, theta), ..EkfConfig::default() }).unwrap();
+    let mut ekf =
+        EkfSlam::new(EkfConfig { initial_pose: Pose2::new(2.0, 3.0, theta), ..EkfConfig::default() })
+            .unwrap();
     let (r, phi) = (6.0, -0.7);
     ekf.update(&[Observation { z: RangeBearing { range_m: r, bearing_rad: phi }, id: Some(5) }]).unwrap();
     let s = ekf.config().sensor;
     let a = theta + phi;
     let rot = nalgebra::Matrix2::new(a.cos(), -a.sin(), a.sin(), a.cos());
-    let expected = rot * nalgebra::Matrix2::new(s.range_std_m.powi(2), 0.0, 0.0, (r * s.bearing_std_rad).powi(2)) * rot.transpose();
+    let expected = rot
+        * nalgebra::Matrix2::new(s.range_std_m.powi(2), 0.0, 0.0, (r * s.bearing_std_rad).powi(2))
+        * rot.transpose();
     let lm = ekf.landmark(5).unwrap();
     assert!((lm.cov - expected).abs().max() < 1e-15, "{} vs {}", lm.cov, expected);
     assert!((lm.mean - Vector2::new(2.0 + r * a.cos(), 3.0 + r * a.sin())).norm() < 1e-12);

@@ -22,7 +22,14 @@ fn filter() -> EkfSlam {
         ..EkfConfig::default()
     })
     .unwrap();
-    ekf.update(&[known(1, 4.0, 0.2), known(2, 6.0, -1.0), known(3, 3.0, 2.0), known(4, 8.0, 3.0), known(5, 5.0, -2.5)]).unwrap();
+    ekf.update(&[
+        known(1, 4.0, 0.2),
+        known(2, 6.0, -1.0),
+        known(3, 3.0, 2.0),
+        known(4, 8.0, 3.0),
+        known(5, 5.0, -2.5),
+    ])
+    .unwrap();
     for _ in 0..3 {
         ekf.predict(&VelocityControl { v_mps: 0.5, omega_radps: 0.1 }, 0.2).unwrap();
         ekf.update(&[known(1, 3.9, 0.17), known(3, 3.05, 2.05)]).unwrap();
@@ -154,14 +161,19 @@ fn tentative_landmark_is_confirmed_by_resightings() {
 
 #[test]
 fn mixed_known_and_anonymous_and_change_tracking() {
-    let mut ekf = EkfSlam::new(EkfConfig { initial_pose: Pose2::new(1.0, 2.0, 0.5), ..EkfConfig::default() }).unwrap();
+    let mut ekf =
+        EkfSlam::new(EkfConfig { initial_pose: Pose2::new(1.0, 2.0, 0.5), ..EkfConfig::default() }).unwrap();
     assert_eq!(ekf.name(), "ekf");
     let r = ekf.update(&[known(7, 4.0, 0.0), anonymous(6.0, 1.5), known(3, 5.0, -1.0)]).unwrap();
     let Association::New(anon) = r.associations[1] else { panic!("{r:?}") };
     assert_eq!(r.associations[0], Association::New(7));
     assert_eq!(r.associations[2], Association::New(3));
     assert!(anon >= AssociationConfig::default().first_anonymous_id);
-    assert_eq!(ekf.landmark_ids(), vec![7, 3, anon], "state order, new landmarks in input order (known first)");
+    assert_eq!(
+        ekf.landmark_ids(),
+        vec![7, 3, anon],
+        "state order, new landmarks in input order (known first)"
+    );
     assert_eq!(ekf.take_changed(), vec![3, 7, anon]);
     assert!(ekf.take_changed().is_empty(), "take_changed drains");
     // An anonymous detection of the known landmark 7 is matched to it.
@@ -181,11 +193,18 @@ fn mixed_known_and_anonymous_and_change_tracking() {
 
 #[test]
 fn invalid_configuration_is_rejected() {
-    let bad_cov = EkfConfig { initial_pose_cov: Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0, -1.0, 1.0)), ..EkfConfig::default() };
+    let bad_cov = EkfConfig {
+        initial_pose_cov: Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0, -1.0, 1.0)),
+        ..EkfConfig::default()
+    };
     assert!(EkfSlam::new(bad_cov).is_err());
-    let asym = EkfConfig { initial_pose_cov: Matrix3::new(1.0, 0.5, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0), ..EkfConfig::default() };
+    let asym = EkfConfig {
+        initial_pose_cov: Matrix3::new(1.0, 0.5, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0),
+        ..EkfConfig::default()
+    };
     assert!(EkfSlam::new(asym).is_err());
-    let nan_pose = EkfConfig { initial_pose: Pose2 { x: f64::NAN, y: 0.0, theta: 0.0 }, ..EkfConfig::default() };
+    let nan_pose =
+        EkfConfig { initial_pose: Pose2 { x: f64::NAN, y: 0.0, theta: 0.0 }, ..EkfConfig::default() };
     assert!(EkfSlam::new(nan_pose).is_err());
     let mut bad_sensor = EkfConfig::default();
     bad_sensor.sensor.range_std_m = 0.0;
@@ -198,12 +217,17 @@ fn invalid_configuration_is_rejected() {
 #[test]
 fn overflow_is_an_error_and_never_reaches_the_state() {
     // Finite but absurd: every product with it overflows.
-    let mut ekf = EkfSlam::new(EkfConfig { initial_pose_cov: Matrix3::identity() * 1e307, ..EkfConfig::default() }).unwrap();
+    let mut ekf =
+        EkfSlam::new(EkfConfig { initial_pose_cov: Matrix3::identity() * 1e307, ..EkfConfig::default() })
+            .unwrap();
     let before = snapshot(&ekf);
     // The new landmark's covariance G_x P G_xᵀ (entries ~ r²·1e307) overflows.
     assert!(matches!(ekf.update(&[known(1, 5.0, 0.3)]), Err(SlamError::NonFinite { .. })));
     // So does G P Gᵀ for a long step.
-    assert!(matches!(ekf.predict(&VelocityControl { v_mps: 10.0, omega_radps: 0.0 }, 1.0), Err(SlamError::NonFinite { .. })));
+    assert!(matches!(
+        ekf.predict(&VelocityControl { v_mps: 10.0, omega_radps: 0.0 }, 1.0),
+        Err(SlamError::NonFinite { .. })
+    ));
     assert_eq!(snapshot(&ekf), before);
     assert!(ekf.covariance().iter().all(|v| v.is_finite()));
 }
@@ -211,7 +235,10 @@ fn overflow_is_an_error_and_never_reaches_the_state() {
 #[test]
 fn heading_stays_wrapped_in_the_state() {
     // Heading noise only, so that an update can push θ across +π.
-    let mut config = EkfConfig { initial_pose: Pose2::new(0.0, 0.0, std::f64::consts::PI - 0.001), ..EkfConfig::default() };
+    let mut config = EkfConfig {
+        initial_pose: Pose2::new(0.0, 0.0, std::f64::consts::PI - 0.001),
+        ..EkfConfig::default()
+    };
     config.motion.pose_std_per_sqrt_s = [1e-3, 1e-3, 0.1];
     let mut ekf = EkfSlam::new(config).unwrap();
     ekf.update(&[known(1, 5.0, 0.0)]).unwrap();
@@ -264,7 +291,10 @@ fn jointly_incompatible_detection_is_dropped() {
     let mut without = drifted_filter(1.0);
     assert_eq!(without.mean(), ekf.mean());
     let r = without.update(&scan).unwrap();
-    assert_eq!(r.associations, vec![Association::Matched(1), Association::Matched(2), Association::Matched(3)]);
+    assert_eq!(
+        r.associations,
+        vec![Association::Matched(1), Association::Matched(2), Association::Matched(3)]
+    );
 }
 
 #[test]
@@ -300,7 +330,9 @@ fn candidate_search_covers_uncertain_landmarks() {
 #[test]
 fn overflowing_landmark_position_is_an_error() {
     // A finite but absurd range puts the new landmark at infinity.
-    let mut ekf = EkfSlam::new(EkfConfig { initial_pose: Pose2::new(1e308, 0.0, 0.0), ..EkfConfig::default() }).unwrap();
+    let mut ekf =
+        EkfSlam::new(EkfConfig { initial_pose: Pose2::new(1e308, 0.0, 0.0), ..EkfConfig::default() })
+            .unwrap();
     let before = snapshot(&ekf);
     assert!(matches!(ekf.update(&[known(1, 1.5e308, 0.0)]), Err(SlamError::NonFinite { .. })));
     assert_eq!(snapshot(&ekf), before);

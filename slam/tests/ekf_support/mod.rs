@@ -8,7 +8,10 @@
 // Each test binary uses a different subset of these helpers.
 #![allow(dead_code)]
 
-use fleetmap_slam::{LandmarkId, Observation, Pose2, RangeBearing, RangeBearingModel, VelocityControl, VelocityMotionModel, wrap_angle};
+use fleetmap_slam::{
+    LandmarkId, Observation, Pose2, RangeBearing, RangeBearingModel, VelocityControl, VelocityMotionModel,
+    wrap_angle,
+};
 use nalgebra::{DMatrix, DVector, Vector2};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -104,7 +107,10 @@ impl Sim {
                 // Uniform over the visible sector (density ∝ r).
                 let r = self.config.max_range_m * self.rng.random::<f64>().sqrt();
                 let b = self.rng.random_range(-self.config.half_fov_rad..=self.config.half_fov_rad);
-                out.push((Observation { z: RangeBearing { range_m: r, bearing_rad: b }, id: None }, Truth::Clutter));
+                out.push((
+                    Observation { z: RangeBearing { range_m: r, bearing_rad: b }, id: None },
+                    Truth::Clutter,
+                ));
             }
         }
         // Fisher–Yates.
@@ -122,7 +128,13 @@ pub fn gauss(rng: &mut ChaCha8Rng, std: f64) -> f64 {
 
 /// `n` landmarks uniformly in the annulus `r_min..r_max` around the origin, pairwise at least
 /// `min_separation_m` apart (rejection sampling).
-pub fn scatter_landmarks(rng: &mut ChaCha8Rng, n: usize, r_min: f64, r_max: f64, min_separation_m: f64) -> Vec<Vector2<f64>> {
+pub fn scatter_landmarks(
+    rng: &mut ChaCha8Rng,
+    n: usize,
+    r_min: f64,
+    r_max: f64,
+    min_separation_m: f64,
+) -> Vec<Vector2<f64>> {
     let mut out: Vec<Vector2<f64>> = Vec::new();
     let mut tries = 0;
     while out.len() < n {
