@@ -1,0 +1,721 @@
+//! The sans-IO fusion core: raw messages in, immutable map versions out.
+//!
+//! [`ServerCore`] never awaits, never reads a clock (the shell passes `now_s`, seconds on the
+//! server's monotonic clock) and knows nothing of zenoh, axum or tokio. The shell feeds it
+//! every received sample with [`ServerCore::handle_message`] (or
+//! [`ServerCore::handle_keyed_message`]) and asks for a new [`MapVersion`] with
+//! [`ServerCore::snapshot`] when it wants to publish one.
+//!
+//! # Fusion rule
+//! Every robot sends its *current* marginal information `(Λ, η)` per landmark (state, not
+//! increments; see `agent/src/core.rs`). For each robot and each `(scope, landmark)` the core
+//! keeps the entry of the message with the largest `(epoch, seq)` (lexicographic), and only
+//! that one, so the result does not depend on delivery order, duplicates, or the loss of
+//! superseded messages:
+//!
+//! - a message with a smaller epoch than the robot's current one is ignored (the agent
+//!   restarted without state since); the first message of a larger epoch discards all the
+//!   robot's entries of older epochs before it is applied;
+//! - an entry replaces the stored one only if its message's `(epoch, seq)` is larger;
+//! - a zero-information entry is a retraction: it removes the robot's contribution but is
+//!   remembered (a tombstone with its `(epoch, seq)`), so an older entry that arrives late
+//!   cannot resurrect the landmark.
+//!
+//! A [`IdScope::Global`] landmark's fused information is the sum over robots of their live
+//! entries, `Λ = Σ Λᵣ`, `η = Σ ηᵣ`, summed in robot-id order (so every delivery order gives
+//! bit-identical sums); its mean is `Λ⁻¹η` and its covariance `Λ⁻¹` (a closed-form 2×2 solve;
+//! landmarks whose `Λ` is numerically singular are not served). [`IdScope::Local`]
+//! landmarks are not fused across robots: each is served on its own as `"<robot>/<landmark>"`.
+//!
+//! Fusion is incremental: applying a message only marks the landmarks it touched dirty;
+//! [`ServerCore::snapshot`] recomputes those from the stored per-robot entries (a sum over at
+//! most the number of robots, exact, no running sums to drift) and serializes a new version.
+//!
+//! # Rejections
+//! A message is rejected, counted and never applied when its key expression is not a robot
+//! key, it does not decode ([`proto::decode`]), it fails [`proto::validate()`], or its robot id
+//! differs from the key's. Rejections are counted per key robot id (an unparsable key counts
+//! under [`UNKNOWN_ROBOT`]); [`Rejection::log`] tells the shell to log one, at most once per
+//! robot per [`CoreConfig::warn_interval_s`].
+
+use std::collections::{BTreeMap, HashMap};
+
+use fleetmap_proto::{self as proto, Body, Envelope, IdScope, LandmarkEntry, PoseEstimate};
+
+use crate::map::{LandmarkView, MapVersion, MapView, RobotStatus, RobotView};
+
+/// Name under which rejections of messages with an unparsable key are counted.
+pub const UNKNOWN_ROBOT: &str = "unknown";
+
+/// `Λ` of a fused landmark counts as singular when `det(Λ) ≤ SINGULAR_RCOND · scale²`, where
+/// `scale` is its largest absolute element (condition number above ~1e12).
+const SINGULAR_RCOND: f64 = 1e-12;
+
+/// Settings of a [`ServerCore`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct CoreConfig {
+    /// The fleet whose keys [`ServerCore::handle_keyed_message`] accepts.
+    pub fleet: String,
+    /// Distinguishes the versions of this server process from those of an earlier one in
+    /// [`MapVersion::etag`] (the shell passes e.g. its start time).
+    pub instance_id: u64,
+    /// Minimum time between two logged rejections of the same robot \[s\].
+    pub warn_interval_s: f64,
+    /// Most robots tracked; messages of further robots are rejected.
+    pub max_robots: usize,
+    /// Most distinct key robot ids whose rejections are counted separately; rejections of
+    /// further ids count under [`UNKNOWN_ROBOT`].
+    pub max_rejecting_ids: usize,
+}
+
+impl Default for CoreConfig {
+    fn default() -> Self {
+        Self {
+            fleet: proto::keys::DEFAULT_FLEET.to_owned(),
+            instance_id: 0,
+            warn_interval_s: 60.0,
+            max_robots: 10_000,
+            max_rejecting_ids: 10_000,
+        }
+    }
+}
+
+/// What [`ServerCore::handle_message`] did with an accepted message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    /// The message was newer than something stored: `entries` landmark entries (and the pose,
+    /// if `pose`) replaced older state.
+    Applied {
+        /// Entries that replaced an older (or no) stored entry.
+        entries: usize,
+        /// Whether the message is the robot's newest so far (its pose was taken).
+        pose: bool,
+        /// Whether it started a new epoch, discarding the robot's older entries.
+        new_epoch: bool,
+    },
+    /// A valid message that changed nothing: a duplicate, or superseded by newer messages
+    /// already received.
+    Stale,
+    /// A valid message of an epoch older than the robot's current one: ignored.
+    OldEpoch,
+}
+
+/// Why a message was rejected.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum RejectReason {
+    /// The key expression is not `fleetmap/<fleet>/robots/<robot_id>/<kind>`.
+    #[error("key expression {key:?} is not a robot key of fleet {fleet:?}")]
+    InvalidKey {
+        /// The key expression.
+        key: String,
+        /// The fleet the server serves.
+        fleet: String,
+    },
+    /// The payload does not decode.
+    #[error("undecodable payload: {0}")]
+    Decode(#[from] proto::DecodeError),
+    /// The envelope decoded but fails semantic validation.
+    #[error("invalid message: {0}")]
+    Invalid(#[from] proto::ValidationError),
+    /// The envelope names another robot than its key expression.
+    #[error("message from robot {payload:?} published on the key of robot {key:?}")]
+    RobotIdMismatch {
+        /// Robot id in the key.
+        key: String,
+        /// Robot id in the envelope.
+        payload: String,
+    },
+    /// The server already tracks [`CoreConfig::max_robots`] robots.
+    #[error("too many robots: at most {max} are tracked")]
+    TooManyRobots {
+        /// [`CoreConfig::max_robots`].
+        max: usize,
+    },
+}
+
+/// A rejected message: why, under which robot it was counted, and whether to log it.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("rejected message on behalf of robot {robot:?}: {reason}")]
+pub struct Rejection {
+    /// The key robot id it is counted under ([`UNKNOWN_ROBOT`] for unparsable keys).
+    pub robot: String,
+    /// Why it was rejected.
+    pub reason: RejectReason,
+    /// Whether the shell should log this rejection (rate limit: at most once per robot per
+    /// [`CoreConfig::warn_interval_s`]).
+    pub log: bool,
+    /// Rejections of this robot that were not logged since the last logged one.
+    pub suppressed: u64,
+}
+
+/// Counters over every message the core has seen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+pub struct CoreStats {
+    /// Messages handled (accepted or rejected).
+    pub received: u64,
+    /// Valid messages (applied, stale or of an old epoch).
+    pub accepted: u64,
+    /// Accepted messages that changed something.
+    pub applied: u64,
+    /// Accepted messages that changed nothing (duplicates, superseded, old epoch).
+    pub stale: u64,
+    /// Rejected messages.
+    pub rejected: u64,
+    /// Map versions built.
+    pub versions: u64,
+}
+
+/// One robot's latest entry for one landmark.
+#[derive(Debug, Clone, Copy)]
+struct Contribution {
+    /// Index into [`ServerCore::robots`].
+    robot: u32,
+    /// `(epoch, seq)` of the message it came from.
+    stamp: (u64, u64),
+    information: [f64; 4],
+    information_vector: [f64; 2],
+    /// `false` for a retraction (tombstone).
+    live: bool,
+}
+
+impl Contribution {
+    fn from_entry(robot: u32, stamp: (u64, u64), entry: &LandmarkEntry) -> Self {
+        Self {
+            robot,
+            stamp,
+            information: entry.information,
+            information_vector: entry.information_vector,
+            live: entry.information.iter().any(|&v| v != 0.0),
+        }
+    }
+}
+
+/// A landmark's information, summed or single, and what it implies.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FusedEstimate {
+    /// `Λ`, row-major `[xx, xy, yx, yy]` [1/m²].
+    pub information: [f64; 4],
+    /// `η` [1/m].
+    pub information_vector: [f64; 2],
+    /// Mean `Λ⁻¹η` in the world frame \[m\].
+    pub mean_m: [f64; 2],
+    /// Covariance `Λ⁻¹`, `[xx, xy, yy]` \[m²\].
+    pub cov_m2: [f64; 3],
+    /// Robots whose entries were summed.
+    pub contributors: u32,
+}
+
+impl FusedEstimate {
+    /// Mean and covariance of the information `(Λ, η)`; `None` if `Λ` is numerically
+    /// singular (or zero). `Λ` is symmetrized first (`xy` and `yx` averaged).
+    pub fn solve(information: [f64; 4], information_vector: [f64; 2], contributors: u32) -> Option<Self> {
+        let [xx, xy, yx, yy] = information;
+        let off = 0.5 * (xy + yx);
+        let scale = information.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+        if scale == 0.0 || !scale.is_finite() {
+            return None;
+        }
+        let det = xx * yy - off * off;
+        if det.is_nan() || det <= SINGULAR_RCOND * scale * scale {
+            return None;
+        }
+        // `0.0 - off`, not `-off`: an exactly zero correlation is served as 0, not -0.
+        let cov = [yy / det, (0.0 - off) / det, xx / det];
+        let [ex, ey] = information_vector;
+        let mean = [cov[0] * ex + cov[1] * ey, cov[1] * ex + cov[2] * ey];
+        (mean.iter().chain(&cov).all(|v| v.is_finite())).then_some(Self {
+            information,
+            information_vector,
+            mean_m: mean,
+            cov_m2: cov,
+            contributors,
+        })
+    }
+}
+
+/// A fused global landmark: every robot's latest entry, sorted by robot id.
+#[derive(Debug, Clone, Default)]
+struct GlobalSlot {
+    contributions: Vec<Contribution>,
+    fused: Option<FusedEstimate>,
+    dirty: bool,
+}
+
+/// A local landmark of one robot.
+#[derive(Debug, Clone)]
+struct LocalSlot {
+    contribution: Contribution,
+    estimate: Option<FusedEstimate>,
+    dirty: bool,
+}
+
+/// Everything known about one robot that sent valid messages.
+#[derive(Debug, Clone)]
+struct RobotState {
+    id: String,
+    /// The robot's current epoch (largest seen).
+    epoch: u64,
+    /// `(epoch, seq)` of the newest message of the current epoch (`None` right after an
+    /// epoch starts, before its first message is applied).
+    newest: Option<(u64, u64)>,
+    pose: PoseEstimate,
+    stamp_s: f64,
+    landmarks_total: u32,
+    messages: u64,
+    stale: u64,
+    bytes: u64,
+    last_message_s: f64,
+    /// Global landmarks this robot holds a contribution (live or tombstone) for.
+    global: Vec<u32>,
+    /// Live contributions (global and local).
+    live: usize,
+    /// Local-scope landmarks.
+    local: BTreeMap<u32, LocalSlot>,
+    local_dirty: bool,
+}
+
+/// Rejection counter of one key robot id.
+#[derive(Debug, Clone, Default)]
+struct RejectCounter {
+    count: u64,
+    last_warn_s: Option<f64>,
+    suppressed: u64,
+}
+
+/// The fusion state of the whole fleet. See the [module docs](self).
+#[derive(Debug)]
+pub struct ServerCore {
+    config: CoreConfig,
+    robots: Vec<RobotState>,
+    robot_index: HashMap<String, u32>,
+    global: BTreeMap<u32, GlobalSlot>,
+    dirty_global: Vec<u32>,
+    rejects: HashMap<String, RejectCounter>,
+    stats: CoreStats,
+    version: u64,
+    /// Something changed since the last snapshot.
+    changed: bool,
+}
+
+impl ServerCore {
+    /// An empty core.
+    pub fn new(config: CoreConfig) -> Self {
+        Self {
+            config,
+            robots: Vec::new(),
+            robot_index: HashMap::new(),
+            global: BTreeMap::new(),
+            dirty_global: Vec::new(),
+            rejects: HashMap::new(),
+            stats: CoreStats::default(),
+            version: 0,
+            changed: false,
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &CoreConfig {
+        &self.config
+    }
+
+    /// Counters over all messages so far.
+    pub fn stats(&self) -> CoreStats {
+        self.stats
+    }
+
+    /// Whether something changed since the last [`Self::snapshot`].
+    pub fn has_changes(&self) -> bool {
+        self.changed
+    }
+
+    /// Number of the last version built (0 before the first).
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    /// Handles a message received on key expression `key_expr`: parses the key with
+    /// [`proto::keys::parse_robot_key`] for the configured fleet, then as
+    /// [`Self::handle_message`]. An unparsable key is counted under [`UNKNOWN_ROBOT`].
+    pub fn handle_keyed_message(
+        &mut self,
+        now_s: f64,
+        key_expr: &str,
+        payload: &[u8],
+    ) -> Result<Outcome, Rejection> {
+        match proto::keys::parse_robot_key(&self.config.fleet, key_expr) {
+            Some((robot_id, _kind)) => self.handle_message(now_s, robot_id, payload),
+            None => {
+                let reason =
+                    RejectReason::InvalidKey { key: key_expr.to_owned(), fleet: self.config.fleet.clone() };
+                Err(self.reject(now_s, UNKNOWN_ROBOT, reason))
+            }
+        }
+    }
+
+    /// Handles one message published on the key of robot `key_robot_id`: decode, validate,
+    /// check the robot id against the key's, apply. A rejected message changes nothing but
+    /// the rejection counters.
+    pub fn handle_message(
+        &mut self,
+        now_s: f64,
+        key_robot_id: &str,
+        payload: &[u8],
+    ) -> Result<Outcome, Rejection> {
+        if !proto::keys::valid_robot_id(key_robot_id) {
+            let reason =
+                RejectReason::InvalidKey { key: key_robot_id.to_owned(), fleet: self.config.fleet.clone() };
+            return Err(self.reject(now_s, UNKNOWN_ROBOT, reason));
+        }
+        let envelope = match proto::decode(payload) {
+            Ok(envelope) => envelope,
+            Err(e) => return Err(self.reject(now_s, key_robot_id, e.into())),
+        };
+        self.handle_envelope(now_s, key_robot_id, &envelope, payload.len())
+    }
+
+    /// Handles an already decoded envelope that was published on the key of `key_robot_id`
+    /// (`encoded_len` bytes on the wire, for the byte counters): validate, check the robot
+    /// id, apply.
+    pub fn handle_envelope(
+        &mut self,
+        now_s: f64,
+        key_robot_id: &str,
+        envelope: &Envelope,
+        encoded_len: usize,
+    ) -> Result<Outcome, Rejection> {
+        if !proto::keys::valid_robot_id(key_robot_id) {
+            let reason =
+                RejectReason::InvalidKey { key: key_robot_id.to_owned(), fleet: self.config.fleet.clone() };
+            return Err(self.reject(now_s, UNKNOWN_ROBOT, reason));
+        }
+        if let Err(e) = proto::validate(envelope) {
+            return Err(self.reject(now_s, key_robot_id, e.into()));
+        }
+        if envelope.robot_id != key_robot_id {
+            let reason = RejectReason::RobotIdMismatch {
+                key: key_robot_id.to_owned(),
+                payload: envelope.robot_id.clone(),
+            };
+            return Err(self.reject(now_s, key_robot_id, reason));
+        }
+        let robot = match self.robot_index.get(key_robot_id) {
+            Some(&index) => index,
+            None if self.robots.len() >= self.config.max_robots => {
+                let reason = RejectReason::TooManyRobots { max: self.config.max_robots };
+                return Err(self.reject(now_s, key_robot_id, reason));
+            }
+            None => self.add_robot(key_robot_id, envelope),
+        };
+        self.stats.received += 1;
+        self.stats.accepted += 1;
+        let outcome = self.apply(now_s, robot, envelope, encoded_len);
+        match outcome {
+            Outcome::Applied { .. } => {
+                self.stats.applied += 1;
+                self.changed = true;
+            }
+            Outcome::Stale | Outcome::OldEpoch => {
+                self.stats.stale += 1;
+                self.robots[robot as usize].stale += 1;
+            }
+        }
+        // The robot's counters are part of every version (messages, bytes, last time).
+        self.changed = true;
+        Ok(outcome)
+    }
+
+    fn add_robot(&mut self, id: &str, envelope: &Envelope) -> u32 {
+        let index = u32::try_from(self.robots.len()).expect("max_robots fits in u32");
+        let Body::LandmarkInfo(info) = &envelope.body;
+        self.robots.push(RobotState {
+            id: id.to_owned(),
+            epoch: envelope.epoch,
+            newest: None,
+            pose: info.pose,
+            stamp_s: envelope.stamp_s,
+            landmarks_total: 0,
+            messages: 0,
+            stale: 0,
+            bytes: 0,
+            last_message_s: f64::NEG_INFINITY,
+            global: Vec::new(),
+            live: 0,
+            local: BTreeMap::new(),
+            local_dirty: false,
+        });
+        self.robot_index.insert(id.to_owned(), index);
+        index
+    }
+
+    /// Counts a rejection and decides whether it should be logged.
+    fn reject(&mut self, now_s: f64, robot: &str, reason: RejectReason) -> Rejection {
+        self.stats.received += 1;
+        self.stats.rejected += 1;
+        self.changed = true;
+        let key = if self.rejects.contains_key(robot) || self.rejects.len() < self.config.max_rejecting_ids {
+            robot
+        } else {
+            UNKNOWN_ROBOT
+        };
+        let counter = self.rejects.entry(key.to_owned()).or_default();
+        counter.count += 1;
+        let log = counter.last_warn_s.is_none_or(|last| now_s - last >= self.config.warn_interval_s);
+        let suppressed = counter.suppressed;
+        if log {
+            counter.last_warn_s = Some(now_s);
+            counter.suppressed = 0;
+        } else {
+            counter.suppressed += 1;
+        }
+        Rejection { robot: key.to_owned(), reason, log, suppressed }
+    }
+
+    /// Applies a valid envelope of robot `robot`.
+    fn apply(&mut self, now_s: f64, robot: u32, envelope: &Envelope, encoded_len: usize) -> Outcome {
+        let Body::LandmarkInfo(info) = &envelope.body;
+        let stamp = (envelope.epoch, envelope.seq);
+        {
+            let state = &mut self.robots[robot as usize];
+            state.messages += 1;
+            state.bytes += encoded_len as u64;
+            state.last_message_s = now_s;
+        }
+        let current_epoch = self.robots[robot as usize].epoch;
+        if envelope.epoch < current_epoch {
+            return Outcome::OldEpoch;
+        }
+        let new_epoch = envelope.epoch > current_epoch;
+        if new_epoch {
+            self.discard_robot_entries(robot);
+            let state = &mut self.robots[robot as usize];
+            state.epoch = envelope.epoch;
+            state.newest = None;
+        }
+
+        let mut changed_entries = 0;
+        for entry in &info.entries {
+            let contribution = Contribution::from_entry(robot, stamp, entry);
+            let changed = match entry.scope {
+                IdScope::Global => self.apply_global(entry.landmark, contribution),
+                IdScope::Local => self.apply_local(entry.landmark, contribution),
+            };
+            changed_entries += usize::from(changed);
+        }
+
+        let state = &mut self.robots[robot as usize];
+        let pose = state.newest.is_none_or(|newest| stamp > newest);
+        if pose {
+            state.newest = Some(stamp);
+            state.pose = info.pose;
+            state.stamp_s = envelope.stamp_s;
+            state.landmarks_total = info.landmarks_total;
+        }
+        if changed_entries > 0 || pose || new_epoch {
+            Outcome::Applied { entries: changed_entries, pose, new_epoch }
+        } else {
+            Outcome::Stale
+        }
+    }
+
+    /// Removes every contribution (live or tombstone) of `robot`, marking the landmarks dirty.
+    fn discard_robot_entries(&mut self, robot: u32) {
+        let state = &mut self.robots[robot as usize];
+        let globals = std::mem::take(&mut state.global);
+        state.live = 0;
+        if !state.local.is_empty() {
+            state.local.clear();
+            state.local_dirty = true;
+        }
+        for landmark in globals {
+            if let Some(slot) = self.global.get_mut(&landmark) {
+                slot.contributions.retain(|c| c.robot != robot);
+                if !slot.dirty {
+                    slot.dirty = true;
+                    self.dirty_global.push(landmark);
+                }
+            }
+        }
+    }
+
+    /// Stores `new` as robot `new.robot`'s entry for global landmark `landmark` if it is newer.
+    fn apply_global(&mut self, landmark: u32, new: Contribution) -> bool {
+        let robots = &self.robots;
+        let slot = self.global.entry(landmark).or_default();
+        let id = robots[new.robot as usize].id.as_str();
+        // Contributions are sorted by robot id; find this robot's place.
+        let position = slot.contributions.binary_search_by(|c| robots[c.robot as usize].id.as_str().cmp(id));
+        let state = &mut self.robots[new.robot as usize];
+        match position {
+            Ok(i) => {
+                let old = &mut slot.contributions[i];
+                if new.stamp <= old.stamp {
+                    return false;
+                }
+                state.live = state.live + usize::from(new.live) - usize::from(old.live);
+                *old = new;
+            }
+            Err(i) => {
+                slot.contributions.insert(i, new);
+                state.global.push(landmark);
+                state.live += usize::from(new.live);
+            }
+        }
+        if !slot.dirty {
+            slot.dirty = true;
+            self.dirty_global.push(landmark);
+        }
+        true
+    }
+
+    /// Stores `new` as its robot's local landmark `landmark` if it is newer.
+    fn apply_local(&mut self, landmark: u32, new: Contribution) -> bool {
+        let state = &mut self.robots[new.robot as usize];
+        match state.local.get_mut(&landmark) {
+            Some(slot) => {
+                if new.stamp <= slot.contribution.stamp {
+                    return false;
+                }
+                state.live = state.live + usize::from(new.live) - usize::from(slot.contribution.live);
+                slot.contribution = new;
+                slot.dirty = true;
+            }
+            None => {
+                state.live += usize::from(new.live);
+                state.local.insert(landmark, LocalSlot { contribution: new, estimate: None, dirty: true });
+            }
+        }
+        state.local_dirty = true;
+        true
+    }
+
+    /// Recomputes every dirty landmark from the stored entries.
+    fn refresh(&mut self) {
+        for landmark in self.dirty_global.drain(..) {
+            let Some(slot) = self.global.get_mut(&landmark) else { continue };
+            slot.dirty = false;
+            let (mut information, mut eta, mut contributors) = ([0.0_f64; 4], [0.0_f64; 2], 0u32);
+            for c in slot.contributions.iter().filter(|c| c.live) {
+                for (sum, v) in information.iter_mut().zip(c.information) {
+                    *sum += v;
+                }
+                for (sum, v) in eta.iter_mut().zip(c.information_vector) {
+                    *sum += v;
+                }
+                contributors += 1;
+            }
+            slot.fused =
+                if contributors == 0 { None } else { FusedEstimate::solve(information, eta, contributors) };
+            if slot.contributions.is_empty() {
+                self.global.remove(&landmark);
+            }
+        }
+        for state in &mut self.robots {
+            if !state.local_dirty {
+                continue;
+            }
+            state.local_dirty = false;
+            for slot in state.local.values_mut().filter(|s| s.dirty) {
+                slot.dirty = false;
+                let c = &slot.contribution;
+                slot.estimate =
+                    if c.live { FusedEstimate::solve(c.information, c.information_vector, 1) } else { None };
+            }
+        }
+    }
+
+    /// The fused global landmarks with a well-defined mean, by id (recomputes dirty ones).
+    pub fn fused_landmarks(&mut self) -> Vec<(u32, FusedEstimate)> {
+        self.refresh();
+        self.global.iter().filter_map(|(&id, slot)| slot.fused.map(|f| (id, f))).collect()
+    }
+
+    /// Robot `robot_id`'s local landmarks with a well-defined mean, by id.
+    pub fn local_landmarks(&mut self, robot_id: &str) -> Vec<(u32, FusedEstimate)> {
+        self.refresh();
+        let Some(&index) = self.robot_index.get(robot_id) else { return Vec::new() };
+        self.robots[index as usize]
+            .local
+            .iter()
+            .filter_map(|(&id, slot)| slot.estimate.map(|e| (id, e)))
+            .collect()
+    }
+
+    /// Status of one robot, as served by `GET /api/v1/robots/{id}`, or `None` if the core has
+    /// neither accepted nor rejected a message of it.
+    pub fn robot_status(&self, robot_id: &str) -> Option<RobotStatus> {
+        match self.robot_index.get(robot_id) {
+            Some(&index) => Some(self.status_of(&self.robots[index as usize])),
+            None => self.rejects.get(robot_id).map(|r| RobotStatus::rejected_only(robot_id, r.count)),
+        }
+    }
+
+    fn status_of(&self, state: &RobotState) -> RobotStatus {
+        RobotStatus {
+            id: state.id.clone(),
+            epoch: state.epoch,
+            pose: state.pose.pose,
+            pose_cov: state.pose.cov,
+            stamp_s: state.stamp_s,
+            last_seq: state.newest.map_or(0, |(_, seq)| seq),
+            messages: state.messages,
+            stale: state.stale,
+            rejected: self.rejects.get(&state.id).map_or(0, |r| r.count),
+            bytes: state.bytes,
+            last_message_s: Some(state.last_message_s),
+            landmarks_contributed: state.live,
+            landmarks_total: state.landmarks_total,
+        }
+    }
+
+    /// Builds the next [`MapVersion`] if anything changed since the last one (recomputing
+    /// the dirty landmarks and serializing the map once), else `None`.
+    pub fn snapshot(&mut self, now_s: f64) -> Option<MapVersion> {
+        if !self.changed {
+            return None;
+        }
+        Some(self.build_version(now_s))
+    }
+
+    /// Builds the next [`MapVersion`] even if nothing changed.
+    pub fn build_version(&mut self, now_s: f64) -> MapVersion {
+        self.refresh();
+        self.changed = false;
+        self.version += 1;
+        self.stats.versions += 1;
+
+        let mut order: Vec<&RobotState> = self.robots.iter().collect();
+        order.sort_unstable_by(|a, b| a.id.cmp(&b.id));
+
+        let mut landmarks = Vec::with_capacity(self.global.len());
+        for (&id, slot) in &self.global {
+            if let Some(f) = &slot.fused {
+                landmarks.push(LandmarkView::global(id, f));
+            }
+        }
+        for state in &order {
+            for (&id, slot) in &state.local {
+                if let Some(e) = &slot.estimate {
+                    landmarks.push(LandmarkView::local(&state.id, id, e));
+                }
+            }
+        }
+        let robots: Vec<RobotView> = order
+            .iter()
+            .map(|s| RobotView {
+                id: s.id.clone(),
+                pose: s.pose.pose,
+                last_seq: s.newest.map_or(0, |(_, seq)| seq),
+                messages: s.messages,
+            })
+            .collect();
+        let view = MapView { version: self.version, frame: "world", landmarks, robots };
+
+        let mut statuses: HashMap<String, RobotStatus> =
+            self.robots.iter().map(|s| (s.id.clone(), self.status_of(s))).collect();
+        for (id, counter) in &self.rejects {
+            statuses.entry(id.clone()).or_insert_with(|| RobotStatus::rejected_only(id, counter.count));
+        }
+        MapVersion::new(self.config.instance_id, view, statuses, self.stats, now_s)
+    }
+}

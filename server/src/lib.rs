@@ -1,0 +1,27 @@
+//! The fleetmap server: fuses every robot's landmark messages from zenoh into one map and
+//! serves it over HTTP.
+//!
+//! A sans-IO core inside thin async shells (see `ARCHITECTURE.md`):
+//!
+//! - [`core`]: [`ServerCore`], all fusion logic; never awaits, never reads a clock.
+//! - [`map`]: the immutable [`MapVersion`]s it publishes (JSON serialized once per version).
+//! - [`ingest`]: zenoh subscriber → bounded queue → fusion task → new version.
+//! - [`http`]: the axum API ([`app`]), reading only the latest version.
+//! - [`http_client`]: a minimal keep-alive HTTP/1.1 GET client (benchmark, tests).
+//! - [`server`]: [`Server`], zenoh router + ingest + HTTP assembled.
+//! - [`demo`]: server plus simulated robots in one process (`fleetmap-server demo`).
+//! - [`bench`](mod@bench): the end-to-end ingest benchmark (`fleetmap-server bench-ingest`).
+
+pub mod bench;
+pub mod core;
+pub mod demo;
+pub mod http;
+pub mod http_client;
+pub mod ingest;
+pub mod map;
+pub mod server;
+
+pub use crate::core::{CoreConfig, Outcome, RejectReason, Rejection, ServerCore};
+pub use crate::http::{AppState, app};
+pub use crate::map::MapVersion;
+pub use crate::server::{Server, ServerConfig, ServerError};

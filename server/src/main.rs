@@ -1,0 +1,104 @@
+//! `fleetmap-server`: run the fleet server (`run`), a self-contained demo with simulated
+//! robots (`demo`), or the end-to-end ingest benchmark (`bench-ingest`).
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use fleetmap_server::{Server, ServerConfig};
+
+#[derive(Parser)]
+#[command(name = "fleetmap-server", version, about = "fleetmap fleet server")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the server: zenoh router + fusion + HTTP API, until Ctrl-C.
+    Run(RunArgs),
+    /// Run the server and N simulated robots (separate zenoh sessions) in one process.
+    Demo(fleetmap_server::demo::DemoArgs),
+    /// Measure ingest throughput and publish-to-HTTP latency over real zenoh sessions.
+    BenchIngest(fleetmap_server::bench::BenchArgs),
+}
+
+/// `run` flags; each overrides the same field of `--config`.
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Zenoh endpoint(s) the router listens on (repeatable).
+    #[arg(long)]
+    zenoh: Vec<String>,
+    /// HTTP listen address.
+    #[arg(long)]
+    http: Option<String>,
+    /// TOML configuration file with the same fields (`zenoh`, `http`, `fleet`, ...).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Fleet served.
+    #[arg(long)]
+    fleet: Option<String>,
+}
+
+impl RunArgs {
+    fn server_config(&self) -> anyhow::Result<ServerConfig> {
+        let mut config = match &self.config {
+            Some(path) => {
+                let text =
+                    std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+                ServerConfig::from_toml_str(&text).with_context(|| format!("in {}", path.display()))?
+            }
+            None => ServerConfig::default(),
+        };
+        if !self.zenoh.is_empty() {
+            config.zenoh = self.zenoh.clone();
+        }
+        if let Some(http) = &self.http {
+            config.http = http.clone();
+        }
+        if let Some(fleet) = &self.fleet {
+            config.fleet = fleet.clone();
+        }
+        config.validate()?;
+        Ok(config)
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    init_tracing();
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    runtime.block_on(async {
+        match cli.command {
+            Command::Run(args) => {
+                let config = args.server_config()?;
+                let server = Server::start(&config).await?;
+                eprintln!("fleetmap server: map at http://{}/api/v1/map", server.http_addr());
+                tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
+                tracing::info!("Ctrl-C: shutting down");
+                let core = server.shutdown().await?;
+                tracing::info!(stats = ?core.stats(), "stopped");
+                Ok(())
+            }
+            Command::Demo(args) => {
+                if let Some(report) = fleetmap_server::demo::run(&args).await? {
+                    println!("{}", serde_json::to_string(&report)?);
+                }
+                Ok(())
+            }
+            Command::BenchIngest(args) => {
+                let report = fleetmap_server::bench::run(&args).await?;
+                println!("{}", serde_json::to_string(&report)?);
+                Ok(())
+            }
+        }
+    })
+}
+
+fn init_tracing() {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info,zenoh=warn"));
+    // Logs go to stderr so that the JSON reports on stdout stay machine-readable.
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+}

@@ -1,0 +1,183 @@
+//! Immutable map versions: what the HTTP API serves.
+//!
+//! [`ServerCore::snapshot`](crate::core::ServerCore::snapshot) builds one [`MapVersion`] per
+//! change batch. Its `GET /api/v1/map` body is serialized once, when the version is built
+//! ([`MapVersion::json`]), so serving a request is a reference-count increment; the ETag
+//! ([`MapVersion::etag`]) names the version and the server instance.
+//!
+//! JSON shapes (all coordinates in the `world` frame, metres, radians):
+//!
+//! ```text
+//! map:    {"version": 7, "frame": "world",
+//!          "landmarks": [{"id": "17", "x": 1.0, "y": 2.0, "cov": [xx, xy, yy]}, ...],
+//!          "robots": [{"id": "r1", "pose": [x, y, theta], "last_seq": 41, "messages": 42}]}
+//! robot:  RobotStatus, plus "last_message_age_s" added by the handler
+//! ```
+//!
+//! Global landmarks have their numeric id as a string (`"17"`); a robot's local landmarks
+//! are `"<robot>/<landmark>"` (`"r2/5"`).
+
+use std::collections::HashMap;
+
+use bytes::Bytes;
+use serde::Serialize;
+
+use crate::core::{CoreStats, FusedEstimate};
+
+/// One landmark of the served map.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LandmarkView {
+    /// `"<id>"` for a global landmark, `"<robot>/<id>"` for a robot's local one.
+    pub id: String,
+    /// Mean x in the world frame \[m\].
+    pub x: f64,
+    /// Mean y in the world frame \[m\].
+    pub y: f64,
+    /// Covariance `[xx, xy, yy]` \[m²\].
+    pub cov: [f64; 3],
+}
+
+impl LandmarkView {
+    /// A fused global landmark.
+    pub fn global(id: u32, estimate: &FusedEstimate) -> Self {
+        Self::new(id.to_string(), estimate)
+    }
+
+    /// Local landmark `id` of robot `robot`.
+    pub fn local(robot: &str, id: u32, estimate: &FusedEstimate) -> Self {
+        Self::new(format!("{robot}/{id}"), estimate)
+    }
+
+    fn new(id: String, estimate: &FusedEstimate) -> Self {
+        let [x, y] = estimate.mean_m;
+        Self { id, x, y, cov: estimate.cov_m2 }
+    }
+}
+
+/// One robot in the served map.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RobotView {
+    /// Robot id.
+    pub id: String,
+    /// Latest pose `[x_m, y_m, theta_rad]`, `world_from_robot`.
+    pub pose: [f64; 3],
+    /// Sequence number of its newest message in its current epoch.
+    pub last_seq: u64,
+    /// Valid messages received.
+    pub messages: u64,
+}
+
+/// The body of `GET /api/v1/map`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MapView {
+    /// Version number (increases by one per version built by this server process).
+    pub version: u64,
+    /// Frame of every coordinate: always `"world"`.
+    pub frame: &'static str,
+    /// Global landmarks by id, then each robot's local landmarks, robots by id.
+    pub landmarks: Vec<LandmarkView>,
+    /// Robots by id.
+    pub robots: Vec<RobotView>,
+}
+
+/// The body of `GET /api/v1/robots/{id}` (without the age, which the handler adds).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RobotStatus {
+    /// Robot id.
+    pub id: String,
+    /// Current epoch (agent incarnation).
+    pub epoch: u64,
+    /// Latest pose `[x_m, y_m, theta_rad]`, `world_from_robot`.
+    pub pose: [f64; 3],
+    /// Its covariance, upper triangle `[xx, xy, xθ, yy, yθ, θθ]`.
+    pub pose_cov: [f64; 6],
+    /// The robot's clock when the latest pose was current \[s\].
+    pub stamp_s: f64,
+    /// Sequence number of the newest message in the current epoch.
+    pub last_seq: u64,
+    /// Valid messages received.
+    pub messages: u64,
+    /// Valid messages that changed nothing (duplicates, superseded, older epoch).
+    pub stale: u64,
+    /// Messages rejected (counted by the robot id of their key).
+    pub rejected: u64,
+    /// Bytes of valid messages received.
+    pub bytes: u64,
+    /// Server time of the last valid message \[s since server start\]; `None` if none.
+    #[serde(skip)]
+    pub last_message_s: Option<f64>,
+    /// Landmarks the robot currently contributes (live entries, global and local).
+    pub landmarks_contributed: usize,
+    /// Landmarks the robot reports holding in total.
+    pub landmarks_total: u32,
+}
+
+impl RobotStatus {
+    /// Status of a robot of which only rejected messages were seen.
+    pub fn rejected_only(id: &str, rejected: u64) -> Self {
+        Self {
+            id: id.to_owned(),
+            epoch: 0,
+            pose: [0.0; 3],
+            pose_cov: [0.0; 6],
+            stamp_s: 0.0,
+            last_seq: 0,
+            messages: 0,
+            stale: 0,
+            rejected,
+            bytes: 0,
+            last_message_s: None,
+            landmarks_contributed: 0,
+            landmarks_total: 0,
+        }
+    }
+}
+
+/// One immutable published state of the map.
+#[derive(Debug, Clone)]
+pub struct MapVersion {
+    /// Version number (0: the empty map before any message).
+    pub version: u64,
+    /// Strong ETag of this version, quoted: `"<instance>-<version>"`.
+    pub etag: String,
+    /// The `GET /api/v1/map` body, serialized once.
+    pub json: Bytes,
+    /// Every robot's status, by id (robots seen only through rejected messages included).
+    pub robots: HashMap<String, RobotStatus>,
+    /// Landmarks in the map.
+    pub landmarks: usize,
+    /// Core counters at the time the version was built.
+    pub stats: CoreStats,
+    /// Server time when it was built \[s since server start\].
+    pub built_s: f64,
+}
+
+impl MapVersion {
+    /// Serializes `view` and wraps it with the robot statuses.
+    pub fn new(
+        instance_id: u64,
+        view: MapView,
+        robots: HashMap<String, RobotStatus>,
+        stats: CoreStats,
+        built_s: f64,
+    ) -> Self {
+        // A `MapView` holds only strings, integers and floats; serde_json writes non-finite
+        // floats as `null`, so serialization cannot fail.
+        let json = serde_json::to_vec(&view).expect("map view serializes");
+        Self {
+            version: view.version,
+            etag: format!("\"{instance_id:x}-{}\"", view.version),
+            json: Bytes::from(json),
+            robots,
+            landmarks: view.landmarks.len(),
+            stats,
+            built_s,
+        }
+    }
+
+    /// Version 0: no landmarks, no robots.
+    pub fn empty(instance_id: u64) -> Self {
+        let view = MapView { version: 0, frame: "world", landmarks: Vec::new(), robots: Vec::new() };
+        Self::new(instance_id, view, HashMap::new(), CoreStats::default(), 0.0)
+    }
+}

@@ -1,0 +1,226 @@
+//! Assembles a running server: zenoh router session + receive path + HTTP.
+//!
+//! [`Server::start`] opens zenoh in `router` mode (the router lives inside the server, no
+//! separate `zenohd`) listening on [`ServerConfig::zenoh`], subscribes to
+//! [`robots_wildcard`](proto::keys::robots_wildcard)`(fleet)`, starts the [`Ingest`] task and
+//! serves [`app`] on [`ServerConfig::http`]. [`Server::shutdown`] stops all three in order.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use arc_swap::ArcSwap;
+use fleetmap_proto as proto;
+use serde::Deserialize;
+use tokio::task::JoinHandle;
+
+use crate::core::{CoreConfig, ServerCore};
+use crate::http::{AppState, app};
+use crate::ingest::{Ingest, IngestConfig, IngestError};
+use crate::map::MapVersion;
+
+/// Server settings: the `run` flags, or a TOML file with the same fields.
+///
+/// ```toml
+/// zenoh = ["tcp/0.0.0.0:7447"]
+/// http = "0.0.0.0:8080"
+/// fleet = "default"
+/// publish_interval_ms = 10
+/// queue_capacity = 65536
+/// ```
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    /// Zenoh endpoints the router listens on.
+    pub zenoh: Vec<String>,
+    /// HTTP listen address (port 0 picks a free port; see [`Server::http_addr`]).
+    pub http: String,
+    /// Fleet served.
+    pub fleet: String,
+    /// Minimum time between two published map versions \[ms\].
+    pub publish_interval_ms: u64,
+    /// Capacity of the receive queue \[samples\].
+    pub queue_capacity: usize,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            zenoh: vec!["tcp/0.0.0.0:7447".to_owned()],
+            http: "0.0.0.0:8080".to_owned(),
+            fleet: proto::keys::DEFAULT_FLEET.to_owned(),
+            publish_interval_ms: 10,
+            queue_capacity: 65_536,
+        }
+    }
+}
+
+impl ServerConfig {
+    /// Parses a TOML configuration file's text (missing fields take their defaults).
+    pub fn from_toml_str(text: &str) -> Result<Self, ServerError> {
+        toml::from_str(text).map_err(|e| ServerError::Config(e.to_string()))
+    }
+
+    /// Checks the values.
+    pub fn validate(&self) -> Result<(), ServerError> {
+        if !proto::keys::valid_fleet(&self.fleet) {
+            return Err(ServerError::Config(format!("invalid fleet name {:?}", self.fleet)));
+        }
+        if self.zenoh.is_empty() {
+            return Err(ServerError::Config("no zenoh listen endpoint".into()));
+        }
+        if self.queue_capacity == 0 {
+            return Err(ServerError::Config("queue_capacity must be at least 1".into()));
+        }
+        Ok(())
+    }
+}
+
+/// Why the server could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    /// Invalid configuration.
+    #[error("invalid server configuration: {0}")]
+    Config(String),
+    /// Zenoh failed (configuration, listening, opening).
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    /// The HTTP listener could not be bound.
+    #[error("binding HTTP on {addr}: {source}")]
+    Http {
+        /// The address.
+        addr: String,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The receive path failed.
+    #[error(transparent)]
+    Ingest(#[from] IngestError),
+}
+
+/// The zenoh configuration of the server's router: `router` mode listening on `endpoints`,
+/// no multicast or gossip scouting (clients connect to the endpoint explicitly).
+pub fn router_config(endpoints: &[String]) -> Result<zenoh::Config, ServerError> {
+    let config = serde_json::json!({
+        "mode": "router",
+        "listen": { "endpoints": endpoints },
+        "connect": { "endpoints": [] },
+        "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
+    });
+    zenoh::Config::from_json5(&config.to_string())
+        .map_err(|e| ServerError::Zenoh(format!("router config {config}: {e}")))
+}
+
+/// A running server. See the [module docs](self).
+pub struct Server {
+    state: AppState,
+    http_addr: SocketAddr,
+    session: zenoh::Session,
+    ingest: Ingest,
+    http_task: JoinHandle<()>,
+    http_shutdown: tokio::sync::oneshot::Sender<()>,
+}
+
+impl Server {
+    /// Starts zenoh, the receive path and HTTP.
+    pub async fn start(config: &ServerConfig) -> Result<Self, ServerError> {
+        config.validate()?;
+        let listener = tokio::net::TcpListener::bind(&config.http)
+            .await
+            .map_err(|source| ServerError::Http { addr: config.http.clone(), source })?;
+        let http_addr = listener
+            .local_addr()
+            .map_err(|source| ServerError::Http { addr: config.http.clone(), source })?;
+
+        let session = zenoh::open(router_config(&config.zenoh)?)
+            .await
+            .map_err(|e| ServerError::Zenoh(format!("opening the router on {:?}: {e}", config.zenoh)))?;
+
+        let instance_id = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as u64);
+        let state = AppState::new(Arc::new(ArcSwap::from_pointee(MapVersion::empty(instance_id))));
+        let core =
+            ServerCore::new(CoreConfig { fleet: config.fleet.clone(), instance_id, ..CoreConfig::default() });
+        let ingest_config = IngestConfig {
+            queue_capacity: config.queue_capacity,
+            publish_interval: Duration::from_millis(config.publish_interval_ms),
+            ..IngestConfig::default()
+        };
+        let key = proto::keys::robots_wildcard(&config.fleet);
+        let ingest = match Ingest::start(&session, &key, core, &state, &ingest_config).await {
+            Ok(ingest) => ingest,
+            Err(e) => {
+                let _ = session.close().await;
+                return Err(e.into());
+            }
+        };
+
+        let (http_shutdown, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
+        let router = app(state.clone());
+        let http_task = tokio::spawn(async move {
+            let serve = axum::serve(listener, router).with_graceful_shutdown(async {
+                let _ = shutdown_rx.await;
+            });
+            if let Err(e) = serve.await {
+                tracing::error!("HTTP server failed: {e}");
+            }
+        });
+        tracing::info!(zenoh = ?config.zenoh, http = %http_addr, key = %key, "server running");
+        Ok(Self { state, http_addr, session, ingest, http_task, http_shutdown })
+    }
+
+    /// The address HTTP is served on.
+    pub fn http_addr(&self) -> SocketAddr {
+        self.http_addr
+    }
+
+    /// What the HTTP handlers read (latest version, clock, counters).
+    pub fn state(&self) -> &AppState {
+        &self.state
+    }
+
+    /// The latest published map version.
+    pub fn latest(&self) -> Arc<MapVersion> {
+        self.state.map.load_full()
+    }
+
+    /// The server's zenoh session (the router).
+    pub fn session(&self) -> &zenoh::Session {
+        &self.session
+    }
+
+    /// Stops HTTP (letting requests in flight finish), the receive path (applying what is
+    /// queued), then zenoh; returns the core with the final state.
+    pub async fn shutdown(self) -> Result<ServerCore, ServerError> {
+        let _ = self.http_shutdown.send(());
+        if tokio::time::timeout(Duration::from_secs(5), self.http_task).await.is_err() {
+            tracing::warn!("HTTP did not shut down within 5 s");
+        }
+        let core = self.ingest.stop().await?;
+        self.session.close().await.map_err(|e| ServerError::Zenoh(format!("closing the session: {e}")))?;
+        Ok(core)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn config_file_fields_default_and_unknown_fields_fail() {
+        let config = ServerConfig::from_toml_str("http = \"127.0.0.1:9000\"\nfleet = \"lab\"\n").unwrap();
+        assert_eq!(config.http, "127.0.0.1:9000");
+        assert_eq!(config.fleet, "lab");
+        assert_eq!(config.zenoh, ServerConfig::default().zenoh);
+        config.validate().unwrap();
+        assert!(ServerConfig::from_toml_str("htp = \"x\"").is_err());
+        let bad = ServerConfig { fleet: "a/b".into(), ..ServerConfig::default() };
+        assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn router_config_is_accepted_by_zenoh() {
+        router_config(&["tcp/127.0.0.1:7447".to_owned()]).unwrap();
+    }
+}

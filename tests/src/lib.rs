@@ -1,0 +1,1 @@
+//! Workspace-level live tests live in `tests/tests/`.
