@@ -237,6 +237,11 @@ impl AgentCore {
 
         let mut entries = Vec::with_capacity(chosen.len() + retracted.len());
         for id in chosen {
+            // Tentative landmarks stay local until confirmed; the confirming sighting marks
+            // them changed again, so they are sent then.
+            if self.estimator.is_tentative(id) {
+                continue;
+            }
             if let Some(entry) =
                 self.estimator.landmark(id).and_then(|l| information_entry(&l, self.config.scope))
             {
@@ -305,12 +310,7 @@ mod tests {
     use fleetmap_slam::{Pose2, RangeBearing, RangeBearingModel, VelocityMotionModel};
 
     fn params() -> FilterParams {
-        FilterParams {
-            motion: VelocityMotionModel::default(),
-            sensor: RangeBearingModel::default(),
-            initial_pose: Pose2::identity(),
-            seif_active_landmarks: 8,
-        }
+        FilterParams::new(VelocityMotionModel::default(), RangeBearingModel::default(), Pose2::identity())
     }
 
     /// A stationary robot that has observed `n` landmarks on a spiral, 10 per scan.

@@ -43,6 +43,9 @@ pub struct EvalArgs {
     /// SEIF: most active landmarks after sparsification.
     #[arg(long, default_value_t = 8)]
     pub active_landmarks: usize,
+    /// FastSLAM: number of particles.
+    #[arg(long, default_value_t = 100)]
+    pub particles: usize,
     /// Print one JSON object on stdout instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -61,8 +64,10 @@ pub struct EvalReport {
     pub seed: u64,
     /// Simulation steps run.
     pub steps: u64,
-    /// Landmarks in the final map.
+    /// Confirmed landmarks in the final map.
     pub landmarks: usize,
+    /// Tentative landmarks in the final map (not scored, not published).
+    pub tentative_landmarks: usize,
     /// Landmarks of the world that the robot detected at least once.
     pub landmarks_seen: usize,
     /// Estimated landmarks that stem from clutter (anonymous mode).
@@ -104,6 +109,7 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalReport> {
     let mut params =
         params_for_scenario(source.simulation(), source.robot_index()).context("robot start pose")?;
     params.seif_active_landmarks = args.active_landmarks;
+    params.particles = args.particles;
     let estimator = build_estimator(args.filter, &params)?;
     let anonymous = matches!(source.simulation().sensor().config().mode, fleetmap_sim::IdMode::Anonymous);
     let config = AgentConfig {
@@ -167,7 +173,12 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalReport> {
     let estimator = agent.estimator();
     let mut landmark_rmse = Rmse::default();
     let mut spurious = 0;
+    let mut tentative = 0;
     for estimate in estimator.landmarks() {
+        if estimator.is_tentative(estimate.id) {
+            tentative += 1;
+            continue;
+        }
         let true_id =
             if anonymous { representative.get(&estimate.id).copied().flatten() } else { Some(estimate.id) };
         match true_id.and_then(|t| world.get(&t)) {
@@ -187,7 +198,8 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalReport> {
         robot: args.robot.clone(),
         seed,
         steps,
-        landmarks: estimator.landmark_count(),
+        landmarks: estimator.landmark_count() - tentative,
+        tentative_landmarks: tentative,
         landmarks_seen: seen.len(),
         spurious_landmarks: spurious,
         ate_rmse_m: ate.value(),
@@ -208,8 +220,8 @@ fn print_table(r: &EvalReport) {
     println!("robot / seed        {} / {}", r.robot, r.seed);
     println!("steps               {}", r.steps);
     println!(
-        "landmarks           {} (seen {}, spurious {})",
-        r.landmarks, r.landmarks_seen, r.spurious_landmarks
+        "landmarks           {} (seen {}, spurious {}, tentative {})",
+        r.landmarks, r.landmarks_seen, r.spurious_landmarks, r.tentative_landmarks
     );
     println!("ATE RMSE            {} m", opt(r.ate_rmse_m, 4));
     println!("landmark RMSE       {} m", opt(r.landmark_rmse_m, 4));

@@ -229,13 +229,14 @@ pub fn evaluate_dataset(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalRep
 fn uses_particles(kind: FilterKind) -> bool {
     match kind {
         FilterKind::Ekf | FilterKind::Seif => false,
+        FilterKind::Fastslam1 | FilterKind::Fastslam2 => true,
     }
 }
 
 /// Whether a filter can run without known correspondences.
 fn handles_unknown_correspondences(kind: FilterKind) -> bool {
     match kind {
-        FilterKind::Ekf => true,
+        FilterKind::Ekf | FilterKind::Fastslam1 | FilterKind::Fastslam2 => true,
         FilterKind::Seif => false,
     }
 }
@@ -315,7 +316,11 @@ fn evaluate_mrclam(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalReport> 
         None => (first_odometry_s, Pose2::identity()),
     };
     let (motion, sensor) = mrclam_models();
-    let params = FilterParams { motion, sensor, initial_pose, seif_active_landmarks: args.active_landmarks };
+    let params = FilterParams {
+        seif_active_landmarks: args.active_landmarks,
+        particles: args.particles,
+        ..FilterParams::new(motion, sensor, initial_pose)
+    };
     let config = AgentConfig {
         robot_id: format!("r{}", args.robot),
         scope: proto::IdScope::Global,
@@ -429,7 +434,11 @@ fn evaluate_victoria(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalReport
     let t0_s = dataset.inputs.first().context("no inputs")?.t_s;
     let initial_pose = Pose2::identity();
     let (motion, sensor) = victoria_models();
-    let params = FilterParams { motion, sensor, initial_pose, seif_active_landmarks: args.active_landmarks };
+    let params = FilterParams {
+        seif_active_landmarks: args.active_landmarks,
+        particles: args.particles,
+        ..FilterParams::new(motion, sensor, initial_pose)
+    };
     let config =
         AgentConfig { robot_id: "r1".into(), scope: proto::IdScope::Local, ..AgentConfig::default() };
     let mut agent = AgentCore::new(config.clone(), build_estimator(args.filter, &params)?)?;

@@ -88,6 +88,7 @@ impl EvalCli {
                 seed: self.seed,
                 robot: self.robot.unwrap_or_else(|| "r1".into()),
                 active_landmarks: self.active_landmarks,
+                particles: self.particles,
                 json: self.json,
             };
             return fleetmap_agent::eval::run(&args);

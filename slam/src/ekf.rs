@@ -697,6 +697,10 @@ impl Estimator for EkfSlam {
         "ekf"
     }
 
+    fn is_tentative(&self, id: LandmarkId) -> bool {
+        EkfSlam::is_tentative(self, id)
+    }
+
     /// `μ_x ← g(μ_x, u)`, `P_rr ← G P_rr Gᵀ + R`, `P_rm ← G P_rm`, `P_mr ← P_rmᵀ`; O(N).
     fn predict(&mut self, control: &VelocityControl, dt_s: f64) -> Result<(), SlamError> {
         let motion = &self.config.motion;

@@ -126,6 +126,13 @@ pub trait Estimator {
         self.landmark_ids().into_iter().filter_map(|id| self.landmark(id)).collect()
     }
 
+    /// True for a landmark the estimator holds on probation (created from an anonymous
+    /// detection and not yet re-observed enough to be trusted). Agents do not publish
+    /// tentative landmarks. Default: no landmark is tentative.
+    fn is_tentative(&self, _id: LandmarkId) -> bool {
+        false
+    }
+
     /// Ids of the landmarks touched by the most recent update(s) since the last call to
     /// [`Self::take_changed`]; agents send these first. Default: nothing tracked.
     fn take_changed(&mut self) -> Vec<LandmarkId> {

@@ -11,6 +11,7 @@ pub mod association;
 pub mod ekf;
 pub mod error;
 pub mod estimator;
+pub mod fastslam;
 pub mod geometry;
 pub mod measurement;
 pub mod metrics;
@@ -20,8 +21,8 @@ pub mod seif;
 
 pub use error::SlamError;
 pub use estimator::{
-    Association, Estimator, LandmarkEstimate, LandmarkId, Observation, RangeBearing,
-    UpdateReport, VelocityControl,
+    Association, Estimator, LandmarkEstimate, LandmarkId, Observation, RangeBearing, UpdateReport,
+    VelocityControl,
 };
 pub use geometry::{Pose2, wrap_angle};
 pub use measurement::RangeBearingModel;
