@@ -15,6 +15,7 @@
 
 use crate::core::{AgentConfig, AgentCore};
 use crate::filters::{FilterKind, build_estimator, params_for_scenario};
+use crate::progress::Progress;
 use crate::source::{SimRobotSource, load_scenario};
 use anyhow::Context;
 use fleetmap_proto as proto;
@@ -23,7 +24,7 @@ use fleetmap_slam::metrics::{Mean, Rmse, pose_nees};
 use fleetmap_slam::{Association, LandmarkId};
 use nalgebra::Vector2;
 use std::collections::HashMap;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 /// Arguments of `fleetmap-agent eval`.
 #[derive(Debug, Clone, clap::Args)]
@@ -121,7 +122,7 @@ pub fn evaluate(args: &EvalArgs) -> anyhow::Result<EvalReport> {
     let world: HashMap<LandmarkId, Vector2<f64>> =
         source.simulation().world().landmarks().iter().map(|l| (l.id, Vector2::new(l.x_m, l.y_m))).collect();
 
-    let progress = Progress::new(source.total_steps(), args.json);
+    let progress = Progress::new(source.total_steps(), args.json, "steps");
     let started = Instant::now();
     let mut ate = Rmse::default();
     let mut nees = Mean::default();
@@ -231,47 +232,4 @@ fn print_table(r: &EvalReport) {
     }
     println!("messages            {} (max {} bytes)", r.messages, r.max_message_bytes);
     println!("wall time           {:.3} s ({:.0} steps/s)", r.wall_s, r.steps_per_s);
-}
-
-/// A progress bar on stderr that appears only once a run has taken longer than a second.
-struct Progress {
-    bar: Option<indicatif::ProgressBar>,
-    started: Instant,
-    visible: std::cell::Cell<bool>,
-}
-
-impl Progress {
-    fn new(total: u64, quiet: bool) -> Self {
-        let bar = (!quiet).then(|| {
-            let bar = indicatif::ProgressBar::with_draw_target(
-                Some(total),
-                indicatif::ProgressDrawTarget::hidden(),
-            );
-            if let Ok(style) =
-                indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} steps ({per_sec}, eta {eta})")
-            {
-                bar.set_style(style);
-            }
-            bar
-        });
-        Self { bar, started: Instant::now(), visible: std::cell::Cell::new(false) }
-    }
-
-    fn tick(&self, position: u64) {
-        let Some(bar) = &self.bar else { return };
-        if position % 64 != 0 {
-            return;
-        }
-        if !self.visible.get() && self.started.elapsed() > Duration::from_secs(1) {
-            bar.set_draw_target(indicatif::ProgressDrawTarget::stderr());
-            self.visible.set(true);
-        }
-        bar.set_position(position);
-    }
-
-    fn finish(&self) {
-        if let Some(bar) = &self.bar {
-            bar.finish_and_clear();
-        }
-    }
 }

@@ -34,6 +34,7 @@ use crate::datasets::mrclam::MrclamDataset;
 use crate::datasets::victoria::{AckermannGeometry, VictoriaDataset};
 use crate::datasets::{PoseTrack, ReplayEvent, TimedPose};
 use crate::filters::{FilterKind, FilterParams, build_estimator};
+use crate::progress::Progress;
 use crate::report::PlotData;
 use anyhow::Context;
 use fleetmap_proto as proto;
@@ -41,7 +42,7 @@ use fleetmap_slam::metrics::{Mean, Rmse, pose_nees};
 use fleetmap_slam::{Pose2, RangeBearingModel, VelocityControl, VelocityMotionModel};
 use nalgebra::Vector2;
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 /// Longest Vicon dropout that is interpolated across [s]; inside longer gaps there is no
 /// ground truth (dataset 6 has gaps of up to 2 s).
@@ -591,7 +592,7 @@ struct ReplayOutcome {
 
 fn replay(agent: &mut AgentCore, plan: &ReplayPlan<'_>, quiet: bool) -> anyhow::Result<ReplayOutcome> {
     let mut out = ReplayOutcome::default();
-    let progress = Progress::new(plan.events.len() as u64, quiet);
+    let progress = Progress::new(plan.events.len() as u64, quiet, "events");
     let started = Instant::now();
     let mut t_s = plan.t0_s;
     let mut control = VelocityControl::default();
@@ -733,49 +734,6 @@ fn print_table(r: &DatasetEvalReport) {
         "wall time           {:.3} s ({:.0} steps/s; loading {:.3} s)",
         r.wall_s, r.steps_per_s, r.load_s
     );
-}
-
-/// A progress bar on stderr that appears only once a run has taken longer than a second.
-struct Progress {
-    bar: Option<indicatif::ProgressBar>,
-    started: Instant,
-    visible: std::cell::Cell<bool>,
-}
-
-impl Progress {
-    fn new(total: u64, quiet: bool) -> Self {
-        let bar = (!quiet).then(|| {
-            let bar = indicatif::ProgressBar::with_draw_target(
-                Some(total),
-                indicatif::ProgressDrawTarget::hidden(),
-            );
-            if let Ok(style) =
-                indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} events ({per_sec}, eta {eta})")
-            {
-                bar.set_style(style);
-            }
-            bar
-        });
-        Self { bar, started: Instant::now(), visible: std::cell::Cell::new(false) }
-    }
-
-    fn tick(&self, position: u64) {
-        let Some(bar) = &self.bar else { return };
-        if !position.is_multiple_of(256) {
-            return;
-        }
-        if !self.visible.get() && self.started.elapsed() > Duration::from_secs(1) {
-            bar.set_draw_target(indicatif::ProgressDrawTarget::stderr());
-            self.visible.set(true);
-        }
-        bar.set_position(position);
-    }
-
-    fn finish(&self) {
-        if let Some(bar) = &self.bar {
-            bar.finish_and_clear();
-        }
-    }
 }
 
 #[cfg(test)]

@@ -1,9 +1,11 @@
 //! The fleetmap robot agent.
 //!
 //! - [`core`]: the sans-IO agent core (local SLAM + what to send), no `.await`, no clock.
-//! - [`filters`]: builds the configured estimator (EKF-SLAM, SEIF).
-//! - [`source`]: robot data sources (the simulator for now; dataset replay later).
-//! - [`eval`]: offline evaluation of one robot through the same core.
+//! - [`filters`]: builds the configured estimator (EKF-SLAM, SEIF, FastSLAM 1.0/2.0).
+//! - [`source`]: the simulator as a robot data source.
+//! - [`datasets`]: loaders for real datasets (UTIAS MR.CLAM, Victoria Park).
+//! - [`eval`], [`eval_dataset`], [`report`]: offline evaluation of one robot through the
+//!   same core, on a simulated scenario or a dataset, with plots.
 //! - [`shell`]: the thin tokio + zenoh shell that runs a core online.
 
 pub mod core;
@@ -11,6 +13,7 @@ pub mod datasets;
 pub mod eval;
 pub mod eval_dataset;
 pub mod filters;
+mod progress;
 pub mod report;
 pub mod shell;
 pub mod source;
