@@ -74,6 +74,12 @@ pub struct AssociationConfig {
     /// matches must satisfy `νᵀ S⁻¹ ν ≤ χ²_{2k}(p)`. 1 disables the joint test.
     /// Default 0.99.
     pub joint_gate_probability: f64,
+    /// Validation gate for *known-id* re-observations: one whose innovation has a Mahalanobis
+    /// distance² above this (against its own `S = H P Hᵀ + Q`) is rejected as an outlier —
+    /// a misread barcode that names a valid landmark. Default `−2 ln(10⁻⁶)` ≈ 27.6, the χ²₂
+    /// quantile at probability 1 − 10⁻⁶: a correct, consistent measurement is dropped once in
+    /// a million. `f64::INFINITY` trusts every known id.
+    pub known_id_gate_chi2: f64,
 }
 
 impl Default for AssociationConfig {
@@ -88,6 +94,7 @@ impl Default for AssociationConfig {
             search_slack_m: 1.0,
             first_anonymous_id: 1 << 31,
             joint_gate_probability: 0.99,
+            known_id_gate_chi2: -2.0 * 1e-6f64.ln(),
         }
     }
 }
@@ -108,6 +115,12 @@ impl AssociationConfig {
         }
         if !(self.ambiguity_ratio.is_finite() && self.ambiguity_ratio >= 1.0) {
             return bad("ambiguity_ratio", format!("{} must be finite and >= 1", self.ambiguity_ratio));
+        }
+        if !(self.known_id_gate_chi2 > 0.0) {
+            return bad(
+                "known_id_gate_chi2",
+                format!("{} must be > 0 (∞ disables)", self.known_id_gate_chi2),
+            );
         }
         if self.tentative_min_sightings == 0 {
             return bad("tentative_min_sightings", "must be >= 1".into());

@@ -46,11 +46,15 @@
 //!
 //! # Correspondences
 //! An [`Observation`] with `id: Some(id)` is used as landmark `id` (known correspondence;
-//! `id` must be below [`AssociationConfig::first_anonymous_id`]). With `id: None` the
+//! `id` must be below [`AssociationConfig::first_anonymous_id`]). A known-id re-observation
+//! whose innovation fails the validation gate [`AssociationConfig::known_id_gate_chi2`]
+//! (Mahalanobis² against its own `S`) is rejected: real sensors misread ids (MR.CLAM's
+//! barcodes name a valid but wrong landmark now and then). With `id: None` the
 //! landmark is found by [`crate::association::associate`] against the pre-update mean, and the
 //! resulting matches of the scan are then checked together by
 //! [`crate::association::prune_jointly_incompatible`] on the stacked `ν`, `S` of the batch
-//! (the known-id measurements count in that test but are never dropped). New anonymous
+//! (the known-id measurements that passed their gate count in that test but are never
+//! dropped by it). New anonymous
 //! landmarks get ids counting up from `first_anonymous_id` (never reused) and stay
 //! *tentative* until confirmed. Mixed input is allowed; anonymous observations may match
 //! landmarks with known ids. Anonymous observations are not matched against landmarks first
@@ -179,6 +183,30 @@ struct Linearized {
     nu: Vector2<f64>,
     h_x: Matrix2x3<f64>,
     h_m: Matrix2<f64>,
+}
+
+/// Removes the stacked measurements `dropped` (row indices) from `rows`, `W`, `S` and `ν`, and
+/// reports their observations as rejected.
+fn drop_rows(
+    dropped: &[usize],
+    rows: &mut Vec<Linearized>,
+    w: &mut DMatrix<f64>,
+    s: &mut DMatrix<f64>,
+    nu: &mut DVector<f64>,
+    report: &mut [Association],
+) {
+    if dropped.is_empty() {
+        return;
+    }
+    for &r in dropped {
+        report[rows[r].obs] = Association::Rejected;
+    }
+    let keep: Vec<usize> = (0..rows.len()).filter(|r| !dropped.contains(r)).collect();
+    let idx: Vec<usize> = keep.iter().flat_map(|&r| [2 * r, 2 * r + 1]).collect();
+    *w = w.select_columns(idx.iter());
+    *s = s.select_rows(idx.iter()).select_columns(idx.iter());
+    *nu = nu.select_rows(idx.iter());
+    *rows = keep.iter().map(|&r| rows[r]).collect();
 }
 
 /// Largest eigenvalue of a symmetric 2×2 matrix.
@@ -541,8 +569,10 @@ impl EkfSlam {
     }
 
     /// The batched Kalman update over the first `n` (staged) state dimensions, without
-    /// touching the state: joint compatibility of the anonymous matches (known ids are
-    /// trusted but count; dropped ones become `Rejected` in `report`), then the Kalman step
+    /// touching the state: the known-id validation gate (`known_id_gate_chi2`, each
+    /// re-observation against its own block of S), joint compatibility of the anonymous
+    /// matches (the known ids that passed count; dropped ones become `Rejected` in `report`),
+    /// then the Kalman step
     /// into `mean`. Returns `Vᵀ` for the covariance downdate, or `None` if nothing is left.
     fn batched_update(
         &self,
@@ -555,6 +585,17 @@ impl EkfSlam {
             return Ok(None);
         }
         let (mut w, mut s, mut nu) = self.stacked_innovation(&rows, n);
+        // Known-id outliers first: each re-observation against its own 2×2 block of S.
+        let gate = self.config.association.known_id_gate_chi2;
+        let outliers: Vec<usize> = (0..rows.len())
+            .filter(|&r| !rows[r].anonymous && rows[r].index < self.dim)
+            .filter(|&r| {
+                let s_rr = s.fixed_view::<2, 2>(2 * r, 2 * r).into_owned();
+                let nu_r = nu.fixed_rows::<2>(2 * r).into_owned();
+                s_rr.cholesky().is_none_or(|c| nu_r.dot(&c.solve(&nu_r)) > gate)
+            })
+            .collect();
+        drop_rows(&outliers, &mut rows, &mut w, &mut s, &mut nu, report);
         let removable: Vec<bool> = rows.iter().map(|r| r.anonymous).collect();
         if removable.contains(&true) {
             let dropped = association::prune_jointly_incompatible(
@@ -563,17 +604,7 @@ impl EkfSlam {
                 &removable,
                 self.config.association.joint_gate_probability,
             );
-            if !dropped.is_empty() {
-                for &r in &dropped {
-                    report[rows[r].obs] = Association::Rejected;
-                }
-                let keep: Vec<usize> = (0..rows.len()).filter(|r| !dropped.contains(r)).collect();
-                let idx: Vec<usize> = keep.iter().flat_map(|&r| [2 * r, 2 * r + 1]).collect();
-                w = w.select_columns(idx.iter());
-                s = s.select_rows(idx.iter()).select_columns(idx.iter());
-                nu = nu.select_rows(idx.iter());
-                rows = keep.iter().map(|&r| rows[r]).collect();
-            }
+            drop_rows(&dropped, &mut rows, &mut w, &mut s, &mut nu, report);
         }
         if rows.is_empty() {
             return Ok(None);

@@ -12,6 +12,7 @@
 //! (d) the information-form batch solution `(Σ₀⁻¹ + Σ Hᵀ Q⁻¹ H)⁻¹` with a new landmark
 //!     entering with zero information — the convention SEIF relies on.
 
+use fleetmap_slam::association::AssociationConfig;
 use fleetmap_slam::ekf::{EkfConfig, EkfSlam};
 use fleetmap_slam::{
     Estimator, Observation, Pose2, RangeBearing, RangeBearingModel, VelocityControl, wrap_angle,
@@ -32,6 +33,9 @@ fn seasoned_filter() -> EkfSlam {
     let mut ekf = EkfSlam::new(EkfConfig {
         initial_pose: Pose2::new(1.0, -0.5, 0.3),
         initial_pose_cov: Matrix3::new(0.04, 0.01, 0.002, 0.01, 0.03, -0.001, 0.002, -0.001, 0.01),
+        // These tests check the update's algebra on hand-picked measurements, some of them far
+        // from their prediction: the known-id outlier gate (tested in ekf_outliers.rs) is off.
+        association: AssociationConfig { known_id_gate_chi2: f64::INFINITY, ..AssociationConfig::default() },
         ..EkfConfig::default()
     })
     .unwrap();
