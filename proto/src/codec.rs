@@ -71,25 +71,9 @@ pub enum EncodeError {
         /// [`WIRE_VERSION`].
         expected: u16,
     },
-    /// `robot_id` is empty.
-    #[error("robot id is empty")]
-    EmptyRobotId,
-    /// `robot_id` is longer than [`MAX_ROBOT_ID_LEN`] bytes.
-    #[error("robot id is {len} bytes long, at most {max} are allowed")]
-    RobotIdTooLong {
-        /// Its length \[bytes\].
-        len: usize,
-        /// [`MAX_ROBOT_ID_LEN`].
-        max: usize,
-    },
-    /// More than [`MAX_LANDMARK_ENTRIES`] entries.
-    #[error("{count} landmark entries, at most {max} are allowed")]
-    TooManyEntries {
-        /// Number of entries.
-        count: usize,
-        /// [`MAX_LANDMARK_ENTRIES`].
-        max: usize,
-    },
+    /// The envelope breaks a structural bound.
+    #[error(transparent)]
+    Bounds(#[from] BoundsError),
     /// The encoding is longer than [`MAX_MESSAGE_BYTES`].
     #[error("encoded envelope is {len} bytes, at most {max} are allowed")]
     TooLarge {
@@ -158,25 +142,9 @@ pub enum DecodeError {
         /// Bytes left over.
         extra: usize,
     },
-    /// The robot id is empty.
-    #[error("robot id is empty")]
-    EmptyRobotId,
-    /// The robot id is longer than [`MAX_ROBOT_ID_LEN`] bytes.
-    #[error("robot id is {len} bytes long, at most {max} are allowed")]
-    RobotIdTooLong {
-        /// Its length \[bytes\].
-        len: usize,
-        /// [`MAX_ROBOT_ID_LEN`].
-        max: usize,
-    },
-    /// More than [`MAX_LANDMARK_ENTRIES`] entries.
-    #[error("{count} landmark entries, at most {max} are allowed")]
-    TooManyEntries {
-        /// Number of entries.
-        count: usize,
-        /// [`MAX_LANDMARK_ENTRIES`].
-        max: usize,
-    },
+    /// The envelope breaks a structural bound.
+    #[error(transparent)]
+    Bounds(#[from] BoundsError),
     /// The envelope decoded, but is not written the way [`encode`] writes it (e.g. an integer
     /// in a wider varint than needed), so it has another, canonical encoding.
     #[error("message is not canonically encoded")]
@@ -201,23 +169,55 @@ impl From<BincodeDecodeError> for DecodeError {
     }
 }
 
+/// A structural bound that both [`encode`] and [`decode`] enforce, so that the two accept
+/// the same envelopes.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum BoundsError {
+    /// The robot id is empty.
+    #[error("robot id is empty")]
+    EmptyRobotId,
+    /// The robot id is longer than [`MAX_ROBOT_ID_LEN`] bytes.
+    #[error("robot id is {len} bytes long, at most {max} are allowed")]
+    RobotIdTooLong {
+        /// Its length \[bytes\].
+        len: usize,
+        /// [`MAX_ROBOT_ID_LEN`].
+        max: usize,
+    },
+    /// More than [`MAX_LANDMARK_ENTRIES`] entries.
+    #[error("{count} landmark entries, at most {max} are allowed")]
+    TooManyEntries {
+        /// Number of entries.
+        count: usize,
+        /// [`MAX_LANDMARK_ENTRIES`].
+        max: usize,
+    },
+}
+
+/// Checks the robot id length and the entry count.
+fn check_bounds(envelope: &Envelope) -> Result<(), BoundsError> {
+    match envelope.robot_id.len() {
+        0 => return Err(BoundsError::EmptyRobotId),
+        len if len > MAX_ROBOT_ID_LEN => {
+            return Err(BoundsError::RobotIdTooLong { len, max: MAX_ROBOT_ID_LEN });
+        }
+        _ => {}
+    }
+    let count = entry_count(&envelope.body);
+    if count > MAX_LANDMARK_ENTRIES {
+        return Err(BoundsError::TooManyEntries { count, max: MAX_LANDMARK_ENTRIES });
+    }
+    Ok(())
+}
+
 /// Encodes `envelope` for the wire, refusing one that breaks the structural bounds (see the
 /// [module docs](self)). The result is at most [`MAX_ENVELOPE_BYTES_WORST_CASE`] bytes.
 pub fn encode(envelope: &Envelope) -> Result<Vec<u8>, EncodeError> {
     if envelope.version != WIRE_VERSION {
         return Err(EncodeError::WrongVersion { found: envelope.version, expected: WIRE_VERSION });
     }
-    match envelope.robot_id.len() {
-        0 => return Err(EncodeError::EmptyRobotId),
-        len if len > MAX_ROBOT_ID_LEN => {
-            return Err(EncodeError::RobotIdTooLong { len, max: MAX_ROBOT_ID_LEN });
-        }
-        _ => {}
-    }
-    let count = entry_count(&envelope.body);
-    if count > MAX_LANDMARK_ENTRIES {
-        return Err(EncodeError::TooManyEntries { count, max: MAX_LANDMARK_ENTRIES });
-    }
+    check_bounds(envelope)?;
     let bytes = bincode::encode_to_vec(envelope, wire_config())?;
     if bytes.len() > MAX_MESSAGE_BYTES {
         return Err(EncodeError::TooLarge { len: bytes.len(), max: MAX_MESSAGE_BYTES });
@@ -244,17 +244,7 @@ pub fn decode(bytes: &[u8]) -> Result<Envelope, DecodeError> {
     if read < bytes.len() {
         return Err(DecodeError::TrailingBytes { extra: bytes.len() - read });
     }
-    match envelope.robot_id.len() {
-        0 => return Err(DecodeError::EmptyRobotId),
-        len if len > MAX_ROBOT_ID_LEN => {
-            return Err(DecodeError::RobotIdTooLong { len, max: MAX_ROBOT_ID_LEN });
-        }
-        _ => {}
-    }
-    let count = entry_count(&envelope.body);
-    if count > MAX_LANDMARK_ENTRIES {
-        return Err(DecodeError::TooManyEntries { count, max: MAX_LANDMARK_ENTRIES });
-    }
+    check_bounds(&envelope)?;
     let mut canonical = [0u8; MAX_MESSAGE_BYTES];
     match bincode::encode_into_slice(&envelope, &mut canonical, wire_config()) {
         Ok(len) if canonical[..len] == *bytes => Ok(envelope),

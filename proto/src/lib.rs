@@ -51,6 +51,6 @@ pub mod keys;
 pub mod types;
 pub mod validate;
 
-pub use codec::{DecodeError, EncodeError, MAX_ENVELOPE_BYTES_WORST_CASE, decode, encode};
+pub use codec::{BoundsError, DecodeError, EncodeError, MAX_ENVELOPE_BYTES_WORST_CASE, decode, encode};
 pub use types::*;
 pub use validate::{ValidationError, validate};

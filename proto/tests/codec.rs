@@ -3,7 +3,7 @@
 use std::time::{Duration, Instant};
 
 use fleetmap_proto::{
-    Body, DecodeError, EncodeError, Envelope, IdScope, LandmarkEntry, LandmarkInfo,
+    Body, BoundsError, DecodeError, EncodeError, Envelope, IdScope, LandmarkEntry, LandmarkInfo,
     MAX_ENVELOPE_BYTES_WORST_CASE, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES, MAX_ROBOT_ID_LEN, PoseEstimate,
     WIRE_VERSION, decode, encode,
 };
@@ -97,12 +97,12 @@ fn encode_refuses_out_of_bounds_envelopes() {
     assert_eq!(encode(&e), Err(EncodeError::WrongVersion { found: 2, expected: 1 }));
     let mut e = sample(vec![]);
     e.robot_id.clear();
-    assert_eq!(encode(&e), Err(EncodeError::EmptyRobotId));
+    assert_eq!(encode(&e), Err(EncodeError::Bounds(BoundsError::EmptyRobotId)));
     let mut e = sample(vec![]);
     e.robot_id = "é".repeat(33);
-    assert_eq!(encode(&e), Err(EncodeError::RobotIdTooLong { len: 66, max: 64 }));
+    assert_eq!(encode(&e), Err(EncodeError::Bounds(BoundsError::RobotIdTooLong { len: 66, max: 64 })));
     let e = sample(vec![entry(0, IdScope::Global); MAX_LANDMARK_ENTRIES + 1]);
-    assert_eq!(encode(&e), Err(EncodeError::TooManyEntries { count: 17, max: 16 }));
+    assert_eq!(encode(&e), Err(EncodeError::Bounds(BoundsError::TooManyEntries { count: 17, max: 16 })));
 }
 
 #[test]
@@ -201,12 +201,18 @@ fn invalid_utf8_robot_id_is_refused() {
 #[test]
 fn decode_enforces_the_structural_bounds() {
     let e = sample(vec![entry(1, IdScope::Global); MAX_LANDMARK_ENTRIES + 1]);
-    assert_eq!(decode(&raw_encode(&e)), Err(DecodeError::TooManyEntries { count: 17, max: 16 }));
+    assert_eq!(
+        decode(&raw_encode(&e)),
+        Err(DecodeError::Bounds(BoundsError::TooManyEntries { count: 17, max: 16 }))
+    );
     let mut e = sample(vec![]);
     e.robot_id = "a".repeat(MAX_ROBOT_ID_LEN + 1);
-    assert_eq!(decode(&raw_encode(&e)), Err(DecodeError::RobotIdTooLong { len: 65, max: 64 }));
+    assert_eq!(
+        decode(&raw_encode(&e)),
+        Err(DecodeError::Bounds(BoundsError::RobotIdTooLong { len: 65, max: 64 }))
+    );
     e.robot_id.clear();
-    assert_eq!(decode(&raw_encode(&e)), Err(DecodeError::EmptyRobotId));
+    assert_eq!(decode(&raw_encode(&e)), Err(DecodeError::Bounds(BoundsError::EmptyRobotId)));
 }
 
 #[test]
@@ -232,7 +238,7 @@ fn errors_have_clear_messages() {
     );
     assert_eq!(DecodeError::TrailingBytes { extra: 3 }.to_string(), "3 trailing bytes after the envelope");
     assert_eq!(
-        EncodeError::TooManyEntries { count: 17, max: 16 }.to_string(),
+        EncodeError::Bounds(BoundsError::TooManyEntries { count: 17, max: 16 }).to_string(),
         "17 landmark entries, at most 16 are allowed"
     );
 }
