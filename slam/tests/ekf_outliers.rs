@@ -3,9 +3,7 @@
 
 use fleetmap_slam::association::AssociationConfig;
 use fleetmap_slam::ekf::{EkfConfig, EkfSlam};
-use fleetmap_slam::{
-    Association, Estimator, Observation, Pose2, RangeBearing, RangeBearingModel, VelocityControl,
-};
+use fleetmap_slam::{Association, Estimator, Observation, RangeBearing, RangeBearingModel, VelocityControl};
 
 fn filter(gate: f64) -> EkfSlam {
     let config = EkfConfig {
