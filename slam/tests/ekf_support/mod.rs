@@ -1,63 +1,21 @@
-//! Test support for the EKF-SLAM tests: a tiny planar simulator whose noise is drawn from
-//! the very models the filter assumes, and χ² quantiles for consistency bands.
+//! Test support for the EKF-SLAM tests: the shared small simulator (`sim_common`) driven by a
+//! fixed noisy control, and χ² quantiles for consistency bands.
 //!
 //! The `sim` crate is developed separately and `slam` must not depend on it, so this is a
 //! deliberately small, independent world: one robot driving a fixed control among point
 //! landmarks, a range-bearing sensor with range limit, and optional Poisson clutter.
 
 // Each test binary uses a different subset of these helpers.
-#![allow(dead_code)]
+#![allow(dead_code, unused_imports)]
 
-use fleetmap_slam::{
-    LandmarkId, Observation, Pose2, RangeBearing, RangeBearingModel, VelocityControl, VelocityMotionModel,
-    wrap_angle,
-};
-use nalgebra::{DMatrix, DVector, Vector2};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, Normal, Poisson};
+#[path = "../sim_common/mod.rs"]
+mod sim_common;
+pub use sim_common::{Sim, SimConfig, Truth, gauss, scatter_landmarks};
 
-/// What produced a detection.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Truth {
-    /// True landmark with this index into `World::landmarks`.
-    Landmark(usize),
-    /// A false detection.
-    Clutter,
-}
-
-/// Simulation settings.
-#[derive(Debug, Clone)]
-pub struct SimConfig {
-    pub motion: VelocityMotionModel,
-    pub sensor: RangeBearingModel,
-    /// Commanded control, held every step.
-    pub control: VelocityControl,
-    pub dt_s: f64,
-    pub max_range_m: f64,
-    /// Landmarks are visible within `±half_fov_rad` of straight ahead.
-    pub half_fov_rad: f64,
-    /// Probability that a visible landmark is detected.
-    pub detection_probability: f64,
-    /// Mean number of false detections per scan (uniform over the visible sector).
-    pub clutter_per_scan: f64,
-    /// Report landmark ids (known correspondences) or `None` (anonymous).
-    pub known_ids: bool,
-}
-
-/// The simulated world and the robot's true state.
-pub struct Sim {
-    pub config: SimConfig,
-    pub landmarks: Vec<Vector2<f64>>,
-    pub pose: Pose2,
-    rng: ChaCha8Rng,
-}
+use fleetmap_slam::{Pose2, VelocityControl};
+use nalgebra::{DMatrix, DVector};
 
 impl Sim {
-    pub fn new(config: SimConfig, landmarks: Vec<Vector2<f64>>, start: Pose2, seed: u64) -> Self {
-        Self { config, landmarks, pose: start, rng: ChaCha8Rng::seed_from_u64(seed) }
-    }
-
     /// Moves the true robot by the commanded control with noise drawn from the filter's own
     /// model: `u_true = u + ε`, `ε ~ N(0, M(u))`; `x' = g(x, u_true) + η`,
     /// `η ~ N(0, diag(q²)Δt)`. Returns the (noise-free) command the filter is given.
@@ -79,75 +37,6 @@ impl Sim {
         );
         (u, dt)
     }
-
-    /// One scan from the true pose: every visible landmark with probability
-    /// `detection_probability`, plus clutter, shuffled so that input order carries no
-    /// information.
-    pub fn scan(&mut self) -> Vec<(Observation, Truth)> {
-        let sensor = self.config.sensor;
-        let mut out = Vec::new();
-        for (j, m) in self.landmarks.iter().enumerate() {
-            let z = sensor.predict(&self.pose, m);
-            if z.range_m > self.config.max_range_m || z.bearing_rad.abs() > self.config.half_fov_rad {
-                continue;
-            }
-            if self.rng.random::<f64>() >= self.config.detection_probability {
-                continue;
-            }
-            let z = RangeBearing {
-                range_m: (z.range_m + gauss(&mut self.rng, sensor.range_std_m)).max(0.0),
-                bearing_rad: wrap_angle(z.bearing_rad + gauss(&mut self.rng, sensor.bearing_std_rad)),
-            };
-            let id = self.config.known_ids.then_some(j as LandmarkId);
-            out.push((Observation { z, id }, Truth::Landmark(j)));
-        }
-        if self.config.clutter_per_scan > 0.0 {
-            let count = Poisson::new(self.config.clutter_per_scan).unwrap().sample(&mut self.rng) as usize;
-            for _ in 0..count {
-                // Uniform over the visible sector (density ∝ r).
-                let r = self.config.max_range_m * self.rng.random::<f64>().sqrt();
-                let b = self.rng.random_range(-self.config.half_fov_rad..=self.config.half_fov_rad);
-                out.push((
-                    Observation { z: RangeBearing { range_m: r, bearing_rad: b }, id: None },
-                    Truth::Clutter,
-                ));
-            }
-        }
-        // Fisher–Yates.
-        for i in (1..out.len()).rev() {
-            let k = self.rng.random_range(0..=i);
-            out.swap(i, k);
-        }
-        out
-    }
-}
-
-pub fn gauss(rng: &mut ChaCha8Rng, std: f64) -> f64 {
-    if std == 0.0 { 0.0 } else { Normal::new(0.0, std).unwrap().sample(rng) }
-}
-
-/// `n` landmarks uniformly in the annulus `r_min..r_max` around the origin, pairwise at least
-/// `min_separation_m` apart (rejection sampling).
-pub fn scatter_landmarks(
-    rng: &mut ChaCha8Rng,
-    n: usize,
-    r_min: f64,
-    r_max: f64,
-    min_separation_m: f64,
-) -> Vec<Vector2<f64>> {
-    let mut out: Vec<Vector2<f64>> = Vec::new();
-    let mut tries = 0;
-    while out.len() < n {
-        tries += 1;
-        assert!(tries < 100_000, "cannot place {n} landmarks {min_separation_m} m apart");
-        let r = rng.random_range(r_min..r_max);
-        let a = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
-        let p = Vector2::new(r * a.cos(), r * a.sin());
-        if out.iter().all(|q| (q - p).norm() >= min_separation_m) {
-            out.push(p);
-        }
-    }
-    out
 }
 
 /// `eᵀ P⁻¹ e` via Cholesky (panics if `P` is not positive definite: a consistency test must
