@@ -201,34 +201,31 @@ impl AgentCore {
     pub fn build_message(&mut self, now_s: f64) -> proto::Envelope {
         let budget = self.config.max_entries;
         let changed_budget = budget - self.config.anti_entropy_entries;
+        // Tentative landmarks stay local until confirmed (the confirming sighting marks them
+        // changed again), so they never take a slot.
         let mut chosen: Vec<LandmarkId> = Vec::with_capacity(budget);
         while chosen.len() < changed_budget {
             let Some(id) = self.dirty_queue.pop_front() else { break };
             self.dirty_set.remove(&id);
-            chosen.push(id);
-        }
-        // Retractions of landmarks the estimator deleted go in the changed share as well.
-        let mut retracted = Vec::new();
-        if chosen.len() < changed_budget {
-            let current: BTreeSet<LandmarkId> = self.estimator.landmark_ids().into_iter().collect();
-            for &id in self.sent.difference(&current) {
-                if chosen.len() + retracted.len() >= changed_budget {
-                    break;
-                }
-                retracted.push(id);
+            if !self.estimator.is_tentative(id) {
+                chosen.push(id);
             }
         }
+        // One sorted id list serves the retraction check and the round-robin cycle.
+        let mut ids = self.estimator.landmark_ids();
+        ids.sort_unstable();
+        // Retractions of landmarks the estimator deleted go in the changed share as well.
+        let room = changed_budget.saturating_sub(chosen.len());
+        let retracted: Vec<LandmarkId> =
+            self.sent.iter().copied().filter(|id| ids.binary_search(id).is_err()).take(room).collect();
         // Fill the rest round-robin over all landmarks (anti-entropy), skipping ones chosen.
-        let ids = self.estimator.landmark_ids();
-        let mut sorted = ids;
-        sorted.sort_unstable();
-        if !sorted.is_empty() {
-            let start = sorted.partition_point(|&id| id < self.round_robin_from);
+        if !ids.is_empty() {
+            let start = ids.partition_point(|&id| id < self.round_robin_from);
             let mut taken = 0;
-            while chosen.len() + retracted.len() < budget && taken < sorted.len() {
-                let id = sorted[(start + taken) % sorted.len()];
+            while chosen.len() + retracted.len() < budget && taken < ids.len() {
+                let id = ids[(start + taken) % ids.len()];
                 taken += 1;
-                if !chosen.contains(&id) {
+                if !chosen.contains(&id) && !self.estimator.is_tentative(id) {
                     chosen.push(id);
                 }
                 self.round_robin_from = id.wrapping_add(1);
@@ -237,11 +234,6 @@ impl AgentCore {
 
         let mut entries = Vec::with_capacity(chosen.len() + retracted.len());
         for id in chosen {
-            // Tentative landmarks stay local until confirmed; the confirming sighting marks
-            // them changed again, so they are sent then.
-            if self.estimator.is_tentative(id) {
-                continue;
-            }
             if let Some(entry) =
                 self.estimator.landmark(id).and_then(|l| information_entry(&l, self.config.scope))
             {
