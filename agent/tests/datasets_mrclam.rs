@@ -2,6 +2,8 @@
 //! with the expected counts and barcode mapping, and malformed input is reported with its file
 //! and line.
 
+mod common;
+
 use fleetmap_agent::datasets::mrclam::{MrclamDataset, is_robot_subject};
 use fleetmap_agent::datasets::{DatasetError, ReplayEvent};
 use std::path::{Path, PathBuf};
@@ -172,11 +174,7 @@ fn malformed_lines_name_the_file_and_line() {
         ("Landmark_Groundtruth.dat", "6 1.0 2.0 0.1 0.1\n7 1.0 2.0 0.1\n", 6, "expected 5 columns"),
     ];
     for (file, body, line, reason) in cases {
-        let error = load_with(file, body);
-        assert_eq!(error.line(), Some(line), "{file}: {error}");
-        let message = error.to_string();
-        assert!(message.contains(&format!("{file}:{line}: ")), "{message}");
-        assert!(message.contains(reason), "{message} should say {reason:?}");
+        common::assert_names_line(&load_with(file, body), file, line, reason);
     }
     // Invalid UTF-8 is a malformed line too.
     let dir = fixture_copy();

@@ -2,6 +2,8 @@
 //! and laser-offset conversions follow the ACFR vehicle model, and malformed input is reported
 //! with its file and line.
 
+mod common;
+
 use fleetmap_agent::datasets::victoria::{AckermannGeometry, TreeDetection, VehicleInput, VictoriaDataset};
 use fleetmap_agent::datasets::{DatasetError, ReplayEvent};
 use std::f64::consts::FRAC_PI_2;
@@ -99,11 +101,7 @@ fn malformed_lines_name_the_file_and_line() {
         ("gps.dat", "0.0 1.0 2.0\n0.2 inf 2.0\n", 2, "non-finite"),
     ];
     for (file, body, line, reason) in cases {
-        let error = load_with(file, body);
-        assert_eq!(error.line(), Some(line), "{file}: {error}");
-        let message = error.to_string();
-        assert!(message.contains(&format!("{file}:{line}: ")), "{message}");
-        assert!(message.contains(reason), "{message} should say {reason:?}");
+        common::assert_names_line(&load_with(file, body), file, line, reason);
     }
     let error = load_with("inputs.dat", "");
     assert!(matches!(error, DatasetError::Invalid { .. }), "{error}");
