@@ -27,7 +27,7 @@ pub enum ScenarioError {
          `world.min_separation_m` or the landmark count, or enlarge `world.area`"
     )]
     Separation {
-        /// The generator kind (`uniform`, `clustered`, `grid`, `corridor`).
+        /// The generator kind (`uniform`, `clustered`, `grid`, `corridor`, `rooms`, `aisles`).
         generator: &'static str,
         /// How many landmarks were placed before giving up.
         placed: usize,

@@ -1,9 +1,11 @@
 //! A pure, seeded multi-robot simulator with ground truth, for fleetmap.
 //!
 //! Differential-drive robots follow closed waypoint loops through a world of point landmarks
-//! (and walls), report noisy odometry after Thrun's velocity motion model, and detect
-//! landmarks with a range-bearing sensor (noise, misses, clutter, known or anonymous ids).
-//! Every detection comes with its truth, so tests can score estimates and data association.
+//! and walls, report noisy odometry after Thrun's velocity motion model, detect landmarks
+//! with a range-bearing sensor (noise, misses, clutter, known or anonymous ids), and, when
+//! the scenario has a `[lidar]`, scan the walls with a 2D lidar (range noise, dropouts).
+//! Every detection and scan comes with its truth, so tests can score estimates and data
+//! association.
 //!
 //! The crate is pure: no I/O, no clock, no global RNG. All randomness is ChaCha8, seeded from
 //! the scenario seed, with one independent stream per purpose and per robot; the same scenario
@@ -30,10 +32,13 @@
 //! ```
 //!
 //! Modules: [`world`] (landmarks, walls, generators), [`robot`] (motion, odometry noise,
-//! paths, controller), [`sensor`] (landmark sensor), [`scenario`] (TOML schema),
-//! [`simulation`] (the loop), [`scenarios`] (shipped files).
+//! paths, controller), [`sensor`] (landmark sensor), [`lidar`] (2D lidar), [`raycast`] (ray
+//! casting against walls), [`scenario`] (TOML schema), [`simulation`] (the loop),
+//! [`scenarios`] (shipped files).
 
 pub mod error;
+pub mod lidar;
+pub mod raycast;
 mod rng;
 pub mod robot;
 pub mod scenario;
@@ -43,6 +48,8 @@ pub mod simulation;
 pub mod world;
 
 pub use error::ScenarioError;
+pub use lidar::{Lidar, LidarConfig, LidarScan, LidarTruth, MountPose};
+pub use raycast::RayHit;
 pub use robot::{MotionConfig, OdometryNoise, PathFollower, PathSpec, StartPose, integrate_velocity};
 pub use scenario::{ResolvedRobot, RobotSpec, RobotsSpec, Scenario};
 pub use sensor::{DetectionTruth, IdMode, LandmarkSensor, Scan, SensorConfig};

@@ -13,6 +13,9 @@ pub(crate) enum Stream {
     Odometry = 2,
     /// Landmark sensor noise, detection and clutter of one robot.
     Sensor = 3,
+    /// Lidar range noise and dropouts of one robot. A stream of its own, so adding a lidar to
+    /// a scenario leaves every other number of the run unchanged.
+    Lidar = 4,
 }
 
 /// The SplitMix64 finalizer: a bijective, well-mixing map on `u64`.
@@ -56,6 +59,7 @@ mod tests {
         let a = stream_seed(7, Stream::Odometry, 0);
         assert_ne!(a, stream_seed(7, Stream::Odometry, 1));
         assert_ne!(a, stream_seed(7, Stream::Sensor, 0));
+        assert_ne!(stream_seed(7, Stream::Lidar, 0), stream_seed(7, Stream::Sensor, 0));
         assert_ne!(a, stream_seed(8, Stream::Odometry, 0));
         assert_eq!(a, stream_seed(7, Stream::Odometry, 0));
     }

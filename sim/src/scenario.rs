@@ -11,13 +11,15 @@
 //! | `duration_s` | simulated time [s]                                         | —       |
 //! | `[world]`    | [`WorldSpec`]: `area`, `landmarks` or `generator`, `walls` | —       |
 //! | `[robots]`   | [`RobotsSpec`]: `count` + `path`, or `[[robots.list]]`     | —       |
-//! | `[sensor]`   | [`SensorConfig`]                                           | —       |
+//! | `[sensor]`   | [`SensorConfig`]: the landmark sensor                      | —       |
+//! | `[lidar]`    | [`LidarConfig`]: a 2D lidar on every robot (optional)      | none    |
 //! | `[motion]`   | [`MotionConfig`]: speed limits and controller gains        | yes     |
 //! | `[odometry]` | [`OdometryNoise`]: Thrun `alpha` and floors                | yes     |
 //!
 //! Unknown fields are errors, so typos do not silently fall back to defaults.
 
 use crate::error::{ScenarioError, check_point, check_positive, invalid};
+use crate::lidar::LidarConfig;
 use crate::robot::{MotionConfig, OdometryNoise, PathSpec, StartPose, validate_waypoints};
 use crate::sensor::SensorConfig;
 use crate::world::{Rect, WorldSpec};
@@ -50,6 +52,9 @@ pub struct Scenario {
     pub robots: RobotsSpec,
     /// The landmark sensor every robot carries.
     pub sensor: SensorConfig,
+    /// The lidar every robot carries, if any (default none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lidar: Option<LidarConfig>,
     /// Speed limits and controller gains.
     #[serde(default)]
     pub motion: MotionConfig,
@@ -141,6 +146,9 @@ impl Scenario {
         self.world.validate()?;
         self.robots.validate()?;
         self.sensor.validate()?;
+        if let Some(lidar) = &self.lidar {
+            lidar.validate()?;
+        }
         self.motion.validate()?;
         self.odometry.validate()
     }

@@ -7,6 +7,9 @@
 //! | `fleet_4_200`  | 4      | 200       | clustered world, overlapping cell loops             |
 //! | `fleet_8_2000` | 8      | 2,000     | jittered 5 m grid over 250 × 200 m, cell loops      |
 //! | `corridor_3`   | 3      | ~120      | corridor loop with walls, staggered lanes           |
+//! | `office`       | 3      | ~100      | lidar; 20 rooms with doors around a corridor loop   |
+//! | `corridor_loop`| 2      | ~70       | lidar; long, self-similar rectangular corridor loop |
+//! | `warehouse`    | 3      | ~240      | lidar; 8 rows of shelving, loops around the blocks  |
 
 use crate::error::ScenarioError;
 use crate::scenario::Scenario;
@@ -18,6 +21,9 @@ pub const BUILTIN: &[(&str, &str)] = &[
     ("fleet_4_200", include_str!("../scenarios/fleet_4_200.toml")),
     ("fleet_8_2000", include_str!("../scenarios/fleet_8_2000.toml")),
     ("corridor_3", include_str!("../scenarios/corridor_3.toml")),
+    ("office", include_str!("../scenarios/office.toml")),
+    ("corridor_loop", include_str!("../scenarios/corridor_loop.toml")),
+    ("warehouse", include_str!("../scenarios/warehouse.toml")),
 ];
 
 /// Names of the shipped scenarios.

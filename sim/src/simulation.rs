@@ -6,11 +6,17 @@
 //! estimator consumes a [`RobotStep`] as `predict(measured_control, dt_s)` followed by
 //! `update(observations)`.
 //!
-//! Randomness: the world comes from stream `World` (or `world.seed`), and robot `i` owns two
-//! streams, odometry and sensor, derived from the seed and `i` alone, so adding a robot at the
-//! end of the list, or changing the sensor period, leaves the other noise untouched.
+//! On lidar steps (scenarios with a `[lidar]` section) the robot also scans its lidar from
+//! the same end pose: [`RobotStep::lidar`] holds the scan, [`RobotStep::lidar_truth`] the
+//! true sensor pose and noise-free ranges.
+//!
+//! Randomness: the world comes from stream `World` (or `world.seed`), and robot `i` owns three
+//! streams, odometry, landmark sensor and lidar, derived from the seed and `i` alone, so
+//! adding a robot at the end of the list, changing the sensor period, or adding, changing or
+//! removing the lidar leaves the other noise untouched.
 
 use crate::error::ScenarioError;
+use crate::lidar::{Lidar, LidarScan, LidarTruth};
 use crate::rng::{Stream, stream_rng};
 use crate::robot::{MotionConfig, OdometryNoise, PathFollower, integrate_velocity};
 use crate::scenario::Scenario;
@@ -42,6 +48,12 @@ pub struct RobotStep {
     pub target_waypoint: usize,
     /// Laps of the waypoint loop completed so far.
     pub laps_completed: u32,
+    /// The lidar scan taken at the end of the step: `Some` on lidar steps when the scenario
+    /// has a `[lidar]` section, `None` otherwise.
+    pub lidar: Option<LidarScan>,
+    /// The truth of `lidar` (true sensor pose, noise-free ranges): `Some` exactly when
+    /// `lidar` is.
+    pub lidar_truth: Option<LidarTruth>,
 }
 
 /// All robots' data for one step.
@@ -64,6 +76,7 @@ struct SimRobot {
     follower: PathFollower,
     odometry_rng: ChaCha8Rng,
     sensor_rng: ChaCha8Rng,
+    lidar_rng: ChaCha8Rng,
 }
 
 /// A running simulation of one scenario with one seed.
@@ -76,6 +89,7 @@ pub struct Simulation {
     steps_done: u64,
     world: World,
     sensor: LandmarkSensor,
+    lidar: Option<Lidar>,
     odometry: OdometryNoise,
     motion: MotionConfig,
     robots: Vec<SimRobot>,
@@ -88,6 +102,7 @@ impl Simulation {
         scenario.validate()?;
         let world = World::from_spec(&scenario.world, scenario.world.seed.unwrap_or(seed))?;
         let sensor = LandmarkSensor::new(&scenario.sensor)?;
+        let lidar = scenario.lidar.as_ref().map(Lidar::new).transpose()?;
         let robots = scenario
             .resolve_robots(&world.bounds())?
             .into_iter()
@@ -99,6 +114,7 @@ impl Simulation {
                 follower: PathFollower::new(r.waypoints, scenario.motion),
                 odometry_rng: stream_rng(seed, Stream::Odometry, i as u64),
                 sensor_rng: stream_rng(seed, Stream::Sensor, i as u64),
+                lidar_rng: stream_rng(seed, Stream::Lidar, i as u64),
             })
             .collect();
         Ok(Simulation {
@@ -109,6 +125,7 @@ impl Simulation {
             steps_done: 0,
             world,
             sensor,
+            lidar,
             odometry: scenario.odometry,
             motion: scenario.motion,
             robots,
@@ -123,6 +140,8 @@ impl Simulation {
         self.steps_done += 1;
         let step = self.steps_done;
         let scans = self.sensor.fires_at_step(step);
+        let t_s = step as f64 * self.dt_s;
+        let lidar = self.lidar.as_ref().filter(|l| l.fires_at_step(step));
         let (dt_s, world, sensor, odometry) = (self.dt_s, &self.world, &self.sensor, &self.odometry);
         let robots = self
             .robots
@@ -138,6 +157,13 @@ impl Simulation {
                 } else {
                     Default::default()
                 };
+                let (lidar, lidar_truth) = match lidar {
+                    Some(l) => {
+                        let (scan, truth) = l.scan(&r.true_pose, world, t_s, &mut r.lidar_rng);
+                        (Some(scan), Some(truth))
+                    }
+                    None => (None, None),
+                };
                 RobotStep {
                     robot_index,
                     true_pose: r.true_pose,
@@ -149,10 +175,12 @@ impl Simulation {
                     scanned: scans,
                     target_waypoint,
                     laps_completed: r.follower.laps_completed(),
+                    lidar,
+                    lidar_truth,
                 }
             })
             .collect();
-        Some(SimStep { step, t_s: step as f64 * dt_s, robots })
+        Some(SimStep { step, t_s, robots })
     }
 
     /// Scenario name.
@@ -193,6 +221,11 @@ impl Simulation {
     /// The landmark sensor every robot carries.
     pub fn sensor(&self) -> &LandmarkSensor {
         &self.sensor
+    }
+
+    /// The lidar every robot carries, if the scenario has one.
+    pub fn lidar(&self) -> Option<&Lidar> {
+        self.lidar.as_ref()
     }
 
     /// The odometry noise model.

@@ -6,7 +6,17 @@ use fleetmap_sim::{PathSpec, Scenario, Simulation, WorldGenerator, scenarios};
 #[test]
 fn the_expected_scenarios_are_shipped() {
     let names: Vec<_> = scenarios::names().collect();
-    for expected in ["single_20", "cluttered_50", "fleet_4_200", "fleet_8_2000", "corridor_3"] {
+    let expected_names = [
+        "single_20",
+        "cluttered_50",
+        "fleet_4_200",
+        "fleet_8_2000",
+        "corridor_3",
+        "office",
+        "corridor_loop",
+        "warehouse",
+    ];
+    for expected in expected_names {
         assert!(names.contains(&expected), "{expected} missing from {names:?}");
     }
 }

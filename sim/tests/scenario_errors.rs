@@ -209,6 +209,70 @@ fn generator_problems_are_reported() {
 }
 
 #[test]
+fn lidar_problems_name_their_field() {
+    let with_lidar = |lines: &str| format!("{MINIMAL}\n[lidar]\n{lines}\n");
+    let fine = Scenario::from_toml_str(&with_lidar("beams = 360\nmax_range_m = 20.0")).unwrap();
+    assert_eq!(fine.lidar.unwrap().beams, 360);
+    assert!(Scenario::from_toml_str(MINIMAL).unwrap().lidar.is_none());
+    invalid_field(&with_lidar("beams = 0\nmax_range_m = 20.0"), "lidar.beams");
+    invalid_field(&with_lidar("beams = 4000000000\nmax_range_m = 20.0"), "lidar.beams");
+    invalid_field(&with_lidar("beams = 360\nmax_range_m = -1.0"), "lidar.max_range_m");
+    invalid_field(&with_lidar("beams = 360\nmax_range_m = 20.0\nfov_deg = 400.0"), "lidar.fov_deg");
+    invalid_field(&with_lidar("beams = 360\nmax_range_m = 20.0\nangle_min_deg = nan"), "lidar.angle_min_deg");
+    invalid_field(&with_lidar("beams = 360\nmax_range_m = 20.0\nrange_std_m = -0.01"), "lidar.range_std_m");
+    invalid_field(
+        &with_lidar("beams = 360\nmax_range_m = 20.0\ndropout_probability = 2.0"),
+        "lidar.dropout_probability",
+    );
+    invalid_field(&with_lidar("beams = 360\nmax_range_m = 20.0\nperiod_steps = 0"), "lidar.period_steps");
+    invalid_field(
+        &with_lidar("beams = 360\nmax_range_m = 20.0\nrobot_from_sensor = { x_m = inf }"),
+        "lidar.robot_from_sensor",
+    );
+    // Missing, unknown and mistyped fields are parse errors with a line.
+    assert!(parse_error(&with_lidar("beams = 360")).contains("max_range_m"));
+    assert!(parse_error(&with_lidar("beams = 360\nmax_range_m = 20.0\nnoise = 0.1")).contains("noise"));
+    assert!(
+        parse_error(&with_lidar("beams = 360\nmax_range_m = 20.0\nrobot_from_sensor = { z_m = 1.0 }"))
+            .contains("z_m")
+    );
+    parse_error(&with_lidar("beams = -1\nmax_range_m = 20.0"));
+}
+
+#[test]
+fn indoor_generator_problems_name_their_field() {
+    let generated = |generator: &str| {
+        MINIMAL.replace(
+            "landmarks = [{ id = 1, x_m = 2.0, y_m = 0.0 }, { id = 2, x_m = 0.0, y_m = 3.0 }]",
+            &format!("area = {{ min_m = [0.0, 0.0], max_m = [40.0, 30.0] }}\ngenerator = {generator}"),
+        )
+    };
+    let rooms = "{ kind = \"rooms\", room_depth_m = 5.0, room_width_m = 5.0, corridor_width_m = 3.0 }";
+    let scenario = Scenario::from_toml_str(&generated(rooms)).unwrap();
+    let sim = Simulation::new(&scenario, 0).unwrap();
+    assert!(sim.world().landmarks().is_empty(), "no landmarks unless asked for");
+    invalid_field(
+        &generated(&rooms.replace("room_depth_m = 5.0", "room_depth_m = 14.0")),
+        "world.generator.corridor_width_m",
+    );
+    invalid_field(&generated(&rooms.replace("}", ", door_width_m = 0.0 }")), "world.generator.door_width_m");
+    invalid_field(
+        &generated(&rooms.replace("}", ", landmark_spacing_m = -3.0 }")),
+        "world.generator.landmark_spacing_m",
+    );
+    let aisles = "{ kind = \"aisles\", rows = 4, sections = 2, shelf_depth_m = 2.0, aisle_width_m = 3.0, end_aisle_m = 3.0 }";
+    let scenario = Scenario::from_toml_str(&generated(aisles)).unwrap();
+    assert_eq!(Simulation::new(&scenario, 0).unwrap().world().walls().len(), 4 + 4 * 4 * 2);
+    invalid_field(&generated(&aisles.replace("rows = 4", "rows = 7")), "world.generator.rows");
+    invalid_field(&generated(&aisles.replace("sections = 2", "sections = 0")), "world.generator.sections");
+    invalid_field(
+        &generated(&aisles.replace("end_aisle_m = 3.0", "end_aisle_m = 0.0")),
+        "world.generator.end_aisle_m",
+    );
+    parse_error(&generated(&aisles.replace("rows = 4", "rows = 4, doors = 2")));
+}
+
+#[test]
 fn paths_that_do_not_fit_are_reported_by_the_simulation() {
     let text = edit(
         "[[robots.list]]\nwaypoints = [[0.0, 0.0], [5.0, 0.0], [5.0, 5.0]]",
