@@ -6,6 +6,8 @@
 //! - [`geometry`]: SE(2) poses and transforms.
 //! - [`motion`], [`measurement`]: the models, with Jacobians checked against [`numdiff`].
 //! - [`estimator`]: the interface shared by every filter, and its input types.
+//! - [`grid`]: occupancy grid maps (log-odds tiles, ray casting, likelihood field);
+//!   [`scanmatch`]: correlative + Gauss-Newton scan matching against them.
 
 pub mod association;
 pub mod ekf;
@@ -13,10 +15,12 @@ pub mod error;
 pub mod estimator;
 pub mod fastslam;
 pub mod geometry;
+pub mod grid;
 pub mod measurement;
 pub mod metrics;
 pub mod motion;
 pub mod numdiff;
+pub mod scanmatch;
 pub mod seif;
 
 pub use error::SlamError;

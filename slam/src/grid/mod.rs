@@ -1,0 +1,346 @@
+//! Occupancy grid maps: log-odds cells in copy-on-write tiles, exact ray traversal, the
+//! inverse range-sensor model, and the likelihood field.
+//!
+//! # The estimate per cell
+//! Each cell is a binary Bayes filter over "occupied", kept in log-odds
+//! `l = log(p / (1 − p))`, so that a measurement update is an addition (Elfes and Moravec
+//! 1985/88; Probabilistic Robotics Table 9.1; the "Occupancy Grid Maps: Many Binary Bayes
+//! filters" slide of `../shared/seeds/000_*.txt`):
+//! `l_t = l_{t−1} + inverse_sensor_model(m_i, x_t, z_t) − l_0`, with the prior `l_0 = 0`
+//! (p = 0.5), so the last term vanishes. Values are clamped to `[log_odds_min, log_odds_max]`
+//! (OctoMap's clamping policy, Hornung et al., Autonomous Robots 2013; see [`GridConfig`]).
+//!
+//! # Storage
+//! The world is cut into square tiles of [`TILE_SIDE`]² cells, kept in a map keyed by tile
+//! coordinates that grows as the robot explores (nothing is allocated for unseen space).
+//! Each tile sits behind an [`Arc`]: cloning a grid copies one pointer per tile, and a write
+//! copies only the tile it changes, and only if no other grid still shares it
+//! ([`Arc::make_mut`]). A grid Rao-Blackwellized particle filter clones particle maps at
+//! every resampling; the particles then share every tile none of them has changed since.
+//!
+//! Tile side 32 (32 × 32 f32 = 4 KiB, one page; 1.6 m at 5 cm): a scan touches a region of
+//! tiles whose area is set by the sensor range, and a copy-on-write copies whole tiles, so
+//! smaller tiles copy less around thin features (a corridor seen end to end touches a strip
+//! of tiles, not a square) and give finer-grained change sets to publish. Smaller still
+//! (16², 1 KiB) would quadruple the map lookups per ray (one per tile crossed) and the
+//! per-tile bookkeeping for a gain only in the thinnest cases.
+//!
+//! The map is a `BTreeMap`, not a `HashMap`: iteration (and so everything derived from it,
+//! such as the list of changed tiles) is in a fixed order on every run and machine, and a
+//! scan update looks tiles up once per tile, not per cell, so the O(log n) lookup is not hot.
+//!
+//! # Versions
+//! The grid counts its writes: [`OccupancyGrid::revision`] is incremented by every mutating
+//! call, and every tile records the revision of the last call that changed one of its values
+//! ([`Tile::version`]). A tile touched by a scan whose values did not change (cells already
+//! at a clamp) keeps its version and is not copied, so a robot standing still in a mapped
+//! room republishes nothing. [`OccupancyGrid::tiles_changed_since`] lists the tiles changed
+//! after a given revision: a publisher keeps the revision it last published and sends those.
+
+pub(crate) mod distance;
+mod error;
+mod index;
+mod likelihood;
+mod raster;
+mod raycast;
+mod scan;
+mod sensor_model;
+mod tile;
+
+pub use distance::{LikelihoodField, NearestObstacleSearch, ObstacleDistance};
+pub use error::GridError;
+pub use index::{
+    CellIndex, CellRect, MAX_CELL_COORD, TILE_CELLS, TILE_SIDE, TileIndex, cell_center, cell_of_point,
+};
+pub use likelihood::{LikelihoodFieldModel, scan_log_likelihood};
+pub use raster::{MAX_RASTER_CELLS, Raster};
+pub use raycast::{CellRay, SUBCELLS_PER_CELL, SubcellPoint};
+pub use scan::{Reading, Scan};
+pub use sensor_model::{InverseSensorModel, ScanIntegration};
+pub use tile::Tile;
+
+use nalgebra::Vector2;
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+/// Resolution and clamping of a grid.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GridConfig {
+    /// Side of a cell [m]. Default 0.05 (the resolution at which Grisetti et al.'s grid RBPF
+    /// scan-matches, per the CSE-571 notes in `../shared/seeds/003_*.txt`).
+    pub resolution_m: f64,
+    /// Lower clamp of the log-odds. Default −2.0 (p ≈ 0.12).
+    pub log_odds_min: f32,
+    /// Upper clamp of the log-odds. Default 3.5 (p ≈ 0.97).
+    ///
+    /// The clamps (OctoMap's defaults) bound how much evidence a cell can accumulate, so that
+    /// the map can follow a changing world: with the default sensor model a saturated
+    /// obstacle is cleared by ⌈3.5 / 0.4⌉ = 9 misses, and saturated free space takes
+    /// ⌈2.0 / 0.85⌉ = 3 hits to turn occupied (p > 0.5) again — asymmetric on purpose, a new
+    /// obstacle should appear faster than an old one fades.
+    pub log_odds_max: f32,
+}
+
+impl Default for GridConfig {
+    fn default() -> Self {
+        Self { resolution_m: 0.05, log_odds_min: -2.0, log_odds_max: 3.5 }
+    }
+}
+
+impl GridConfig {
+    /// Checks `resolution_m > 0` and `log_odds_min < 0 < log_odds_max`, all finite.
+    pub fn validate(&self) -> Result<(), GridError> {
+        let invalid = |name, reason| Err(GridError::InvalidParameter { name, reason });
+        if !(self.resolution_m.is_finite() && self.resolution_m > 0.0) {
+            return invalid("resolution_m", format!("{} must be finite and > 0", self.resolution_m));
+        }
+        if !(self.log_odds_min.is_finite() && self.log_odds_min < 0.0) {
+            return invalid("log_odds_min", format!("{} must be finite and < 0", self.log_odds_min));
+        }
+        if !(self.log_odds_max.is_finite() && self.log_odds_max > 0.0) {
+            return invalid("log_odds_max", format!("{} must be finite and > 0", self.log_odds_max));
+        }
+        Ok(())
+    }
+}
+
+/// `p = 1 − 1 / (1 + e^l)`: the occupancy probability of a log-odds value.
+pub fn probability_from_log_odds(log_odds: f32) -> f32 {
+    1.0 - 1.0 / (1.0 + log_odds.exp())
+}
+
+/// `l = log(p / (1 − p))`: the log-odds of a probability in (0, 1).
+pub fn log_odds_from_probability(probability: f32) -> f32 {
+    (probability / (1.0 - probability)).ln()
+}
+
+/// A 2D occupancy grid in log-odds, stored in copy-on-write tiles. See the module docs.
+#[derive(Debug, Clone)]
+pub struct OccupancyGrid {
+    config: GridConfig,
+    tiles: BTreeMap<TileIndex, Arc<Tile>>,
+    revision: u32,
+}
+
+impl OccupancyGrid {
+    /// An empty grid (every cell at the prior, p = 0.5) at revision 0.
+    pub fn new(config: GridConfig) -> Result<Self, GridError> {
+        config.validate()?;
+        Ok(Self { config, tiles: BTreeMap::new(), revision: 0 })
+    }
+
+    /// The grid's resolution and clamps.
+    pub fn config(&self) -> &GridConfig {
+        &self.config
+    }
+
+    /// Side of a cell [m].
+    pub fn resolution_m(&self) -> f64 {
+        self.config.resolution_m
+    }
+
+    /// The number of mutating calls so far (0 for a new grid).
+    pub fn revision(&self) -> u32 {
+        self.revision
+    }
+
+    /// The cell holding `point_in_world`.
+    pub fn cell_of(&self, point_in_world: &Vector2<f64>) -> Result<CellIndex, GridError> {
+        cell_of_point(point_in_world, self.config.resolution_m).ok_or(GridError::OutOfBounds {
+            what: "point",
+            x_m: point_in_world.x,
+            y_m: point_in_world.y,
+        })
+    }
+
+    /// The centre of `cell` in the world frame [m].
+    pub fn cell_center(&self, cell: CellIndex) -> Vector2<f64> {
+        cell_center(cell, self.config.resolution_m)
+    }
+
+    /// The square of cells within `half_width_m` of `center_in_world` on each axis.
+    pub fn rect_around(
+        &self,
+        center_in_world: &Vector2<f64>,
+        half_width_m: f64,
+    ) -> Result<CellRect, GridError> {
+        if !(half_width_m.is_finite() && half_width_m >= 0.0) {
+            return Err(GridError::InvalidParameter {
+                name: "half_width_m",
+                reason: format!("{half_width_m} must be finite and >= 0"),
+            });
+        }
+        let half = Vector2::new(half_width_m, half_width_m);
+        let min = self.cell_of(&(center_in_world - half))?;
+        let max = self.cell_of(&(center_in_world + half))?;
+        Ok(CellRect { min, max })
+    }
+
+    /// Log-odds of `cell` (0, the prior, where nothing was observed).
+    pub fn log_odds(&self, cell: CellIndex) -> f32 {
+        self.tiles.get(&cell.tile()).map_or(0.0, |t| t.get(cell))
+    }
+
+    /// Occupancy probability of `cell` (0.5 where nothing was observed).
+    pub fn probability(&self, cell: CellIndex) -> f32 {
+        probability_from_log_odds(self.log_odds(cell))
+    }
+
+    /// The tile `index`, if anything in it was ever written.
+    pub fn tile(&self, index: TileIndex) -> Option<&Tile> {
+        self.tiles.get(&index).map(|t| &**t)
+    }
+
+    /// Every allocated tile, row by row.
+    pub fn tiles(&self) -> impl Iterator<Item = (TileIndex, &Tile)> {
+        self.tiles.iter().map(|(&i, t)| (i, &**t))
+    }
+
+    /// Number of allocated tiles.
+    pub fn tile_count(&self) -> usize {
+        self.tiles.len()
+    }
+
+    /// The tiles changed by a write after `revision` (`version > revision`), row by row.
+    /// `tiles_changed_since(0)` is every tile.
+    pub fn tiles_changed_since(&self, revision: u32) -> impl Iterator<Item = (TileIndex, &Tile)> {
+        self.tiles().filter(move |(_, t)| t.version > revision)
+    }
+
+    /// True when both grids hold the very same storage for tile `index` (neither has written
+    /// to it since one was cloned from the other), or neither has the tile.
+    pub fn shares_tile_with(&self, other: &OccupancyGrid, index: TileIndex) -> bool {
+        match (self.tiles.get(&index), other.tiles.get(&index)) {
+            (Some(a), Some(b)) => Arc::ptr_eq(a, b),
+            (None, None) => true,
+            _ => false,
+        }
+    }
+
+    /// Adds each `(cell, Δl)` to the cell's log-odds, clamping after each addition; one
+    /// revision for the whole call. Returns the new revision.
+    pub fn add_log_odds(&mut self, updates: &[(CellIndex, f32)]) -> Result<u32, GridError> {
+        for &(cell, delta) in updates {
+            if !delta.is_finite() {
+                return Err(GridError::InvalidParameter {
+                    name: "log-odds delta",
+                    reason: format!("{delta} at {cell:?}"),
+                });
+            }
+            if i64::from(cell.x).abs() >= MAX_CELL_COORD || i64::from(cell.y).abs() >= MAX_CELL_COORD {
+                return Err(GridError::OutOfBounds {
+                    what: "cell",
+                    x_m: f64::from(cell.x) * self.config.resolution_m,
+                    y_m: f64::from(cell.y) * self.config.resolution_m,
+                });
+            }
+        }
+        let revision = self.next_revision()?;
+        let (l_min, l_max) = (self.config.log_odds_min, self.config.log_odds_max);
+        for &(cell, delta) in updates {
+            let old = self.log_odds(cell);
+            let new = (old + delta).clamp(l_min, l_max);
+            if new != old {
+                let arc =
+                    self.tiles.entry(cell.tile()).or_insert_with(|| Arc::new(Tile::unobserved(revision)));
+                let tile = Arc::make_mut(arc);
+                tile.version = revision;
+                tile.log_odds[cell.index_in_tile()] = new;
+            }
+        }
+        self.revision = revision;
+        Ok(revision)
+    }
+
+    /// The log-odds of every cell of `rect` (0 where unobserved), read tile by tile.
+    pub fn log_odds_raster(&self, rect: CellRect) -> Result<Raster<f32>, GridError> {
+        self.raster_of(rect, "log-odds raster", |l| l)
+    }
+
+    /// Whether each cell of `rect` has log-odds `> occupied_log_odds` (unobserved cells have 0).
+    pub fn occupancy_raster(
+        &self,
+        rect: CellRect,
+        occupied_log_odds: f32,
+    ) -> Result<Raster<bool>, GridError> {
+        self.raster_of(rect, "occupancy raster", |l| l > occupied_log_odds)
+    }
+
+    /// `f(log-odds)` for every cell of `rect`, read tile by tile.
+    fn raster_of<T: Copy>(
+        &self,
+        rect: CellRect,
+        what: &'static str,
+        f: impl Fn(f32) -> T,
+    ) -> Result<Raster<T>, GridError> {
+        let mut raster = Raster::filled(rect, f(0.0)).ok_or(GridError::RegionTooLarge {
+            what,
+            width: rect.width(),
+            height: rect.height(),
+            max: MAX_RASTER_CELLS,
+        })?;
+        for tile_index in rect.tiles() {
+            let Some(tile) = self.tiles.get(&tile_index) else { continue };
+            let part = tile_index.rect().intersection(&rect).expect("rect.tiles() overlap rect");
+            let run = part.width();
+            for y in part.min.y..=part.max.y {
+                let from = CellIndex::new(part.min.x, y);
+                let src = &tile.log_odds[from.index_in_tile()..][..run];
+                let dst = &mut raster.values_mut()[rect.index_of_unchecked(from)..][..run];
+                for (d, &l) in dst.iter_mut().zip(src) {
+                    *d = f(l);
+                }
+            }
+        }
+        Ok(raster)
+    }
+
+    /// The revision the next write will carry, or an error before anything is written.
+    fn next_revision(&self) -> Result<u32, GridError> {
+        self.revision.checked_add(1).ok_or(GridError::RevisionExhausted(self.revision))
+    }
+
+    /// Adds `delta_by_mark[mark]` to every cell of `marks.rect()` whose mark is non-zero,
+    /// clamped, tile by tile. A tile is created, copied (if shared) and stamped with
+    /// `revision` only when one of its values actually changes. Returns the tiles changed.
+    fn apply_marks(&mut self, marks: &Raster<u8>, delta_by_mark: &[f32], revision: u32) -> usize {
+        let rect = marks.rect();
+        let (l_min, l_max) = (self.config.log_odds_min, self.config.log_odds_max);
+        let update = |old: f32, mark: u8| (old + delta_by_mark[usize::from(mark)]).clamp(l_min, l_max);
+        let mut tiles_changed = 0;
+        for tile_index in rect.tiles() {
+            let part = tile_index.rect().intersection(&rect).expect("rect.tiles() overlap rect");
+            let run = part.width();
+            let rows = || {
+                (part.min.y..=part.max.y).map(move |y| {
+                    let from = CellIndex::new(part.min.x, y);
+                    (from.index_in_tile(), rect.index_of_unchecked(from))
+                })
+            };
+            // A read-only pass first, so that an unchanged tile is neither created nor copied.
+            let existing = self.tiles.get(&tile_index);
+            let changes = rows().any(|(src, dst)| {
+                marks.values()[dst..dst + run].iter().enumerate().any(|(k, &mark)| {
+                    let old = existing.map_or(0.0, |t| t.log_odds[src + k]);
+                    mark != 0 && update(old, mark) != old
+                })
+            });
+            if !changes {
+                continue;
+            }
+            let arc = self.tiles.entry(tile_index).or_insert_with(|| Arc::new(Tile::unobserved(revision)));
+            let tile = Arc::make_mut(arc);
+            tile.version = revision;
+            for (src, dst) in rows() {
+                let cells = &mut tile.log_odds[src..src + run];
+                for (cell, &mark) in cells.iter_mut().zip(&marks.values()[dst..dst + run]) {
+                    if mark != 0 {
+                        *cell = update(*cell, mark);
+                    }
+                }
+            }
+            tiles_changed += 1;
+        }
+        tiles_changed
+    }
+}

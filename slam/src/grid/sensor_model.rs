@@ -1,0 +1,191 @@
+//! The inverse range-sensor model and scan integration.
+//!
+//! Probabilistic Robotics Table 9.2 (`inverse_range_sensor_model`) assigns each cell in the
+//! perceptual field, through the beam nearest to it in bearing, `l_occ` if it lies within
+//! the obstacle depth `α/2` of the measured range, `l_free` if it lies closer, and the prior
+//! `l_0` otherwise (beyond the reading, or outside the beam); a reading of `z_max` marks
+//! nothing occupied. This module computes the same assignment by casting each beam through
+//! the grid ([`CellRay`]) instead of visiting every cell of the field:
+//!
+//! - the cell holding a hit's end point gets `l_occ` (the obstacle depth `α` is one cell);
+//! - every other cell the beam passes through, from the sensor's cell on, gets `l_free`;
+//! - a reading with no return frees the cells up to `range_max_m` and marks nothing occupied
+//!   (the book's `r ≤ z_k` case with `z_k = z_max`);
+//! - with `usable_range_m` set, a hit beyond it is treated as a no-return clipped at the usable
+//!   range (long readings are the least accurate, and a small angular error sweeps a wide arc
+//!   there), and no-return beams clear only up to it;
+//! - as in Table 9.2, where each cell is updated once per scan, a cell crossed by several
+//!   beams of one scan is updated once, and a cell that is some beam's hit is updated as
+//!   occupied only (the beam nearest in bearing to a cell that holds an end point is almost
+//!   always the beam that ended there; giving hits priority also keeps thin walls seen at
+//!   grazing angles from being erased by their neighbours' rays).
+//!
+//! The once-per-scan marks live in a byte raster over the scan's footprint, filled before
+//! the grid is touched; the grid is then updated tile by tile (one map lookup and at most one
+//! copy per tile).
+
+use super::error::GridError;
+use super::index::{CellIndex, CellRect};
+use super::raster::{MAX_RASTER_CELLS, Raster};
+use super::raycast::{CellRay, SubcellPoint};
+use super::scan::{Reading, Scan};
+use super::{OccupancyGrid, log_odds_from_probability};
+use crate::geometry::Pose2;
+use nalgebra::Vector2;
+
+const UNMARKED: u8 = 0;
+const FREE: u8 = 1;
+const OCCUPIED: u8 = 2;
+
+/// Log-odds increments of one reading (Probabilistic Robotics Table 9.2's `l_occ`, `l_free`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InverseSensorModel {
+    /// Added to the cell of a hit. Default `log(0.7 / 0.3)` ≈ 0.85.
+    pub log_odds_occupied: f32,
+    /// Added to each cell a beam passes through. Default `log(0.4 / 0.6)` ≈ −0.41.
+    ///
+    /// The defaults (p = 0.7 on a hit, 0.4 on a miss: OctoMap's laser defaults) make a hit
+    /// count for about twice a miss: a cell passed by many beams of a wall seen at a grazing
+    /// angle, and hit by some, stays occupied.
+    pub log_odds_free: f32,
+    /// Readings beyond this are treated as "no return" at this range [m]; `None` uses every
+    /// reading up to the scan's `range_max_m`.
+    pub usable_range_m: Option<f64>,
+}
+
+impl Default for InverseSensorModel {
+    fn default() -> Self {
+        Self {
+            log_odds_occupied: log_odds_from_probability(0.7),
+            log_odds_free: log_odds_from_probability(0.4),
+            usable_range_m: None,
+        }
+    }
+}
+
+impl InverseSensorModel {
+    /// Checks `log_odds_occupied > 0 > log_odds_free` (finite) and `usable_range_m > 0`.
+    pub fn validate(&self) -> Result<(), GridError> {
+        let invalid = |name, reason| Err(GridError::InvalidParameter { name, reason });
+        if !(self.log_odds_occupied.is_finite() && self.log_odds_occupied > 0.0) {
+            return invalid(
+                "log_odds_occupied",
+                format!("{} must be finite and > 0", self.log_odds_occupied),
+            );
+        }
+        if !(self.log_odds_free.is_finite() && self.log_odds_free < 0.0) {
+            return invalid("log_odds_free", format!("{} must be finite and < 0", self.log_odds_free));
+        }
+        if let Some(r) = self.usable_range_m
+            && !(r.is_finite() && r > 0.0)
+        {
+            return invalid("usable_range_m", format!("{r} must be finite and > 0"));
+        }
+        Ok(())
+    }
+}
+
+/// What one [`OccupancyGrid::integrate_scan`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ScanIntegration {
+    /// The grid revision of this update.
+    pub revision: u32,
+    /// Beams that marked an obstacle.
+    pub hits: usize,
+    /// Beams that only cleared space (no return, or a hit beyond the usable range).
+    pub misses: usize,
+    /// Beams skipped as invalid.
+    pub skipped: usize,
+    /// Cells marked free or occupied (each at most once).
+    pub cells_marked: usize,
+    /// Tiles whose values changed.
+    pub tiles_changed: usize,
+}
+
+impl OccupancyGrid {
+    /// Integrates one scan taken at `world_from_sensor` (Probabilistic Robotics Table 9.1 with
+    /// the ray-cast form of Table 9.2 described in the module docs). One revision.
+    pub fn integrate_scan(
+        &mut self,
+        model: &InverseSensorModel,
+        world_from_sensor: &Pose2,
+        scan: &Scan,
+    ) -> Result<ScanIntegration, GridError> {
+        model.validate()?;
+        scan.validate()?;
+        let resolution = self.config.resolution_m;
+        let out_of_bounds = |what, p: Vector2<f64>| GridError::OutOfBounds { what, x_m: p.x, y_m: p.y };
+        let origin_m = world_from_sensor.translation();
+        if !world_from_sensor.theta.is_finite() {
+            return Err(out_of_bounds("world_from_sensor (theta not finite)", origin_m));
+        }
+        let origin = SubcellPoint::from_world(&origin_m, resolution)
+            .ok_or_else(|| out_of_bounds("world_from_sensor", origin_m))?;
+        let usable_m = model.usable_range_m.unwrap_or(f64::INFINITY);
+
+        // Each valid beam as (end point, ends in a hit).
+        let mut beams = Vec::with_capacity(scan.ranges_m.len());
+        let mut skipped = 0;
+        for (angle, reading) in scan.beams() {
+            let (reach_m, hit) = match reading {
+                Reading::Hit(r) if r <= usable_m => (r, true),
+                Reading::Hit(_) => (usable_m, false),
+                Reading::NoReturn => (scan.range_max_m.min(usable_m), false),
+                Reading::Invalid => {
+                    skipped += 1;
+                    continue;
+                }
+            };
+            let (s, c) = (world_from_sensor.theta + angle).sin_cos();
+            let end_m = origin_m + Vector2::new(c, s) * reach_m;
+            let end = SubcellPoint::from_world(&end_m, resolution)
+                .ok_or_else(|| out_of_bounds("beam end point", end_m))?;
+            beams.push((end, hit));
+        }
+        let revision = self.next_revision()?;
+
+        let footprint = beams
+            .iter()
+            .fold(CellRect::spanning(origin.cell(), origin.cell()), |r, (end, _)| r.including(end.cell()));
+        let mut marks = Raster::filled(footprint, UNMARKED).ok_or(GridError::RegionTooLarge {
+            what: "scan footprint",
+            width: footprint.width(),
+            height: footprint.height(),
+            max: MAX_RASTER_CELLS,
+        })?;
+        let (min, width) = (footprint.min, footprint.width());
+        let local = |cell: CellIndex| (cell.y - min.y) as usize * width + (cell.x - min.x) as usize;
+
+        // Hits first, so that no ray of this scan frees a cell another beam ended in.
+        let values = marks.values_mut();
+        for (end, _) in beams.iter().filter(|(_, hit)| *hit) {
+            values[local(end.cell())] = OCCUPIED;
+        }
+        for &(end, hit) in &beams {
+            let end_cell = end.cell();
+            for cell in CellRay::new(origin, end) {
+                if hit && cell == end_cell {
+                    break;
+                }
+                let mark = &mut values[local(cell)];
+                if *mark == UNMARKED {
+                    *mark = FREE;
+                }
+            }
+        }
+        let cells_marked = values.iter().filter(|&&m| m != UNMARKED).count();
+        let hits = beams.iter().filter(|(_, hit)| *hit).count();
+
+        let delta_by_mark = [0.0, model.log_odds_free, model.log_odds_occupied];
+        let tiles_changed = self.apply_marks(&marks, &delta_by_mark, revision);
+        self.revision = revision;
+        Ok(ScanIntegration {
+            revision,
+            hits,
+            misses: beams.len() - hits,
+            skipped,
+            cells_marked,
+            tiles_changed,
+        })
+    }
+}

@@ -1,0 +1,290 @@
+//! Correlative search over a lattice of poses by branch and bound (Olson 2009's
+//! multi-resolution search, in the depth-first form of Hess et al. 2016), and Olson's
+//! covariance of the lattice's score distribution.
+//!
+//! The lattice is every rotation `θ_prior + k·δθ` (`|k| ≤ K`) and, per rotation, every whole
+//! cell translation `(dx, dy)` with `|dx|, |dy| ≤ W`. A pose's score is the sum of level-0
+//! lookups at the cells of its end points. Because the translations are whole cells, the
+//! scan is rotated once per angle and each point's cell is computed once: the cell under
+//! translation `(dx, dy)` is that cell plus `(dx, dy)`.
+//!
+//! A node of the search at height `h` stands for the `2^h × 2^h` translations starting at its
+//! `(dx, dy)` for one rotation; its score on pooled level `h` bounds theirs from above. The
+//! nodes at the top height are scored and sorted, then expanded best first, depth first, into
+//! four children each; a node whose bound does not exceed the best leaf found so far (initially
+//! the acceptance threshold) is pruned together with every later node of its sorted list.
+//! The result is the lattice optimum itself, not an approximation.
+
+use super::lookup::LookupPyramid;
+
+/// The scan's end points per rotation, as row-major positions in the lookup table at zero
+/// translation. The table's margins keep every translated point inside its row.
+#[derive(Debug, Clone)]
+pub(crate) struct Rotations {
+    /// Cells per row of the table.
+    pub width: usize,
+    /// Per rotation, one table position per end point.
+    pub cells: Vec<Vec<usize>>,
+}
+
+impl Rotations {
+    fn len(&self) -> usize {
+        self.cells.len()
+    }
+
+    /// Sum of `table` over rotation `angle`'s points translated by `(dx, dy)` cells.
+    fn sum(&self, table: &[f32], angle: usize, dx: i32, dy: i32) -> f32 {
+        let offset = dy as isize * self.width as isize + dx as isize;
+        self.cells[angle]
+            .iter()
+            .map(|&i| table.get(i.wrapping_add_signed(offset)).copied().unwrap_or(0.0))
+            .sum()
+    }
+}
+
+/// A lattice pose (height 0) or a block of them (height > 0) with its (bound on the) score.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Candidate {
+    /// Index into the rotations.
+    pub angle: usize,
+    /// Translation [cells].
+    pub dx: i32,
+    /// Translation [cells].
+    pub dy: i32,
+    /// Sum of lookups over the points.
+    pub score: f32,
+}
+
+/// The lattice optimum with score above `min_total`, if any, and the number of nodes scored.
+pub(crate) fn branch_and_bound(
+    pyramid: &LookupPyramid,
+    rotations: &Rotations,
+    window_cells: i32,
+    depth: u32,
+    min_total: f32,
+) -> (Option<Candidate>, usize) {
+    let block = 1i32 << depth;
+    let mut top = Vec::new();
+    for angle in 0..rotations.len() {
+        for dy in (-window_cells..=window_cells).step_by(block as usize) {
+            for dx in (-window_cells..=window_cells).step_by(block as usize) {
+                top.push(scored(pyramid, rotations, depth, angle, dx, dy));
+            }
+        }
+    }
+    let mut search = Search { pyramid, rotations, window_cells, scored: top.len() };
+    sort_best_first(&mut top);
+    let best = search.descend(&top, depth, min_total);
+    (best, search.scored)
+}
+
+/// Olson's covariance of the lattice: the moments of the distribution
+/// `p(i, j, k) ∝ exp(Σ_points ln S)` (the table's log-likelihood) over the lattice poses around
+/// `best`, with offsets `(dx·r, dy·r, (k − k_best)·δθ)` from it (Olson 2009:
+/// `Σ = K/s − u uᵀ/s²`, `K = Σ x xᵀ p`, `u = Σ x p`, `s = Σ p`).
+///
+/// The sum runs over a box of lattice poses grown from the 3 × 3 × 3 around `best`: a face of
+/// the box moves outwards while some pose on it has a weight above 10⁻⁶ of the largest seen,
+/// up to the window. Where the scan constrains the pose the box stays a few cells wide; along a
+/// direction it does not (a corridor's axis) it spans the window. Returns the covariance and
+/// the poses scored.
+pub(crate) fn lattice_covariance(
+    pyramid: &LookupPyramid,
+    rotations: &Rotations,
+    window_cells: i32,
+    best: &Candidate,
+    resolution_m: f64,
+    angular_step_rad: f64,
+) -> (nalgebra::Matrix3<f64>, usize) {
+    use nalgebra::{Matrix3, Vector3};
+    // ln(10⁻⁶): weights below this fraction of the peak are neglected.
+    const CUTOFF: f32 = 13.8;
+    let side = (2 * window_cells + 1) as usize;
+    let top = [window_cells, window_cells, rotations.len() as i32 - 1];
+    let bottom = [-window_cells, -window_cells, 0];
+    let centre = [best.dx, best.dy, best.angle as i32];
+    let index = |p: [i32; 3]| {
+        (p[2] as usize * side + (p[1] + window_cells) as usize) * side + (p[0] + window_cells) as usize
+    };
+    let mut log_weight = vec![f32::NAN; side * side * rotations.len()];
+    let mut lo: [i32; 3] = std::array::from_fn(|a| (centre[a] - 1).max(bottom[a]));
+    let mut hi: [i32; 3] = std::array::from_fn(|a| (centre[a] + 1).min(top[a]));
+    let mut scored = 0;
+    let mut peak = f32::NEG_INFINITY;
+    loop {
+        for k in lo[2]..=hi[2] {
+            for dy in lo[1]..=hi[1] {
+                for dx in lo[0]..=hi[0] {
+                    let slot = &mut log_weight[index([dx, dy, k])];
+                    if slot.is_nan() {
+                        let offset = dy as isize * rotations.width as isize + dx as isize;
+                        *slot = rotations.cells[k as usize]
+                            .iter()
+                            .map(|&i| pyramid.log_kernel_at(i.wrapping_add_signed(offset)))
+                            .sum();
+                        peak = peak.max(*slot);
+                        scored += 1;
+                    }
+                }
+            }
+        }
+        let mut grew = false;
+        for axis in 0..3 {
+            for (face, outward) in [(lo[axis], -1), (hi[axis], 1)] {
+                if face == if outward < 0 { bottom[axis] } else { top[axis] } {
+                    continue;
+                }
+                let (mut flo, mut fhi) = (lo, hi);
+                flo[axis] = face;
+                fhi[axis] = face;
+                let face_max = (flo[2]..=fhi[2])
+                    .flat_map(|k| {
+                        (flo[1]..=fhi[1]).flat_map(move |dy| (flo[0]..=fhi[0]).map(move |dx| [dx, dy, k]))
+                    })
+                    .map(|p| log_weight[index(p)])
+                    .fold(f32::NEG_INFINITY, f32::max);
+                if face_max > peak - CUTOFF {
+                    if outward < 0 {
+                        lo[axis] -= 1;
+                    } else {
+                        hi[axis] += 1;
+                    }
+                    grew = true;
+                }
+            }
+        }
+        if !grew {
+            break;
+        }
+    }
+    let (mut s, mut u, mut k2) = (0.0, Vector3::zeros(), Matrix3::zeros());
+    for k in lo[2]..=hi[2] {
+        for dy in lo[1]..=hi[1] {
+            for dx in lo[0]..=hi[0] {
+                let p = f64::from(log_weight[index([dx, dy, k])] - peak).exp();
+                let x = Vector3::new(
+                    f64::from(dx - best.dx) * resolution_m,
+                    f64::from(dy - best.dy) * resolution_m,
+                    f64::from(k - centre[2]) * angular_step_rad,
+                );
+                s += p;
+                u += x * p;
+                k2 += x * x.transpose() * p;
+            }
+        }
+    }
+    (k2 / s - u * u.transpose() / (s * s), scored)
+}
+
+/// Every lattice pose scored on level 0: the reference `branch_and_bound` must agree with.
+#[cfg(test)]
+pub(crate) fn exhaustive(pyramid: &LookupPyramid, rotations: &Rotations, window_cells: i32) -> Candidate {
+    let mut best: Option<Candidate> = None;
+    for angle in 0..rotations.len() {
+        for dy in -window_cells..=window_cells {
+            for dx in -window_cells..=window_cells {
+                let c = scored(pyramid, rotations, 0, angle, dx, dy);
+                if best.is_none_or(|b| c.score > b.score) {
+                    best = Some(c);
+                }
+            }
+        }
+    }
+    best.expect("at least one lattice pose")
+}
+
+struct Search<'a> {
+    pyramid: &'a LookupPyramid,
+    rotations: &'a Rotations,
+    window_cells: i32,
+    scored: usize,
+}
+
+impl Search<'_> {
+    /// The best leaf below `candidates` (sorted best first, all at `height`) scoring above
+    /// `bound`.
+    fn descend(&mut self, candidates: &[Candidate], height: u32, mut bound: f32) -> Option<Candidate> {
+        if height == 0 {
+            return candidates.first().filter(|c| c.score > bound).copied();
+        }
+        let half = 1i32 << (height - 1);
+        let mut best = None;
+        for parent in candidates {
+            if parent.score <= bound {
+                // Sorted: no later candidate can do better either.
+                break;
+            }
+            let mut children = Vec::with_capacity(4);
+            for (ox, oy) in [(0, 0), (half, 0), (0, half), (half, half)] {
+                let (dx, dy) = (parent.dx + ox, parent.dy + oy);
+                if dx <= self.window_cells && dy <= self.window_cells {
+                    children.push(scored(self.pyramid, self.rotations, height - 1, parent.angle, dx, dy));
+                }
+            }
+            self.scored += children.len();
+            sort_best_first(&mut children);
+            if let Some(found) = self.descend(&children, height - 1, bound) {
+                bound = found.score;
+                best = Some(found);
+            }
+        }
+        best
+    }
+}
+
+fn scored(
+    pyramid: &LookupPyramid,
+    rotations: &Rotations,
+    height: u32,
+    angle: usize,
+    dx: i32,
+    dy: i32,
+) -> Candidate {
+    Candidate { angle, dx, dy, score: rotations.sum(pyramid.level(height).values(), angle, dx, dy) }
+}
+
+/// Descending by score; stable, so ties keep the generation order (deterministic).
+fn sort_best_first(candidates: &mut [Candidate]) {
+    candidates.sort_by(|a, b| b.score.total_cmp(&a.score));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::{CellIndex, CellRect, GridConfig, OccupancyGrid};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn branch_and_bound_finds_the_exhaustive_optimum() {
+        for seed in 0..12 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut grid = OccupancyGrid::new(GridConfig::default()).unwrap();
+            let obstacles: Vec<_> = (0..rng.random_range(5..60))
+                .map(|_| (CellIndex::new(rng.random_range(-40..40), rng.random_range(-40..40)), 1.0))
+                .collect();
+            grid.add_log_odds(&obstacles).unwrap();
+            let rect = CellRect::spanning(CellIndex::new(-60, -60), CellIndex::new(60, 60));
+            let depth = rng.random_range(1..5);
+            let pyramid = LookupPyramid::build(&grid, rect, 0.05, 0.0, depth).unwrap();
+            // Points 30 cells or more from the table's edges: room for the window (≤ 11) and
+            // the largest block (16), as `match_scan` leaves.
+            let width = rect.width();
+            let cells = (0..rng.random_range(1..4))
+                .map(|_| {
+                    (0..rng.random_range(3..30))
+                        .map(|_| rng.random_range(30..90) * width + rng.random_range(30..90))
+                        .collect()
+                })
+                .collect();
+            let rotations = Rotations { width, cells };
+            let window = rng.random_range(0..12);
+            let reference = exhaustive(&pyramid, &rotations, window);
+            let found =
+                branch_and_bound(&pyramid, &rotations, window, depth, 0.0).0.expect("scores exceed 0");
+            assert_eq!(found.score, reference.score, "seed {seed}: {found:?} vs {reference:?}");
+            // A threshold above the optimum finds nothing.
+            assert_eq!(branch_and_bound(&pyramid, &rotations, window, depth, reference.score).0, None);
+        }
+    }
+}

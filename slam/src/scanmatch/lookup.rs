@@ -1,0 +1,142 @@
+//! The smoothed lookup table of correlative matching and its max-pooled levels.
+//!
+//! Olson ("Real-time correlative scan matching", ICRA 2009) rasterizes a kernel around
+//! every map point into a lookup table, keeping the maximum where kernels overlap, so that a
+//! pose's score is a sum of table lookups at the scan's end points. With a kernel that decreases
+//! with distance, the maximum over points is the kernel of the *nearest* point, so the table
+//! is `exp(−d² / 2σ²)` of the distance transform (computed exactly, and capped at 3σ, where
+//! the kernel is 0.011). Its logarithm `−d² / 2σ²` is Olson's per-point log-likelihood, kept
+//! for the covariance.
+//!
+//! Level `h` holds, at each cell, the maximum of level 0 over the `2^h × 2^h` block of cells
+//! starting there (Olson's low-resolution table, in the sliding "precomputed grids" form of
+//! Hess et al., "Real-Time Loop Closure in 2D LIDAR SLAM", ICRA 2016): a pose's score on level `h`
+//! bounds from above the level-0 score of every pose whose translation lies in that block.
+//! Cells beyond the table read as 0, which is below every kernel value, so the bound holds
+//! at the edges too.
+
+use crate::grid::distance::squared_distances_in_cells;
+use crate::grid::{CellRect, GridError, OccupancyGrid, Raster};
+
+/// The kernel is capped at this many σ (where it is e^−4.5 ≈ 0.011).
+const KERNEL_CAP_SIGMAS: f64 = 3.0;
+/// `ln` of the kernel at the cap, which is also what a point beyond the table scores.
+pub(crate) const LOG_KERNEL_FLOOR: f32 = -(KERNEL_CAP_SIGMAS * KERNEL_CAP_SIGMAS / 2.0) as f32;
+
+/// The kernel table (level 0), its max-pooled levels `1..=depth`, and the squared distances
+/// it was made from.
+#[derive(Debug, Clone)]
+pub(crate) struct LookupPyramid {
+    levels: Vec<Raster<f32>>,
+    /// Squared distance to the nearest obstacle [cells²], capped.
+    squared_cells: Raster<f32>,
+    /// `r² / 2σ²`: `ln S = −d²[cells²] · this`.
+    log_kernel_per_cell_sq: f64,
+}
+
+impl LookupPyramid {
+    /// The table over `rect` of `grid` with Gaussian kernel std `kernel_sigma_m`, and `depth`
+    /// pooled levels.
+    pub(crate) fn build(
+        grid: &OccupancyGrid,
+        rect: CellRect,
+        kernel_sigma_m: f64,
+        occupied_log_odds: f32,
+        depth: u32,
+    ) -> Result<Self, GridError> {
+        let (squared_cells, cap_sq) =
+            squared_distances_in_cells(grid, rect, KERNEL_CAP_SIGMAS * kernel_sigma_m, occupied_log_odds)?;
+        let per_cell_sq = grid.resolution_m().powi(2) / (2.0 * kernel_sigma_m * kernel_sigma_m);
+        // Below the cap the transform's values are whole numbers of cells², so the kernel is a
+        // table of ⌊cap⌋ + 1 values instead of one `exp` per cell.
+        let kernel_of_integer: Vec<f32> =
+            (0..=cap_sq as usize).map(|d2| (-(d2 as f64) * per_cell_sq).exp() as f32).collect();
+        let capped = (-cap_sq * per_cell_sq).exp() as f32;
+        let base = squared_cells
+            .map(|d2| if f64::from(d2) < cap_sq { kernel_of_integer[d2 as usize] } else { capped });
+        let mut levels = vec![base];
+        for h in 1..=depth {
+            let next = max_pool(levels.last().expect("level 0 exists"), 1 << (h - 1));
+            levels.push(next);
+        }
+        Ok(Self { levels, squared_cells, log_kernel_per_cell_sq: per_cell_sq })
+    }
+
+    /// Level `h` (0 = the kernel table itself).
+    pub(crate) fn level(&self, h: u32) -> &Raster<f32> {
+        &self.levels[h as usize]
+    }
+
+    /// `ln` of level 0 at row-major position `index`: the per-point log-likelihood `−d² / 2σ²`
+    /// (d capped at 3σ); [`LOG_KERNEL_FLOOR`] beyond the table.
+    pub(crate) fn log_kernel_at(&self, index: usize) -> f32 {
+        self.squared_cells
+            .values()
+            .get(index)
+            .map_or(LOG_KERNEL_FLOOR, |&d2| (-f64::from(d2) * self.log_kernel_per_cell_sq) as f32)
+    }
+}
+
+/// `out(x, y) = max over {0, shift}² of input(x + i, y + j)`: doubles the pooled block side.
+fn max_pool(input: &Raster<f32>, shift: usize) -> Raster<f32> {
+    let rect = input.rect();
+    let (w, h) = (rect.width(), rect.height());
+    let mut out = input.clone();
+    let values = out.values_mut();
+    for (out_row, in_row) in values.chunks_exact_mut(w).zip(input.values().chunks_exact(w)) {
+        for x in 0..w.saturating_sub(shift) {
+            out_row[x] = in_row[x].max(in_row[x + shift]);
+        }
+    }
+    // In place: row y reads row y + shift, which this increasing sweep has not written yet.
+    for y in 0..h.saturating_sub(shift) {
+        let (head, tail) = values.split_at_mut((y + shift) * w);
+        for (o, &below) in head[y * w..][..w].iter_mut().zip(&tail[..w]) {
+            *o = o.max(below);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::{CellIndex, GridConfig};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn pooled_levels_are_block_maxima_of_level_zero() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut grid = OccupancyGrid::new(GridConfig::default()).unwrap();
+        let updates: Vec<_> = (0..40)
+            .map(|_| (CellIndex::new(rng.random_range(-30..30), rng.random_range(-20..25)), 1.0))
+            .collect();
+        grid.add_log_odds(&updates).unwrap();
+        let rect = CellRect::spanning(CellIndex::new(-33, -21), CellIndex::new(30, 27));
+        let pyramid = LookupPyramid::build(&grid, rect, 0.05, 0.0, 4).unwrap();
+        let base = pyramid.level(0);
+        for h in 0..=4u32 {
+            let block = 1i32 << h;
+            for cell in rect.cells() {
+                let expected = (0..block)
+                    .flat_map(|j| (0..block).map(move |i| cell.offset(i, j)))
+                    .filter_map(|c| base.get(c))
+                    .fold(0.0f32, f32::max);
+                assert_eq!(pyramid.level(h).get(cell), Some(expected), "level {h} at {cell:?}");
+            }
+        }
+        // Level 0 is the kernel of the distance: 1 on an occupied cell, exp(−1/2) one cell
+        // away (σ = one cell here), and its logarithm is kept alongside.
+        for (index, cell) in rect.cells().enumerate() {
+            let (value, log) = (base.get(cell).unwrap(), pyramid.log_kernel_at(index));
+            assert!((value.ln() - log).abs() < 1e-6, "{cell:?}: ln {value} != {log}");
+        }
+        assert_eq!(pyramid.log_kernel_at(rect.cell_count()), LOG_KERNEL_FLOOR);
+        let occupied = updates[0].0;
+        assert_eq!(base.get(occupied), Some(1.0));
+        let neighbours =
+            [(1, 0), (-1, 0), (0, 1), (0, -1)].map(|(dx, dy)| base.get(occupied.offset(dx, dy)).unwrap());
+        assert!(neighbours.iter().any(|&v| (v - (-0.5f32).exp()).abs() < 1e-6), "{neighbours:?}");
+    }
+}

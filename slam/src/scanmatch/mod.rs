@@ -1,0 +1,349 @@
+//! Scan matching against an occupancy grid: a globally optimal correlative search in a window
+//! around a prior pose, refined to sub-cell precision by Gauss–Newton, with a covariance.
+//!
+//! Used as improved odometry (Grisetti et al.'s grid RBPF: "Use scan-matching to compute highly
+//! accurate odometry measurements from consecutive range scans", CSE-571 notes,
+//! `../shared/seeds/003_*.txt`) and to sharpen a particle's proposal.
+//!
+//! # Steps of [`match_scan`]
+//! 1. **Lookup table** (`lookup.rs`): Olson's smoothed table, `exp(−d²/2σ²)` of the distance
+//!    from each cell to the nearest occupied cell (`σ` = [`ScanMatchConfig::kernel_sigma_m`]),
+//!    over the region the scan can reach from any pose in the window, and its max-pooled
+//!    levels.
+//! 2. **Correlative search** (`correlative.rs`): every pose of the lattice
+//!    `(x_p + i·r, y_p + j·r, θ_p + k·δθ)`, `|i|, |j| ≤ ⌈w / r⌉`, `|k| ≤ ⌈α / δθ⌉`, is scored by
+//!    the sum of table values at its end points; branch and bound over the pooled levels
+//!    returns the lattice optimum while scoring only a small part of the lattice. `r` is the
+//!    grid resolution, `w` = [`ScanMatchConfig::linear_window_m`], `α` =
+//!    [`ScanMatchConfig::angular_window_rad`], and `δθ` the angle that moves the farthest end
+//!    point by one cell, `δθ = arccos(1 − r² / 2 d_max²)` (Hess et al. 2016), unless set. A
+//!    lattice optimum whose mean table value is at most [`ScanMatchConfig::min_score`] is no
+//!    match.
+//! 3. **Refinement** (`refine.rs`): Gauss–Newton on `Σ (1 − S(q_k))²`, `S` the bicubic
+//!    interpolation of the table, within one lattice step of the correlative optimum.
+//! 4. **Covariance**: the sum of two parts, one per scale.
+//!    - *Across the lattice*, Olson's estimate: the covariance of the distribution
+//!      `p ∝ exp(Σ_k ln S)` over the lattice poses around the optimum (the table's logarithm,
+//!      `−d²/2σ²`, is the per-point log-likelihood). It captures ambiguity at the scale of the
+//!      window: along a corridor the scores barely change from cell to cell and the
+//!      distribution spreads over the window.
+//!    - *Within a lattice cell*, the least-squares estimate at the refined pose,
+//!      `(JᵀJ / σ̂² + Λ_w)⁻¹` with `σ̂² = Σ r_k² / (n − 3)` the residual variance (the standard
+//!      covariance of a nonlinear least-squares fit; Seber & Wild, "Nonlinear Regression",
+//!      ch. 2) and `Λ_w = diag(3/w², 3/w², 3/α²)`, the information of a uniform distribution
+//!      over the window, which only keeps the inverse finite in a direction nothing constrains.
+//!      Where the lattice distribution collapses onto one pose (hundreds of beams taken as
+//!      independent make it very peaked wherever the scan constrains the pose), this part is
+//!      what remains.
+//!
+//!    Neither part alone is enough. The Hessian measures the cost's curvature at the
+//!    optimum, which along a wall includes the wall's cell-sized raster steps: alone, it
+//!    reports millimetres along a featureless corridor. The lattice distribution cannot
+//!    resolve anything below its spacing.
+//!
+//! Poses are `world_from_sensor`: compose with `robot_from_sensor` for the robot.
+
+mod bicubic;
+mod correlative;
+mod lookup;
+mod refine;
+
+use crate::geometry::Pose2;
+use crate::grid::{CellRect, GridError, OccupancyGrid, Scan};
+use nalgebra::{Matrix3, Vector2, Vector3};
+use thiserror::Error;
+
+/// Most lattice poses a search may span (2²², 16 MiB of scores for the covariance; the
+/// default window is 27,000 poses at 5 cm and 8 m range).
+pub const MAX_LATTICE_POSES: usize = 1 << 22;
+
+/// Search window, table and refinement settings of [`match_scan`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ScanMatchConfig {
+    /// Half-width of the translation window along world x and y [m]. Default 0.5: several
+    /// times the odometry error over one 10 Hz step, so that slip and bumps stay inside.
+    pub linear_window_m: f64,
+    /// Half-width of the rotation window [rad]. Default 10°.
+    pub angular_window_rad: f64,
+    /// Rotation step [rad]; `None` (default) for the angle that moves the farthest end point
+    /// by one cell, the coarsest step that still lets every point reach every cell.
+    pub angular_step_rad: Option<f64>,
+    /// Pooled levels above the table: the coarsest search nodes are `2^depth` cells wide.
+    /// Default 4 (16 cells, 0.8 m at 5 cm: a 0.5 m window is 2 × 2 nodes per rotation).
+    pub branch_depth: u32,
+    /// Std of the table's Gaussian kernel [m]. Default 0.05 (one cell at the default
+    /// resolution): wide enough for a smooth interpolated surface and a convergence basin of a
+    /// lattice step, narrow enough that walls 2–3 cells apart stay separate. Keep it at least
+    /// about the grid resolution.
+    pub kernel_sigma_m: f64,
+    /// Cells with log-odds above this count as occupied. Default 0 (p > 0.5).
+    pub occupied_log_odds: f32,
+    /// A lattice optimum whose mean table value (in `[0, 1]`; 1 = every end point on an
+    /// occupied cell) is at most this is reported as no match. Default 0.5: most end points
+    /// within about 1.2 σ of an obstacle.
+    pub min_score: f64,
+    /// Fewest end points to match with. Default 20.
+    pub min_points: usize,
+    /// Gauss–Newton iterations at most; 0 keeps the lattice optimum. Default 10.
+    pub max_refine_iterations: u32,
+}
+
+impl Default for ScanMatchConfig {
+    fn default() -> Self {
+        Self {
+            linear_window_m: 0.5,
+            angular_window_rad: 10f64.to_radians(),
+            angular_step_rad: None,
+            branch_depth: 4,
+            kernel_sigma_m: 0.05,
+            occupied_log_odds: 0.0,
+            min_score: 0.5,
+            min_points: 20,
+            max_refine_iterations: 10,
+        }
+    }
+}
+
+impl ScanMatchConfig {
+    /// Checks every parameter's range.
+    pub fn validate(&self) -> Result<(), ScanMatchError> {
+        let invalid = |name, reason| Err(ScanMatchError::InvalidParameter { name, reason });
+        if !(self.linear_window_m.is_finite() && self.linear_window_m >= 0.0) {
+            return invalid("linear_window_m", format!("{} must be finite and >= 0", self.linear_window_m));
+        }
+        if !(self.angular_window_rad.is_finite()
+            && (0.0..=std::f64::consts::PI).contains(&self.angular_window_rad))
+        {
+            return invalid("angular_window_rad", format!("{} must be in [0, π]", self.angular_window_rad));
+        }
+        if let Some(step) = self.angular_step_rad
+            && !(step.is_finite() && step > 0.0)
+        {
+            return invalid("angular_step_rad", format!("{step} must be finite and > 0"));
+        }
+        if self.branch_depth > 12 {
+            return invalid("branch_depth", format!("{} must be at most 12", self.branch_depth));
+        }
+        if !(self.kernel_sigma_m.is_finite() && self.kernel_sigma_m > 0.0) {
+            return invalid("kernel_sigma_m", format!("{} must be finite and > 0", self.kernel_sigma_m));
+        }
+        if !self.occupied_log_odds.is_finite() {
+            return invalid("occupied_log_odds", format!("{} must be finite", self.occupied_log_odds));
+        }
+        if !(0.0..1.0).contains(&self.min_score) {
+            return invalid("min_score", format!("{} must be in [0, 1)", self.min_score));
+        }
+        if self.min_points < 4 {
+            return invalid(
+                "min_points",
+                format!("{} must be at least 4 (3 pose dimensions + 1)", self.min_points),
+            );
+        }
+        Ok(())
+    }
+}
+
+/// A successful match.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Match {
+    /// The matched pose of the sensor.
+    pub world_from_sensor: Pose2,
+    /// Covariance of `(x, y, θ)` [m², m·rad, rad²] (see the module docs).
+    pub covariance: Matrix3<f64>,
+    /// Mean interpolated table value over the end points at `world_from_sensor`: 1 when every
+    /// end point lies on an occupied cell (bicubic interpolation may overshoot 1 slightly).
+    pub score: f64,
+    /// The lattice optimum of the correlative search.
+    pub correlative_pose: Pose2,
+    /// Mean table value at `correlative_pose` (the quantity `min_score` is compared with).
+    pub correlative_score: f64,
+    /// End points used.
+    pub points: usize,
+    /// Rotation step of the lattice [rad].
+    pub angular_step_rad: f64,
+    /// Search nodes scored by branch and bound (of all levels).
+    pub nodes_scored: usize,
+    /// Lattice poses scored for the covariance.
+    pub lattice_poses: usize,
+    /// Gauss–Newton iterations run.
+    pub refine_iterations: u32,
+}
+
+/// Why [`match_scan`] found no pose.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum ScanMatchError {
+    /// A configuration parameter out of range.
+    #[error("invalid scan-match parameter {name}: {reason}")]
+    InvalidParameter {
+        /// Parameter name.
+        name: &'static str,
+        /// Why it is invalid.
+        reason: String,
+    },
+    /// The prior pose has NaN or infinite components.
+    #[error("prior pose ({x}, {y}, {theta}) is not finite")]
+    NonFinitePrior {
+        /// x [m].
+        x: f64,
+        /// y [m].
+        y: f64,
+        /// θ [rad].
+        theta: f64,
+    },
+    /// The scan, or the region it covers, was rejected by the grid.
+    #[error("grid: {0}")]
+    Grid(#[from] GridError),
+    /// Too few hits in the scan.
+    #[error("scan has {usable} usable end points, at least {required} are required")]
+    TooFewPoints {
+        /// Hits in the scan.
+        usable: usize,
+        /// `ScanMatchConfig::min_points`.
+        required: usize,
+    },
+    /// No pose in the window scores above the threshold: the prior is wrong by more than the
+    /// window, or the scan sees what the map has not.
+    #[error(
+        "no pose within ±{linear_window_m} m, ±{angular_window_rad} rad of the prior scores above {min_score}"
+    )]
+    NoMatch {
+        /// `ScanMatchConfig::min_score`.
+        min_score: f64,
+        /// `ScanMatchConfig::linear_window_m`.
+        linear_window_m: f64,
+        /// `ScanMatchConfig::angular_window_rad`.
+        angular_window_rad: f64,
+    },
+}
+
+/// Matches `scan` against `map` in the window of `config` around `world_from_sensor_prior`.
+/// See the module docs for the method.
+pub fn match_scan(
+    map: &OccupancyGrid,
+    scan: &Scan,
+    world_from_sensor_prior: &Pose2,
+    config: &ScanMatchConfig,
+) -> Result<Match, ScanMatchError> {
+    config.validate()?;
+    scan.validate()?;
+    let prior = world_from_sensor_prior;
+    if !prior.is_finite() {
+        return Err(ScanMatchError::NonFinitePrior { x: prior.x, y: prior.y, theta: prior.theta });
+    }
+    let points = scan.hit_points_in_sensor();
+    if points.len() < config.min_points {
+        return Err(ScanMatchError::TooFewPoints { usable: points.len(), required: config.min_points });
+    }
+    let resolution = map.resolution_m();
+
+    // The lattice.
+    let farthest_m = points.iter().map(|p| p.norm()).fold(0.0, f64::max).max(resolution);
+    let angular_step = config
+        .angular_step_rad
+        .unwrap_or_else(|| (1.0 - resolution * resolution / (2.0 * farthest_m * farthest_m)).acos());
+    let angular_steps =
+        if config.angular_window_rad > 0.0 { (config.angular_window_rad / angular_step).ceil() } else { 0.0 };
+    let window_cells = (config.linear_window_m / resolution).ceil();
+    let lattice_poses = (2.0 * window_cells + 1.0).powi(2) * (2.0 * angular_steps + 1.0);
+    if lattice_poses > MAX_LATTICE_POSES as f64 {
+        return Err(ScanMatchError::InvalidParameter {
+            name: "linear_window_m, angular_window_rad",
+            reason: format!(
+                "±{window_cells} cells × ±{angular_steps} steps of {angular_step} rad is {lattice_poses} poses, \
+                 more than {MAX_LATTICE_POSES}"
+            ),
+        });
+    }
+    let (angular_steps, window_cells) = (angular_steps as i64, window_cells as i32);
+    let angles: Vec<f64> =
+        (-angular_steps..=angular_steps).map(|k| prior.theta + k as f64 * angular_step).collect();
+
+    // The end points' cells per rotation, at the prior translation.
+    let mut rotated_cells = Vec::with_capacity(angles.len());
+    for &theta in &angles {
+        let (s, c) = theta.sin_cos();
+        let cells = points
+            .iter()
+            .map(|p| map.cell_of(&Vector2::new(prior.x + c * p.x - s * p.y, prior.y + s * p.x + c * p.y)))
+            .collect::<Result<Vec<_>, _>>()?;
+        rotated_cells.push(cells);
+    }
+    let reach = CellRect::bounding(rotated_cells.iter().flatten().copied()).expect("min_points >= 4");
+    // Room for every translation of every search node (so no translated point leaves its row of
+    // the table), and for the 4×4 bicubic neighbourhood.
+    let rect = reach.expanded(window_cells + (1 << config.branch_depth) + 2);
+    let pyramid = lookup::LookupPyramid::build(
+        map,
+        rect,
+        config.kernel_sigma_m,
+        config.occupied_log_odds,
+        config.branch_depth,
+    )?;
+    let rotations = correlative::Rotations {
+        width: rect.width(),
+        cells: rotated_cells
+            .iter()
+            .map(|cells| cells.iter().map(|&c| rect.index_of(c).expect("inside rect")).collect())
+            .collect(),
+    };
+
+    let n = points.len() as f64;
+    let min_total = (config.min_score * n) as f32;
+    let (best, nodes_scored) =
+        correlative::branch_and_bound(&pyramid, &rotations, window_cells, config.branch_depth, min_total);
+    let best = best.ok_or(ScanMatchError::NoMatch {
+        min_score: config.min_score,
+        linear_window_m: config.linear_window_m,
+        angular_window_rad: config.angular_window_rad,
+    })?;
+    let correlative = Vector3::new(
+        prior.x + f64::from(best.dx) * resolution,
+        prior.y + f64::from(best.dy) * resolution,
+        angles[best.angle],
+    );
+
+    let table = pyramid.level(0);
+    let half_box = Vector3::new(resolution, resolution, angular_step);
+    let refined =
+        refine::gauss_newton(table, resolution, &points, correlative, half_box, config.max_refine_iterations);
+    let (lattice_covariance, lattice_poses) =
+        correlative::lattice_covariance(&pyramid, &rotations, window_cells, &best, resolution, angular_step);
+    let covariance =
+        lattice_covariance + refinement_covariance(&refined.at_pose, points.len(), config, &half_box);
+
+    Ok(Match {
+        world_from_sensor: Pose2::from_vector(&refined.pose),
+        covariance,
+        score: refined.at_pose.total_value / n,
+        correlative_pose: Pose2::from_vector(&correlative),
+        correlative_score: f64::from(best.score) / n,
+        points: points.len(),
+        angular_step_rad: angular_step,
+        nodes_scored,
+        lattice_poses,
+        refine_iterations: refined.iterations,
+    })
+}
+
+/// `(JᵀJ / σ̂² + Λ_w)⁻¹` (module docs, step 4).
+fn refinement_covariance(
+    at_pose: &refine::Linearization,
+    n: usize,
+    config: &ScanMatchConfig,
+    half_box: &Vector3<f64>,
+) -> Matrix3<f64> {
+    let residual_variance = (at_pose.cost / (n - 3) as f64).max(f64::MIN_POSITIVE);
+    // A window of zero width still leaves the refinement its box of one lattice step.
+    let half_linear = config.linear_window_m.max(half_box[0]);
+    let half_angular = config.angular_window_rad.max(half_box[2]);
+    let window_information = Matrix3::from_diagonal(&Vector3::new(
+        3.0 / half_linear.powi(2),
+        3.0 / half_linear.powi(2),
+        3.0 / half_angular.powi(2),
+    ));
+    let information = at_pose.information / residual_variance + window_information;
+    let covariance =
+        information.try_inverse().expect("window information makes the matrix positive definite");
+    // Symmetrize away the inverse's rounding.
+    (covariance + covariance.transpose()) * 0.5
+}
