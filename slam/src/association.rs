@@ -116,7 +116,7 @@ impl AssociationConfig {
         if !(self.ambiguity_ratio.is_finite() && self.ambiguity_ratio >= 1.0) {
             return bad("ambiguity_ratio", format!("{} must be finite and >= 1", self.ambiguity_ratio));
         }
-        if !(self.known_id_gate_chi2 > 0.0) {
+        if self.known_id_gate_chi2.is_nan() || self.known_id_gate_chi2 <= 0.0 {
             return bad(
                 "known_id_gate_chi2",
                 format!("{} must be > 0 (∞ disables)", self.known_id_gate_chi2),

@@ -60,7 +60,7 @@ fn run(seed: u64, tally: &mut Tally) {
         clutter_per_scan: 0.5,
         known_ids: false,
     };
-    let mut sim = Sim::new(config.clone(), landmarks.clone(), START, seed + 1);
+    let mut sim = Sim::new(config, landmarks.clone(), START, seed + 1);
     let mut ekf = EkfSlam::new(EkfConfig {
         motion: config.motion,
         sensor: config.sensor,

@@ -62,7 +62,7 @@ fn pose_error(truth: &Pose2, est: &Pose2) -> DVector<f64> {
 
 fn run(landmarks: &[nalgebra::Vector2<f64>], seed: u64) -> RunResult {
     let config = sim_config();
-    let mut sim = Sim::new(config.clone(), landmarks.to_vec(), START, seed);
+    let mut sim = Sim::new(config, landmarks.to_vec(), START, seed);
     let ekf_config = EkfConfig {
         motion: config.motion,
         sensor: config.sensor,
