@@ -9,6 +9,7 @@
 //! Formats and their traps are described in `shared/data/README.md` of the project; each
 //! loader's module documentation lists the decisions it takes.
 
+pub mod carmen;
 pub mod common;
 pub mod mrclam;
 pub mod victoria;
