@@ -55,7 +55,8 @@ struct EvalCli {
     /// Local filter.
     #[arg(long, value_enum)]
     filter: Option<FilterKind>,
-    /// Simulator seed (default: the scenario's own).
+    /// Scenarios: simulator seed (default: the scenario's own). Datasets: seed of the particle
+    /// filter's random number generator (default 0).
     #[arg(long)]
     seed: Option<u64>,
     /// Particles, for particle filters.
@@ -67,7 +68,7 @@ struct EvalCli {
     /// Print one JSON object on stdout instead of a table.
     #[arg(long)]
     json: bool,
-    /// Datasets: also write `DIR/metrics.json` and `DIR/trajectory.png`.
+    /// Datasets: also write `DIR/metrics.json`, `DIR/ate.csv` and `DIR/trajectory.png`.
     #[arg(long, value_name = "DIR")]
     report: Option<PathBuf>,
     /// Datasets: replay at most this many seconds from the start.
@@ -113,6 +114,7 @@ impl EvalCli {
             json: self.json,
             report: self.report,
             max_seconds: self.max_seconds,
+            seed: self.seed.unwrap_or(0),
             ..DatasetEvalArgs::new(dataset, path)
         };
         fleetmap_agent::eval_dataset::run(&args)

@@ -1,5 +1,6 @@
-//! `--report DIR` of the dataset evaluation: `DIR/metrics.json` (the report as JSON) and
-//! `DIR/trajectory.png`, a plot of the estimated against the reference trajectory (ground
+//! `--report DIR` of the dataset evaluation: `DIR/metrics.json` (the report as JSON),
+//! `DIR/ate.csv` (every ATE sample: time, estimate, reference, error, to find where an error
+//! comes from), and `DIR/trajectory.png`, a plot of the estimated against the reference trajectory (ground
 //! truth or GPS), dead reckoning, and the estimated against the surveyed landmarks, with a
 //! colour key and axes in metres at equal scale.
 //!
@@ -32,15 +33,44 @@ pub struct PlotData {
     pub estimated_landmarks: Vec<[f64; 2]>,
     /// Surveyed landmark positions.
     pub true_landmarks: Vec<[f64; 2]>,
+    /// Every ATE sample: where the estimate and the reference were at one time.
+    pub ate_samples: Vec<AteSample>,
 }
 
-/// Writes `dir/metrics.json` and `dir/trajectory.png` for `report` (creating `dir`).
+/// One sample of the trajectory error, in the reference frame (after the alignment, if any).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct AteSample {
+    /// Dataset time [s].
+    pub t_s: f64,
+    /// Estimated position [m].
+    pub estimate_m: [f64; 2],
+    /// Reference position (ground truth or GPS) [m].
+    pub reference_m: [f64; 2],
+}
+
+/// Writes `dir/metrics.json`, `dir/ate.csv` and `dir/trajectory.png` for `report` (creating
+/// `dir`).
 pub fn write_report(dir: &Path, report: &DatasetEvalReport) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating report directory {}", dir.display()))?;
     let json = serde_json::to_string_pretty(report)?;
     let metrics = dir.join("metrics.json");
     std::fs::write(&metrics, json + "\n").with_context(|| format!("writing {}", metrics.display()))?;
+    let ate = dir.join("ate.csv");
+    std::fs::write(&ate, ate_csv(&report.plot.ate_samples))
+        .with_context(|| format!("writing {}", ate.display()))?;
     plot_trajectory(&dir.join("trajectory.png"), &report.plot)
+}
+
+/// The ATE samples as CSV with a header line.
+pub fn ate_csv(samples: &[AteSample]) -> String {
+    let mut csv = String::from("t_s,estimate_x_m,estimate_y_m,reference_x_m,reference_y_m,error_m\n");
+    for s in samples {
+        let error_m = (s.estimate_m[0] - s.reference_m[0]).hypot(s.estimate_m[1] - s.reference_m[1]);
+        let [ex, ey] = s.estimate_m;
+        let [rx, ry] = s.reference_m;
+        csv.push_str(&format!("{:.3},{ex:.4},{ey:.4},{rx:.4},{ry:.4},{error_m:.4}\n", s.t_s));
+    }
+    csv
 }
 
 /// Image size [px].

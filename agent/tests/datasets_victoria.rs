@@ -4,7 +4,9 @@
 
 mod common;
 
-use fleetmap_agent::datasets::victoria::{AckermannGeometry, TreeDetection, VehicleInput, VictoriaDataset};
+use fleetmap_agent::datasets::victoria::{
+    self, AckermannGeometry, TreeDetection, VehicleInput, VictoriaDataset,
+};
 use fleetmap_agent::datasets::{DatasetError, ReplayEvent};
 use std::f64::consts::FRAC_PI_2;
 use std::path::{Path, PathBuf};
@@ -105,4 +107,20 @@ fn malformed_lines_name_the_file_and_line() {
     }
     let error = load_with("inputs.dat", "");
     assert!(matches!(error, DatasetError::Invalid { .. }), "{error}");
+}
+
+#[test]
+fn gps_jumps_are_fixes_out_of_reach_of_both_neighbours() {
+    let mut dataset = VictoriaDataset::load(&fixture_dir()).unwrap();
+    assert_eq!(dataset.gps_jumps(), Vec::<usize>::new(), "the fixture's GPS track has no jump");
+    // Fixes 0.2 s apart on a line at 4 m/s; fix 5 moves 140 m away and back (the full log's
+    // jump), fix 9 only 6 m (a plausible multipath error: 6 m > 10 m/s · 0.2 s but not by the
+    // 5 m slack), and the track's last fix moves off for good (it has no fix after it).
+    let fix =
+        |i: usize, dx: f64| victoria::GpsFix { t_s: 0.2 * i as f64, x_m: 0.8 * i as f64 + dx, y_m: 0.0 };
+    dataset.gps = (0..12).map(|i| fix(i, 0.0)).collect();
+    dataset.gps[5].x_m += 140.0;
+    dataset.gps[9].y_m += 6.0;
+    dataset.gps[11].x_m += 100.0;
+    assert_eq!(dataset.gps_jumps(), vec![5]);
 }

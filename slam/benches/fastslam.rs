@@ -7,6 +7,12 @@
 //! - `fastslam2_step_compacted/N`: the same after [`FastSlam::compact`] re-laid the arena out
 //!   in depth-first order (how much the free-list scatter of reference counting costs).
 //! - `fastslam1_step/N`: FastSLAM 1.0 for comparison.
+//! - `fastslam2_pythonrobotics_workload`: the workload of PythonRobotics' `fast_slam2.py`
+//!   (A. Sakai et al.; measured there at ~52 ms per step): 8 landmarks at its `RFID`
+//!   positions, M = 100 particles, Δt = 0.1 s, v = 1 m/s, ω = 0.1 rad/s, 20 m sensing range,
+//!   known ids, its filter noise (range 3 m, bearing 10°; control v 1 m/s, ω 20°) and its
+//!   simulated noise on the measurements (0.3 m, 2°) and controls (0.5 m/s, 10°). The map
+//!   starts empty, as there; 100 untimed steps first so every landmark is mapped.
 //!
 //! World: landmarks on a 2 m grid, ids row-major; the map is loaded with
 //! [`FastSlam::with_landmarks`] (one tree shared by all particles, as after loading a prior
@@ -131,7 +137,85 @@ fn bench_variant(c: &mut Criterion, label: &str, variant: FastSlamVariant, compa
     group.finish();
 }
 
+/// PythonRobotics `fast_slam2.py`'s landmark positions (`RFID`) [m].
+const PYTHONROBOTICS_LANDMARKS: [[f64; 2]; 8] = [
+    [10.0, -2.0],
+    [15.0, 10.0],
+    [15.0, 15.0],
+    [10.0, 20.0],
+    [3.0, 15.0],
+    [-5.0, 20.0],
+    [-5.0, 5.0],
+    [-10.0, 15.0],
+];
+
+/// The simulated robot of the PythonRobotics workload: the true pose and its own noise source.
+struct PythonRoboticsWorld {
+    truth: Pose2,
+    rng: ChaCha8Rng,
+}
+
+impl PythonRoboticsWorld {
+    /// One step: the true motion, the noisy control the filter gets, and noisy observations of
+    /// every landmark within 20 m.
+    fn step(&mut self, motion: &fleetmap_slam::VelocityMotionModel) -> (VelocityControl, Vec<Observation>) {
+        use rand_distr::{Distribution, Normal};
+        let unit = Normal::new(0.0, 1.0).unwrap();
+        self.truth = motion.predict(&self.truth, &CONTROL, DT_S);
+        let noisy = VelocityControl {
+            v_mps: CONTROL.v_mps + 0.5 * unit.sample(&mut self.rng),
+            omega_radps: CONTROL.omega_radps + 10f64.to_radians() * unit.sample(&mut self.rng),
+        };
+        let sensor = fleetmap_slam::RangeBearingModel::default();
+        let observations = PYTHONROBOTICS_LANDMARKS
+            .iter()
+            .enumerate()
+            .filter_map(|(id, &[x, y])| {
+                let mut z = sensor.predict(&self.truth, &Vector2::new(x, y));
+                if z.range_m > 20.0 {
+                    return None;
+                }
+                z.range_m += 0.3 * unit.sample(&mut self.rng);
+                z.bearing_rad += 2f64.to_radians() * unit.sample(&mut self.rng);
+                Some(Observation { z, id: Some(id as u32) })
+            })
+            .collect();
+        (noisy, observations)
+    }
+}
+
+fn bench_pythonrobotics_workload(c: &mut Criterion) {
+    let config = FastSlamConfig {
+        particles: PARTICLES,
+        variant: FastSlamVariant::V2,
+        motion: fleetmap_slam::VelocityMotionModel {
+            alpha: [0.0; 4],
+            min_control_std: [1.0, 20f64.to_radians()],
+            pose_std_per_sqrt_s: [1e-3, 1e-3, 1e-4],
+        },
+        sensor: fleetmap_slam::RangeBearingModel { range_std_m: 3.0, bearing_std_rad: 10f64.to_radians() },
+        sensor_max_range_m: 20.0,
+        ..Default::default()
+    };
+    let mut filter = FastSlam::new(config, ChaCha8Rng::seed_from_u64(11)).unwrap();
+    let mut world = PythonRoboticsWorld { truth: Pose2::identity(), rng: ChaCha8Rng::seed_from_u64(12) };
+    let mut step = |filter: &mut FastSlam<ChaCha8Rng>| {
+        let (control, observations) = world.step(&config.motion);
+        filter.predict(&control, DT_S).unwrap();
+        black_box(filter.update(black_box(&observations)).unwrap());
+    };
+    for _ in 0..100 {
+        step(&mut filter);
+    }
+    let mut group = c.benchmark_group("fastslam2_pythonrobotics_workload");
+    group.sample_size(20).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(3));
+    group.bench_function("M=100,N=8", |b| b.iter(|| step(&mut filter)));
+    group.finish();
+    eprintln!("fastslam2_pythonrobotics_workload: {} landmarks mapped", filter.landmark_count());
+}
+
 fn bench(c: &mut Criterion) {
+    bench_pythonrobotics_workload(c);
     bench_variant(c, "fastslam2_step", FastSlamVariant::V2, false);
     bench_variant(c, "fastslam2_step_compacted", FastSlamVariant::V2, true);
     bench_variant(c, "fastslam1_step", FastSlamVariant::V1, false);

@@ -40,6 +40,13 @@ use std::path::{Path, PathBuf};
 /// Largest accepted |steering angle| [rad].
 pub const MAX_STEERING_RAD: f64 = 1.0;
 
+/// Speed no GPS track of this car can exceed [m/s]: the encoder never reads above 6.7 m/s.
+pub const GPS_MAX_SPEED_MPS: f64 = 10.0;
+
+/// Distance beyond `GPS_MAX_SPEED_MPS · Δt` that a fix must be from both of its neighbours to
+/// count as a jump [m] (several times the GPS noise, so ordinary noise never qualifies).
+pub const GPS_JUMP_SLACK_M: f64 = 5.0;
+
 /// One row of `inputs.dat`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VehicleInput {
@@ -219,6 +226,24 @@ impl VictoriaDataset {
             rows.iter().map(|r| GpsFix { t_s: r.values[0], x_m: r.values[1], y_m: r.values[2] }).collect();
 
         Ok(Self { dir: dir.to_path_buf(), inputs, scans, gps, stats })
+    }
+
+    /// Indices into [`Self::gps`] of the fixes that are *jumps*: farther from both the fix
+    /// before and the fix after it than the car could have driven in between
+    /// (`GPS_MAX_SPEED_MPS · Δt + GPS_JUMP_SLACK_M`). The data README warns that the GPS jumps
+    /// in places; in the full log exactly one fix qualifies (t = 1223.3 s, 140 m off the
+    /// track), and left in it would carry 40 % of a 2.5 m ATE's squared error alone.
+    pub fn gps_jumps(&self) -> Vec<usize> {
+        let reach_exceeded = |a: &GpsFix, b: &GpsFix| {
+            (b.x_m - a.x_m).hypot(b.y_m - a.y_m)
+                > GPS_MAX_SPEED_MPS * (b.t_s - a.t_s).abs() + GPS_JUMP_SLACK_M
+        };
+        (1..self.gps.len().saturating_sub(1))
+            .filter(|&i| {
+                reach_exceeded(&self.gps[i - 1], &self.gps[i])
+                    && reach_exceeded(&self.gps[i], &self.gps[i + 1])
+            })
+            .collect()
     }
 
     /// The time-ordered replay stream: one [`ReplayEvent::Control`] per input (rear-axle
