@@ -7,42 +7,101 @@
 //! - `robot_id` is 1..=[`MAX_ROBOT_ID_LEN`] bytes (any UTF-8 here; the stricter charset of
 //!   [`keys::valid_robot_id`](crate::keys::valid_robot_id) is a semantic check of
 //!   [`validate`](crate::validate()));
-//! - at most [`MAX_LANDMARK_ENTRIES`] entries;
+//! - at most [`MAX_LANDMARK_ENTRIES`] landmark entries, or at most [`MAX_GRID_TILES`] grid
+//!   tiles each with at most [`GRID_TILE_CELL_COUNT`] bytes of data;
 //! - at most [`MAX_MESSAGE_BYTES`] encoded bytes.
 //!
 //! [`decode`] is written for hostile input: it never panics, it refuses input longer than
 //! [`MAX_MESSAGE_BYTES`] before looking at it, it checks the version before decoding the body,
 //! and bincode's limit configuration makes it fail before allocating for a claimed length that
 //! could not fit in the limit.
+//!
+//! bincode's limit counts the *in-memory* size of what it decodes (a `u32` claims 4 bytes
+//! even when it is a 1-byte varint; a `Vec<TileEntry>` claims 40 bytes per announced element
+//! before reading any), so it is [`DECODE_CLAIM_LIMIT_BYTES`], a multiple of the wire bound:
+//! large enough for every envelope within the structural bounds, and still the most that
+//! decoding one message can allocate.
 
 use bincode::config::{self, Configuration, Limit};
 use bincode::error::{DecodeError as BincodeDecodeError, EncodeError as BincodeEncodeError};
 
-use crate::types::{Body, Envelope, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES, MAX_ROBOT_ID_LEN, WIRE_VERSION};
+use crate::types::{
+    Body, Envelope, GRID_TILE_CELL_COUNT, MAX_GRID_TILES, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES,
+    MAX_ROBOT_ID_LEN, WIRE_VERSION,
+};
 
-/// The exact encoded size of the largest envelope [`encode`] accepts \[bytes\]: a
+/// Most bytes bincode may claim while decoding one message (see the [module docs](self)).
+/// An envelope within the structural bounds claims at most about 4.6 KiB (64 tiles × 40
+/// bytes announced up front, plus the message's own bytes).
+pub const DECODE_CLAIM_LIMIT_BYTES: usize = 4 * MAX_MESSAGE_BYTES;
+
+const F64: usize = 8;
+/// An enum variant index `< 251`.
+const TAG: usize = 1;
+
+/// Encoded size of the envelope header (version to `stamp_s`) with the longest robot id and
+/// the largest epoch and seq \[bytes\].
+const HEADER_WORST_CASE: usize = varint_len(WIRE_VERSION as u64)
+    + varint_len(MAX_ROBOT_ID_LEN as u64)
+    + MAX_ROBOT_ID_LEN
+    + 2 * varint_len(u64::MAX) // epoch, seq
+    + F64; // stamp_s
+
+/// Encoded size of a [`PoseEstimate`](crate::PoseEstimate) \[bytes\].
+const POSE: usize = (3 + 6) * F64;
+
+/// The exact encoded size of the largest [`LandmarkInfo`](crate::LandmarkInfo) envelope
+/// [`encode`] accepts \[bytes\]: a
 /// [`MAX_ROBOT_ID_LEN`]-byte robot id, `u64::MAX` epoch and seq, `u32::MAX` landmark total and
 /// [`MAX_LANDMARK_ENTRIES`] entries with `u32::MAX` landmark ids.
 pub const MAX_ENVELOPE_BYTES_WORST_CASE: usize = {
-    const F64: usize = 8;
-    const TAG: usize = 1; // enum variant index < 251
-    let header = varint_len(WIRE_VERSION as u64)
-        + varint_len(MAX_ROBOT_ID_LEN as u64)
-        + MAX_ROBOT_ID_LEN
-        + 2 * varint_len(u64::MAX) // epoch, seq
-        + F64; // stamp_s
     let entry = varint_len(u32::MAX as u64) + TAG + 4 * F64 + 2 * F64;
-    let info = (3 + 6) * F64 // pose
+    let info = POSE
         + varint_len(u32::MAX as u64) // landmarks_total
         + varint_len(MAX_LANDMARK_ENTRIES as u64)
         + MAX_LANDMARK_ENTRIES * entry;
-    header + TAG + info
+    HEADER_WORST_CASE + TAG + info
 };
 
 const _: () = assert!(MAX_ENVELOPE_BYTES_WORST_CASE <= MAX_MESSAGE_BYTES);
 
+/// Encoded size of a [`GridTiles`](crate::GridTiles) envelope *without* its tile entries
+/// (the tile count included), at its largest: longest robot id, largest epoch, seq,
+/// `resolution_mm`, `tile_cells` and `tiles_total` \[bytes\]. Grid envelopes have no
+/// fixed worst case: [`encode`] refuses one beyond [`MAX_MESSAGE_BYTES`], and an agent packs
+/// tiles into [`GRID_TILE_BUDGET_BYTES`].
+pub const GRID_ENVELOPE_OVERHEAD_WORST_CASE: usize = HEADER_WORST_CASE
+    + TAG
+    + POSE
+    + 2 * varint_len(u16::MAX as u64) // resolution_mm, tile_cells
+    + varint_len(u32::MAX as u64) // tiles_total
+    + varint_len(MAX_GRID_TILES as u64);
+
+/// Bytes left for tile entries in any grid envelope
+/// ([`TileEntry::encoded_len`](crate::TileEntry::encoded_len) summed).
+pub const GRID_TILE_BUDGET_BYTES: usize = MAX_MESSAGE_BYTES - GRID_ENVELOPE_OVERHEAD_WORST_CASE;
+
+/// Encoded size of the largest possible tile entry: coordinates and version at their widest,
+/// an incompressible tile's [`GRID_TILE_CELL_COUNT`] raw bytes \[bytes\].
+pub const MAX_TILE_ENTRY_BYTES: usize = 2 * varint_len(u32::MAX as u64) // tile_x, tile_y (zigzag)
+    + varint_len(u32::MAX as u64) // version
+    + TAG
+    + varint_len(GRID_TILE_CELL_COUNT as u64)
+    + GRID_TILE_CELL_COUNT;
+
+/// The largest grid envelope carrying one tile \[bytes\]: a worst-case tile always fits alone.
+pub const MAX_GRID_ENVELOPE_BYTES_ONE_TILE: usize = GRID_ENVELOPE_OVERHEAD_WORST_CASE + MAX_TILE_ENTRY_BYTES;
+
+const _: () = assert!(MAX_TILE_ENTRY_BYTES <= GRID_TILE_BUDGET_BYTES);
+const _: () = assert!(MAX_GRID_ENVELOPE_BYTES_ONE_TILE <= MAX_MESSAGE_BYTES);
+
+/// Encoded size of a signed integer as a bincode `standard()` varint (zigzag first).
+pub(crate) const fn zigzag_varint_len(value: i32) -> usize {
+    varint_len(((value << 1) ^ (value >> 31)) as u32 as u64)
+}
+
 /// Encoded size of an unsigned integer as a bincode `standard()` varint.
-const fn varint_len(value: u64) -> usize {
+pub(crate) const fn varint_len(value: u64) -> usize {
     if value < 251 {
         1
     } else if value <= u16::MAX as u64 {
@@ -55,8 +114,9 @@ const fn varint_len(value: u64) -> usize {
 }
 
 /// The bincode configuration of the wire format, with the decoding limit.
-const fn wire_config() -> Configuration<config::LittleEndian, config::Varint, Limit<MAX_MESSAGE_BYTES>> {
-    config::standard().with_limit::<MAX_MESSAGE_BYTES>()
+const fn wire_config() -> Configuration<config::LittleEndian, config::Varint, Limit<DECODE_CLAIM_LIMIT_BYTES>>
+{
+    config::standard().with_limit::<DECODE_CLAIM_LIMIT_BYTES>()
 }
 
 /// Why [`encode`] refused an envelope.
@@ -119,7 +179,8 @@ pub enum DecodeError {
         /// bincode's estimate of the missing bytes (a lower bound).
         additional: usize,
     },
-    /// A length prefix claims more data than [`MAX_MESSAGE_BYTES`] could hold.
+    /// A length prefix claims more data than a [`MAX_MESSAGE_BYTES`] message within the
+    /// structural bounds could hold (bincode hit [`DECODE_CLAIM_LIMIT_BYTES`]).
     #[error("a length prefix exceeds the {max}-byte message limit")]
     LimitExceeded {
         /// [`MAX_MESSAGE_BYTES`].
@@ -128,7 +189,7 @@ pub enum DecodeError {
     /// An enum variant index that this version does not define.
     #[error("unknown {type_name} variant {found}")]
     UnknownVariant {
-        /// The enum being decoded (`"Body"`, `"IdScope"`).
+        /// The enum being decoded (`"Body"`, `"IdScope"`, `"TileEncoding"`).
         type_name: &'static str,
         /// The variant index found.
         found: u32,
@@ -193,9 +254,27 @@ pub enum BoundsError {
         /// [`MAX_LANDMARK_ENTRIES`].
         max: usize,
     },
+    /// More than [`MAX_GRID_TILES`] tiles.
+    #[error("{count} grid tiles, at most {max} are allowed")]
+    TooManyTiles {
+        /// Number of tiles.
+        count: usize,
+        /// [`MAX_GRID_TILES`].
+        max: usize,
+    },
+    /// A tile's data is longer than [`GRID_TILE_CELL_COUNT`] bytes.
+    #[error("tile {index}: {len} bytes of data, at most {max} are allowed")]
+    TileDataTooLong {
+        /// Index of the tile in the message.
+        index: usize,
+        /// Its data length \[bytes\].
+        len: usize,
+        /// [`GRID_TILE_CELL_COUNT`].
+        max: usize,
+    },
 }
 
-/// Checks the robot id length and the entry count.
+/// Checks the robot id length, the entry or tile count and the tile data lengths.
 fn check_bounds(envelope: &Envelope) -> Result<(), BoundsError> {
     match envelope.robot_id.len() {
         0 => return Err(BoundsError::EmptyRobotId),
@@ -204,15 +283,33 @@ fn check_bounds(envelope: &Envelope) -> Result<(), BoundsError> {
         }
         _ => {}
     }
-    let count = entry_count(&envelope.body);
-    if count > MAX_LANDMARK_ENTRIES {
-        return Err(BoundsError::TooManyEntries { count, max: MAX_LANDMARK_ENTRIES });
+    match &envelope.body {
+        Body::LandmarkInfo(info) => {
+            let count = info.entries.len();
+            if count > MAX_LANDMARK_ENTRIES {
+                return Err(BoundsError::TooManyEntries { count, max: MAX_LANDMARK_ENTRIES });
+            }
+        }
+        Body::GridTiles(grid) => {
+            let count = grid.tiles.len();
+            if count > MAX_GRID_TILES {
+                return Err(BoundsError::TooManyTiles { count, max: MAX_GRID_TILES });
+            }
+            if let Some((index, tile)) =
+                grid.tiles.iter().enumerate().find(|(_, t)| t.data.len() > GRID_TILE_CELL_COUNT)
+            {
+                let (len, max) = (tile.data.len(), GRID_TILE_CELL_COUNT);
+                return Err(BoundsError::TileDataTooLong { index, len, max });
+            }
+        }
     }
     Ok(())
 }
 
 /// Encodes `envelope` for the wire, refusing one that breaks the structural bounds (see the
-/// [module docs](self)). The result is at most [`MAX_ENVELOPE_BYTES_WORST_CASE`] bytes.
+/// [module docs](self)). A landmark envelope is at most [`MAX_ENVELOPE_BYTES_WORST_CASE`]
+/// bytes; a grid envelope is refused beyond [`MAX_MESSAGE_BYTES`]
+/// ([`EncodeError::TooLarge`]).
 pub fn encode(envelope: &Envelope) -> Result<Vec<u8>, EncodeError> {
     if envelope.version != WIRE_VERSION {
         return Err(EncodeError::WrongVersion { found: envelope.version, expected: WIRE_VERSION });
@@ -225,10 +322,19 @@ pub fn encode(envelope: &Envelope) -> Result<Vec<u8>, EncodeError> {
     Ok(bytes)
 }
 
+/// The exact length [`encode`] would give `envelope` \[bytes\], without the bounds checks
+/// and without writing it.
+pub fn encoded_len(envelope: &Envelope) -> usize {
+    let mut counter = bincode::enc::write::SizeWriter::default();
+    // Writing into a size counter cannot fail for these types; treat a failure as "too long".
+    bincode::encode_into_writer(envelope, &mut counter, wire_config())
+        .map_or(usize::MAX, |()| counter.bytes_written)
+}
+
 /// Decodes one envelope that must fill `bytes` exactly.
 ///
 /// Checks, in order: input length, version (peeked before the body is decoded), the
-/// envelope itself under the [`MAX_MESSAGE_BYTES`] limit, trailing bytes, the structural
+/// envelope itself under the [`DECODE_CLAIM_LIMIT_BYTES`] limit, trailing bytes, the structural
 /// bounds, then that `bytes` is exactly what [`encode`] writes for the result (so every
 /// envelope has one encoding). It does not check semantics: run
 /// [`validate`](crate::validate()) before trusting the result.
@@ -252,13 +358,6 @@ pub fn decode(bytes: &[u8]) -> Result<Envelope, DecodeError> {
     }
 }
 
-/// Number of landmark entries a body carries.
-fn entry_count(body: &Body) -> usize {
-    match body {
-        Body::LandmarkInfo(info) => info.entries.len(),
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -268,6 +367,10 @@ mod tests {
         for v in [0, 1, 250, 251, 65_535, 65_536, u32::MAX as u64, u32::MAX as u64 + 1, u64::MAX] {
             let bytes = bincode::encode_to_vec(v, config::standard()).unwrap();
             assert_eq!(bytes.len(), varint_len(v), "value {v}");
+        }
+        for v in [0, 1, -1, 125, -126, 126, 32_767, -32_768, 32_768, i32::MAX, i32::MIN] {
+            let bytes = bincode::encode_to_vec(v, config::standard()).unwrap();
+            assert_eq!(bytes.len(), zigzag_varint_len(v), "value {v}");
         }
     }
 }

@@ -4,6 +4,7 @@
 //! fleetmap/<fleet>/robots/<robot_id>/<kind>
 //!
 //! fleetmap/<fleet>/robots/<robot_id>/landmarks   Envelope with Body::LandmarkInfo
+//! fleetmap/<fleet>/robots/<robot_id>/grid        Envelope with Body::GridTiles
 //! ```
 //!
 //! - `<fleet>` separates independent fleets sharing one Zenoh network; [`DEFAULT_FLEET`]
@@ -23,7 +24,7 @@
 
 use std::fmt;
 
-use crate::types::MAX_ROBOT_ID_LEN;
+use crate::types::{Body, MAX_ROBOT_ID_LEN};
 
 /// First chunk of every fleetmap key expression.
 pub const KEY_PREFIX: &str = "fleetmap";
@@ -35,18 +36,29 @@ pub const DEFAULT_FLEET: &str = "default";
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[non_exhaustive]
 pub enum TopicKind {
-    /// Landmark info messages: [`Body::LandmarkInfo`](crate::Body::LandmarkInfo).
+    /// Landmark info messages: [`Body::LandmarkInfo`].
     Landmarks,
+    /// Occupancy-grid tiles: [`Body::GridTiles`].
+    Grid,
 }
 
 impl TopicKind {
     /// Every kind.
-    pub const ALL: &[TopicKind] = &[TopicKind::Landmarks];
+    pub const ALL: &[TopicKind] = &[TopicKind::Landmarks, TopicKind::Grid];
 
     /// The key chunk of this kind.
     pub const fn as_str(self) -> &'static str {
         match self {
             TopicKind::Landmarks => "landmarks",
+            TopicKind::Grid => "grid",
+        }
+    }
+
+    /// The kind of topic a message with `body` is published on.
+    pub const fn of_body(body: &Body) -> Self {
+        match body {
+            Body::LandmarkInfo(_) => TopicKind::Landmarks,
+            Body::GridTiles(_) => TopicKind::Grid,
         }
     }
 
@@ -108,6 +120,7 @@ mod tests {
             robot_topic(DEFAULT_FLEET, "r-1", TopicKind::Landmarks),
             "fleetmap/default/robots/r-1/landmarks"
         );
+        assert_eq!(robot_topic("lab", "r-1", TopicKind::Grid), "fleetmap/lab/robots/r-1/grid");
         assert_eq!(robots_wildcard("lab"), "fleetmap/lab/robots/*/*");
     }
 
@@ -131,6 +144,8 @@ mod tests {
             "fleetmap/lab/robots/r1/",
             "fleetmap/lab/robots//landmarks",
             "fleetmap/lab/robots/r1/unknown",
+            "fleetmap/lab/robots/r1/grids",
+            "fleetmap/lab/robots/r1/grid/extra",
             "fleetmap/lab/robots/r1/landmarks/extra",
             "fleetmap/lab/robots/r*/landmarks",
             "fleetmap/lab/robots/r.1/landmarks",

@@ -2,14 +2,15 @@
 //!
 //! Messages are [`Envelope`]s encoded with bincode 2 (`config::standard()`: little-endian,
 //! variable-length integers, fixed 8-byte floats) and always decoded with a size limit
-//! ([`MAX_MESSAGE_BYTES`]); trailing bytes are rejected. The first field of every envelope is
+//! (at most [`MAX_MESSAGE_BYTES`] of input); trailing bytes are rejected. The first field of every envelope is
 //! the wire version, so a reader can refuse a message it does not understand before it
 //! decodes the body.
 //!
 //! - [`codec`]: [`encode`] / [`decode`], the only way bytes become envelopes and back;
 //! - [`keys`]: the Zenoh key expressions messages are published on;
 //! - [`validate`](mod@validate): semantic checks the server applies before it trusts a
-//!   decoded message.
+//!   decoded message;
+//! - [`grid`]: occupancy-grid tiles: log-odds quantization, tile compression, the byte budget.
 //!
 //! # Wire layout (version 1)
 //!
@@ -38,19 +39,36 @@
 //!             ├─ scope: IdScope      variant varint      1   (0 = Global, 1 = Local)
 //!             ├─ information         [f64; 4] xx xy yx yy 32
 //!             └─ information_vector  [f64; 2]            16
+//!    └─ 1 = GridTiles
+//!       ├─ pose: PoseEstimate                            72
+//!       ├─ resolution_mm    u16 varint (10..=1000)       1..=3
+//!       ├─ tile_cells       u16 varint (= 32)            1
+//!       ├─ tiles_total      u32 varint                   1..=5
+//!       └─ tiles        len varint (0..=64)              1
+//!          └─ TileEntry × len
+//!             ├─ tile_x, tile_y      i32 zigzag varints  1..=3 each (|t| ≤ 32767)
+//!             ├─ version             u32 varint          1..=5
+//!             ├─ encoding: TileEncoding  variant varint  1   (0 = Raw, 1 = Deflate)
+//!             └─ data           len varint + bytes       1..=3 + 0..=1024
 //! ```
 //!
-//! Fixed-size arrays carry no length prefix. The largest envelope [`encode`] accepts is
-//! [`MAX_ENVELOPE_BYTES_WORST_CASE`] bytes, well inside [`MAX_MESSAGE_BYTES`].
+//! Fixed-size arrays carry no length prefix. The largest landmark envelope [`encode`] accepts
+//! is [`MAX_ENVELOPE_BYTES_WORST_CASE`] bytes, well inside [`MAX_MESSAGE_BYTES`]. A grid
+//! envelope is packed up to [`MAX_MESSAGE_BYTES`] ([`grid::tiles_fitting`]); one carrying a
+//! single incompressible tile is at most [`MAX_GRID_ENVELOPE_BYTES_ONE_TILE`] bytes.
 //!
 //! Compatibility rules live in [`types`]; the encoding is frozen by the golden fixtures in
 //! `proto/tests/data/v1/`.
 
 pub mod codec;
+pub mod grid;
 pub mod keys;
 pub mod types;
 pub mod validate;
 
-pub use codec::{BoundsError, DecodeError, EncodeError, MAX_ENVELOPE_BYTES_WORST_CASE, decode, encode};
+pub use codec::{
+    BoundsError, DecodeError, EncodeError, MAX_ENVELOPE_BYTES_WORST_CASE, MAX_GRID_ENVELOPE_BYTES_ONE_TILE,
+    decode, encode,
+};
 pub use types::*;
-pub use validate::{ValidationError, validate};
+pub use validate::{ValidationError, validate, validate_decoding_tiles};

@@ -17,6 +17,31 @@ pub const MAX_LANDMARK_ENTRIES: usize = 16;
 /// Longest robot id [bytes of UTF-8].
 pub const MAX_ROBOT_ID_LEN: usize = 64;
 
+/// Edge of an occupancy-grid tile \[cells\]: a tile is `GRID_TILE_CELLS × GRID_TILE_CELLS`
+/// cells. Fixed by the wire format: [`GridTiles::tile_cells`] must equal it.
+pub const GRID_TILE_CELLS: usize = 32;
+
+/// Cells in one tile (`GRID_TILE_CELLS²`), which is also the size of a decoded tile \[bytes\].
+pub const GRID_TILE_CELL_COUNT: usize = GRID_TILE_CELLS * GRID_TILE_CELLS;
+
+/// Most tiles one [`GridTiles`] message may carry. The byte budget
+/// ([`MAX_MESSAGE_BYTES`]) usually binds first; this caps the decoding work per message.
+pub const MAX_GRID_TILES: usize = 64;
+
+/// Largest accepted `|tile_x|` and `|tile_y|`: ±2²⁰ cells around the map origin (±52 km
+/// at 5 cm).
+pub const GRID_MAX_TILE_INDEX: i32 = 32_767;
+
+/// Finest accepted grid resolution \[mm per cell\].
+pub const GRID_MIN_RESOLUTION_MM: u16 = 10;
+
+/// Coarsest accepted grid resolution \[mm per cell\].
+pub const GRID_MAX_RESOLUTION_MM: u16 = 1_000;
+
+/// The cells of one tile: quantized log-odds (see [`grid`](crate::grid)), row-major from the
+/// tile's lower-left corner: `cells[iy * GRID_TILE_CELLS + ix]`.
+pub type TileCells = [i8; GRID_TILE_CELL_COUNT];
+
 /// One message from a robot. `(epoch, seq)` orders a robot's messages: a larger epoch is a
 /// newer incarnation of the agent (restart without state); within an epoch `seq` increases
 /// by one per message.
@@ -41,6 +66,8 @@ pub struct Envelope {
 pub enum Body {
     /// The robot's latest contribution for some landmarks, plus its pose.
     LandmarkInfo(LandmarkInfo),
+    /// The robot's latest state of some occupancy-grid tiles, plus its pose.
+    GridTiles(GridTiles),
 }
 
 /// Whose id space a landmark id belongs to.
@@ -86,4 +113,55 @@ pub struct LandmarkEntry {
     pub information: [f64; 4],
     /// Information vector `η = Λ μ` [1/m].
     pub information_vector: [f64; 2],
+}
+
+/// The robot's current state of up to [`MAX_GRID_TILES`] tiles of its occupancy grid, in its
+/// map frame. Tiles are *state*, not increments: each one replaces this robot's previous copy
+/// of the same tile. The whole envelope must fit in [`MAX_MESSAGE_BYTES`]; an agent packs
+/// tiles until [`GRID_TILE_BUDGET_BYTES`](crate::codec::GRID_TILE_BUDGET_BYTES)
+/// ([`grid::tiles_fitting`](crate::grid::tiles_fitting)) is used.
+///
+/// Geometry: cell `(ix, iy)` of tile `(tile_x, tile_y)` is the square
+/// `[x, x + r) × [y, y + r)` with `x = (GRID_TILE_CELLS·tile_x + ix)·r`,
+/// `y = (GRID_TILE_CELLS·tile_y + iy)·r` and `r = resolution_mm / 1000` m: the map origin is
+/// a cell corner, and `ix` grows with x, `iy` with y.
+#[derive(Debug, Clone, PartialEq, Encode, Decode)]
+pub struct GridTiles {
+    /// The robot's pose.
+    pub pose: PoseEstimate,
+    /// Edge of a cell \[mm\], [`GRID_MIN_RESOLUTION_MM`]..=[`GRID_MAX_RESOLUTION_MM`]. Every
+    /// robot of a fleet must use the same resolution.
+    pub resolution_mm: u16,
+    /// Edge of a tile \[cells\]; must be [`GRID_TILE_CELLS`].
+    pub tile_cells: u16,
+    /// How many tiles the robot's grid holds in total (for progress reporting).
+    pub tiles_total: u32,
+    /// The tiles, at most one per `(tile_x, tile_y)`.
+    pub tiles: Vec<TileEntry>,
+}
+
+/// One tile of a robot's occupancy grid.
+#[derive(Debug, Clone, PartialEq, Eq, Encode, Decode)]
+pub struct TileEntry {
+    /// Tile column: the tile covers cells `GRID_TILE_CELLS·tile_x ..` in x.
+    pub tile_x: i32,
+    /// Tile row: the tile covers cells `GRID_TILE_CELLS·tile_y ..` in y.
+    pub tile_y: i32,
+    /// Version of the tile's cells within the robot's epoch, `≥ 1`: increases whenever the
+    /// robot's cells of the tile change; a re-send of unchanged cells keeps it.
+    pub version: u32,
+    /// How `data` encodes the cells.
+    pub encoding: TileEncoding,
+    /// The [`TileCells`], encoded (see [`grid::encode_tile`](crate::grid::encode_tile)).
+    pub data: Vec<u8>,
+}
+
+/// How a [`TileEntry`]'s data encodes its [`TileCells`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Encode, Decode)]
+pub enum TileEncoding {
+    /// The [`GRID_TILE_CELL_COUNT`] cells as bytes (two's complement), uncompressed.
+    Raw,
+    /// A raw DEFLATE stream (RFC 1951, no zlib header) of the raw bytes; it must decode to
+    /// exactly [`GRID_TILE_CELL_COUNT`] bytes and be at most that long itself.
+    Deflate,
 }

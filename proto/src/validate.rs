@@ -16,10 +16,26 @@
 //!   within [`MAX_COORDINATE_M`] of the origin;
 //! - a zero `Λ` (a retraction) has a zero `η`;
 //! - no two entries share a `(landmark, scope)`.
+//!
+//! For a [`GridTiles`] body, besides the pose:
+//!
+//! - `resolution_mm` is within [`GRID_MIN_RESOLUTION_MM`]..=[`GRID_MAX_RESOLUTION_MM`] and
+//!   `tile_cells` is [`GRID_TILE_CELLS`];
+//! - at most [`MAX_GRID_TILES`] tiles, and the envelope encodes within [`MAX_MESSAGE_BYTES`];
+//! - each tile's `|tile_x|`, `|tile_y|` are at most [`GRID_MAX_TILE_INDEX`], its version is
+//!   `≥ 1`, and its data decodes ([`decode_tile`]) to exactly [`GRID_TILE_CELL_COUNT`](crate::GRID_TILE_CELL_COUNT) cells
+//!   (an unknown encoding never gets this far: [`decode`](crate::decode) refuses it);
+//! - no two tiles share a `(tile_x, tile_y)`.
+//!
+//! Errors name the entry or tile index and the field.
 
+use crate::codec::encoded_len;
+use crate::grid::{TileDataError, decode_tile};
 use crate::keys::valid_robot_id;
 use crate::types::{
-    Body, Envelope, IdScope, LandmarkEntry, MAX_LANDMARK_ENTRIES, PoseEstimate, WIRE_VERSION,
+    Body, Envelope, GRID_MAX_RESOLUTION_MM, GRID_MAX_TILE_INDEX, GRID_MIN_RESOLUTION_MM, GRID_TILE_CELLS,
+    GridTiles, IdScope, LandmarkEntry, MAX_GRID_TILES, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES, PoseEstimate,
+    TileCells, TileEntry, WIRE_VERSION,
 };
 
 /// Largest accepted distance of a pose or landmark mean from the map origin \[m\].
@@ -100,6 +116,79 @@ pub enum ValidationError {
         landmark: u32,
         /// The id scope.
         scope: IdScope,
+    },
+    /// `resolution_mm` is outside the accepted range.
+    #[error("resolution_mm {resolution_mm} is outside {GRID_MIN_RESOLUTION_MM}..={GRID_MAX_RESOLUTION_MM}")]
+    GridResolution {
+        /// The value.
+        resolution_mm: u16,
+    },
+    /// `tile_cells` is not [`GRID_TILE_CELLS`].
+    #[error("tile_cells {tile_cells} is not the fixed tile edge of {GRID_TILE_CELLS} cells")]
+    GridTileCells {
+        /// The value.
+        tile_cells: u16,
+    },
+    /// More than [`MAX_GRID_TILES`] tiles.
+    #[error("{count} grid tiles, at most {MAX_GRID_TILES} are allowed")]
+    TooManyTiles {
+        /// Number of tiles.
+        count: usize,
+    },
+    /// The envelope would encode to more than [`MAX_MESSAGE_BYTES`].
+    #[error("envelope encodes to {len} bytes, at most {MAX_MESSAGE_BYTES} are allowed")]
+    TooLarge {
+        /// Its encoded length \[bytes\].
+        len: usize,
+    },
+    /// A grid tile is invalid.
+    #[error("tile {index} ({tile_x}, {tile_y}): {error}")]
+    Tile {
+        /// Index of the tile in the message.
+        index: usize,
+        /// Its column.
+        tile_x: i32,
+        /// Its row.
+        tile_y: i32,
+        /// What is wrong.
+        error: TileError,
+    },
+    /// Two tiles have the same coordinates.
+    #[error("tile {index} ({tile_x}, {tile_y}): duplicates tile {first}")]
+    DuplicateTile {
+        /// Index of the later tile.
+        index: usize,
+        /// Index of the earlier tile with the same coordinates.
+        first: usize,
+        /// Its column.
+        tile_x: i32,
+        /// Its row.
+        tile_y: i32,
+    },
+}
+
+/// What is wrong with a [`TileEntry`].
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum TileError {
+    /// `|tile_x|` or `|tile_y|` is beyond [`GRID_MAX_TILE_INDEX`].
+    #[error("{field} {value} is outside ±{GRID_MAX_TILE_INDEX}")]
+    CoordinateOutOfRange {
+        /// `"tile_x"` or `"tile_y"`.
+        field: &'static str,
+        /// The value.
+        value: i32,
+    },
+    /// `version` is 0.
+    #[error("version is 0 (tile versions start at 1)")]
+    ZeroVersion,
+    /// `data` does not decode to exactly [`GRID_TILE_CELL_COUNT`](crate::GRID_TILE_CELL_COUNT) cells.
+    #[error("data ({encoding:?}): {error}")]
+    Data {
+        /// The tile's encoding.
+        encoding: crate::types::TileEncoding,
+        /// What is wrong.
+        error: TileDataError,
     },
 }
 
@@ -220,6 +309,12 @@ pub enum EntryError {
 /// Checks `envelope`'s semantics (see the [module docs](self)); the first problem found is
 /// returned.
 pub fn validate(envelope: &Envelope) -> Result<(), ValidationError> {
+    validate_decoding_tiles(envelope).map(drop)
+}
+
+/// [`validate`], returning the decoded cells of a [`GridTiles`] body's tiles in message order
+/// (none for other bodies), so that a receiver inflates each tile once.
+pub fn validate_decoding_tiles(envelope: &Envelope) -> Result<Vec<TileCells>, ValidationError> {
     if envelope.version != WIRE_VERSION {
         return Err(ValidationError::WrongVersion { found: envelope.version, expected: WIRE_VERSION });
     }
@@ -253,9 +348,53 @@ pub fn validate(envelope: &Envelope) -> Result<(), ValidationError> {
                     });
                 }
             }
+            Ok(Vec::new())
+        }
+        Body::GridTiles(grid) => {
+            validate_pose(&grid.pose).map_err(ValidationError::Pose)?;
+            validate_grid(envelope, grid)
         }
     }
-    Ok(())
+}
+
+fn validate_grid(envelope: &Envelope, grid: &GridTiles) -> Result<Vec<TileCells>, ValidationError> {
+    if !(GRID_MIN_RESOLUTION_MM..=GRID_MAX_RESOLUTION_MM).contains(&grid.resolution_mm) {
+        return Err(ValidationError::GridResolution { resolution_mm: grid.resolution_mm });
+    }
+    if usize::from(grid.tile_cells) != GRID_TILE_CELLS {
+        return Err(ValidationError::GridTileCells { tile_cells: grid.tile_cells });
+    }
+    let tiles = &grid.tiles;
+    if tiles.len() > MAX_GRID_TILES {
+        return Err(ValidationError::TooManyTiles { count: tiles.len() });
+    }
+    let len = encoded_len(envelope);
+    if len > MAX_MESSAGE_BYTES {
+        return Err(ValidationError::TooLarge { len });
+    }
+    let mut cells = Vec::with_capacity(tiles.len());
+    for (index, tile) in tiles.iter().enumerate() {
+        let (tile_x, tile_y) = (tile.tile_x, tile.tile_y);
+        if let Some(first) = tiles[..index].iter().position(|t| (t.tile_x, t.tile_y) == (tile_x, tile_y)) {
+            return Err(ValidationError::DuplicateTile { index, first, tile_x, tile_y });
+        }
+        let decoded =
+            validate_tile(tile).map_err(|error| ValidationError::Tile { index, tile_x, tile_y, error })?;
+        cells.push(decoded);
+    }
+    Ok(cells)
+}
+
+fn validate_tile(tile: &TileEntry) -> Result<TileCells, TileError> {
+    for (field, value) in [("tile_x", tile.tile_x), ("tile_y", tile.tile_y)] {
+        if value.unsigned_abs() > GRID_MAX_TILE_INDEX.unsigned_abs() {
+            return Err(TileError::CoordinateOutOfRange { field, value });
+        }
+    }
+    if tile.version == 0 {
+        return Err(TileError::ZeroVersion);
+    }
+    decode_tile(tile.encoding, &tile.data).map_err(|error| TileError::Data { encoding: tile.encoding, error })
 }
 
 /// Index of the first non-finite element of `values`.
@@ -334,7 +473,7 @@ fn validate_entry(entry: &LandmarkEntry) -> Result<(), EntryError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::types::LandmarkInfo;
+    use crate::types::{GRID_TILE_CELL_COUNT, LandmarkInfo};
 
     fn entry(landmark: u32, information: [f64; 4], mean: [f64; 2]) -> LandmarkEntry {
         let [xx, xy, yx, yy] = information;
@@ -364,6 +503,7 @@ mod tests {
     fn pose_mut(env: &mut Envelope) -> &mut PoseEstimate {
         match &mut env.body {
             Body::LandmarkInfo(info) => &mut info.pose,
+            Body::GridTiles(grid) => &mut grid.pose,
         }
     }
 
@@ -489,6 +629,111 @@ mod tests {
         assert_eq!(
             validate(&envelope(vec![e, other, e])),
             Err(ValidationError::DuplicateEntry { index: 2, first: 0, landmark: 5, scope: IdScope::Global })
+        );
+    }
+
+    fn grid(tiles: Vec<TileEntry>) -> Envelope {
+        Envelope {
+            body: Body::GridTiles(GridTiles {
+                pose: PoseEstimate { pose: [1.0, -2.0, 0.5], cov: [0.1, 0.01, 0.0, 0.2, 0.0, 0.05] },
+                resolution_mm: 50,
+                tile_cells: GRID_TILE_CELLS as u16,
+                tiles_total: 7,
+                tiles,
+            }),
+            ..envelope(vec![])
+        }
+    }
+
+    fn grid_mut(env: &mut Envelope) -> &mut GridTiles {
+        match &mut env.body {
+            Body::GridTiles(grid) => grid,
+            Body::LandmarkInfo(_) => unreachable!("a grid envelope"),
+        }
+    }
+
+    fn tile(tile_x: i32, tile_y: i32, fill: i8) -> TileEntry {
+        TileEntry::from_cells(tile_x, tile_y, 1, &[fill; GRID_TILE_CELL_COUNT])
+    }
+
+    fn tile_error(t: TileEntry) -> TileError {
+        match validate(&grid(vec![tile(0, 0, 1), t])) {
+            Err(ValidationError::Tile { index: 1, error, .. }) => error,
+            other => panic!("expected a tile error, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn accepts_grid_messages_and_returns_their_cells() {
+        let edge = GRID_MAX_TILE_INDEX;
+        let tiles = vec![tile(0, 0, 0), tile(-edge, edge, -32), tile(edge, -edge, 56), tile(1, 0, 0)];
+        let env = grid(tiles);
+        let cells = validate_decoding_tiles(&env).unwrap();
+        assert_eq!(cells, vec![[0; GRID_TILE_CELL_COUNT], [-32; 1024], [56; 1024], [0; 1024]]);
+        assert_eq!(validate_decoding_tiles(&envelope(vec![])), Ok(vec![]));
+        for resolution_mm in [GRID_MIN_RESOLUTION_MM, GRID_MAX_RESOLUTION_MM] {
+            let mut env = grid(vec![]);
+            grid_mut(&mut env).resolution_mm = resolution_mm;
+            assert_eq!(validate(&env), Ok(()));
+        }
+    }
+
+    #[test]
+    fn grid_errors_name_the_tile_and_the_field() {
+        let mut env = grid(vec![]);
+        grid_mut(&mut env).resolution_mm = 5;
+        assert_eq!(validate(&env), Err(ValidationError::GridResolution { resolution_mm: 5 }));
+        grid_mut(&mut env).resolution_mm = 1001;
+        assert_eq!(validate(&env), Err(ValidationError::GridResolution { resolution_mm: 1001 }));
+        let mut env = grid(vec![]);
+        grid_mut(&mut env).tile_cells = 16;
+        assert_eq!(
+            validate(&env).unwrap_err().to_string(),
+            "tile_cells 16 is not the fixed tile edge of 32 cells"
+        );
+        let mut env = grid(vec![]);
+        pose_mut(&mut env).pose[0] = f64::NAN;
+        assert!(matches!(
+            validate(&env),
+            Err(ValidationError::Pose(PoseError::NonFinitePose { index: 0, .. }))
+        ));
+
+        let err = validate(&grid(vec![tile(0, 0, 1), tile(40_000, 2, 1)])).unwrap_err();
+        assert_eq!(err.to_string(), "tile 1 (40000, 2): tile_x 40000 is outside ±32767");
+        assert_eq!(
+            tile_error(tile(3, i32::MIN, 1)),
+            TileError::CoordinateOutOfRange { field: "tile_y", value: i32::MIN }
+        );
+        assert_eq!(tile_error(TileEntry { version: 0, ..tile(3, 3, 1) }), TileError::ZeroVersion);
+        let short = TileEntry { encoding: crate::TileEncoding::Raw, data: vec![0; 1000], ..tile(3, 3, 1) };
+        assert_eq!(
+            validate(&grid(vec![tile(0, 0, 1), short])).unwrap_err().to_string(),
+            "tile 1 (3, 3): data (Raw): raw data is 1000 bytes, expected exactly 1024"
+        );
+        let mut truncated = tile(3, 3, 7);
+        truncated.data.pop();
+        assert!(matches!(
+            tile_error(truncated),
+            TileError::Data { encoding: crate::TileEncoding::Deflate, error: TileDataError::Corrupt { .. } }
+        ));
+        assert_eq!(
+            validate(&grid(vec![tile(0, 0, 1), tile(5, 5, 1), tile(0, 0, 2)])),
+            Err(ValidationError::DuplicateTile { index: 2, first: 0, tile_x: 0, tile_y: 0 })
+        );
+        // Same coordinates swapped are different tiles.
+        assert_eq!(validate(&grid(vec![tile(1, 2, 1), tile(2, 1, 1)])), Ok(()));
+
+        let count = MAX_GRID_TILES + 1;
+        let many = (0..count as i32).map(|i| tile(i, 0, 0)).collect();
+        assert_eq!(validate(&grid(many)), Err(ValidationError::TooManyTiles { count }));
+        let raw = TileEntry {
+            encoding: crate::TileEncoding::Raw,
+            data: vec![0; GRID_TILE_CELL_COUNT],
+            ..tile(0, 0, 0)
+        };
+        let two_raw = grid(vec![raw.clone(), TileEntry { tile_x: 1, ..raw }]);
+        assert!(
+            matches!(validate(&two_raw), Err(ValidationError::TooLarge { len }) if len > MAX_MESSAGE_BYTES)
         );
     }
 }

@@ -2,10 +2,13 @@
 
 use std::time::{Duration, Instant};
 
+use fleetmap_proto::codec::{GRID_ENVELOPE_OVERHEAD_WORST_CASE, MAX_TILE_ENTRY_BYTES, encoded_len};
+use fleetmap_proto::grid::tiles_fitting;
 use fleetmap_proto::{
-    Body, BoundsError, DecodeError, EncodeError, Envelope, IdScope, LandmarkEntry, LandmarkInfo,
-    MAX_ENVELOPE_BYTES_WORST_CASE, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES, MAX_ROBOT_ID_LEN, PoseEstimate,
-    WIRE_VERSION, decode, encode,
+    Body, BoundsError, DecodeError, EncodeError, Envelope, GRID_TILE_CELL_COUNT, GridTiles, IdScope,
+    LandmarkEntry, LandmarkInfo, MAX_ENVELOPE_BYTES_WORST_CASE, MAX_GRID_ENVELOPE_BYTES_ONE_TILE,
+    MAX_GRID_TILES, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES, MAX_ROBOT_ID_LEN, PoseEstimate, TileEncoding,
+    TileEntry, WIRE_VERSION, decode, encode, validate,
 };
 use proptest::prelude::*;
 
@@ -50,8 +53,33 @@ fn sample_bytes() -> Vec<u8> {
 fn with_entries(mut envelope: Envelope, entries: Vec<LandmarkEntry>) -> Envelope {
     match &mut envelope.body {
         Body::LandmarkInfo(info) => info.entries = entries,
+        Body::GridTiles(_) => unreachable!("a landmark envelope"),
     }
     envelope
+}
+
+/// `sample`'s header with a grid body of `tiles`.
+fn grid_sample(tiles: Vec<TileEntry>) -> Envelope {
+    Envelope {
+        body: Body::GridTiles(GridTiles {
+            pose: PoseEstimate { pose: [1.0, 2.0, 0.5], cov: [0.1, 0.0, 0.0, 0.1, 0.0, 0.01] },
+            resolution_mm: 50,
+            tile_cells: 32,
+            tiles_total: 9,
+            tiles,
+        }),
+        ..sample(vec![])
+    }
+}
+
+fn raw_tile(tile_x: i32, data_len: usize) -> TileEntry {
+    TileEntry {
+        tile_x,
+        tile_y: tile_x.wrapping_neg(),
+        version: 1,
+        encoding: TileEncoding::Raw,
+        data: vec![0x5a; data_len],
+    }
 }
 
 #[test]
@@ -77,6 +105,7 @@ fn worst_case_size_is_exact_and_within_the_limit() {
     envelope.seq = u64::MAX;
     match &mut envelope.body {
         Body::LandmarkInfo(info) => info.landmarks_total = u32::MAX,
+        Body::GridTiles(_) => unreachable!("a landmark envelope"),
     }
     let bytes = encode(&envelope).unwrap();
     println!(
@@ -88,6 +117,85 @@ fn worst_case_size_is_exact_and_within_the_limit() {
     assert_eq!(MAX_ENVELOPE_BYTES_WORST_CASE, 1035);
     assert!(bytes.len() <= MAX_MESSAGE_BYTES);
     assert_eq!(decode(&bytes), Ok(envelope));
+}
+
+#[test]
+fn a_worst_case_tile_fits_in_a_message_on_its_own() {
+    // Structurally largest: longest id, widest integers everywhere, an incompressible tile.
+    let mut envelope = grid_sample(vec![TileEntry {
+        tile_x: i32::MIN,
+        tile_y: i32::MIN,
+        version: u32::MAX,
+        encoding: TileEncoding::Raw,
+        data: vec![0xa5; GRID_TILE_CELL_COUNT],
+    }]);
+    envelope.robot_id = "x".repeat(MAX_ROBOT_ID_LEN);
+    envelope.epoch = u64::MAX;
+    envelope.seq = u64::MAX;
+    match &mut envelope.body {
+        Body::GridTiles(grid) => {
+            (grid.resolution_mm, grid.tile_cells, grid.tiles_total) = (u16::MAX, u16::MAX, u32::MAX);
+        }
+        Body::LandmarkInfo(_) => unreachable!("a grid envelope"),
+    }
+    let bytes = encode(&envelope).unwrap();
+    println!(
+        "worst-case single-tile grid envelope: {} bytes = {GRID_ENVELOPE_OVERHEAD_WORST_CASE} overhead + \
+         {MAX_TILE_ENTRY_BYTES} tile (MAX_MESSAGE_BYTES = {MAX_MESSAGE_BYTES})",
+        bytes.len()
+    );
+    assert_eq!(bytes.len(), MAX_GRID_ENVELOPE_BYTES_ONE_TILE);
+    assert_eq!((GRID_ENVELOPE_OVERHEAD_WORST_CASE, MAX_TILE_ENTRY_BYTES), (177, 1043));
+    assert_eq!(MAX_GRID_ENVELOPE_BYTES_ONE_TILE, 1220);
+    assert!(bytes.len() < MAX_MESSAGE_BYTES);
+    assert_eq!(encoded_len(&envelope), bytes.len());
+    assert_eq!(decode(&bytes), Ok(envelope));
+}
+
+#[test]
+fn full_grid_envelopes_decode_within_the_claim_limit() {
+    // 64 tiles filling the message: bincode claims 40 bytes per announced tile up front.
+    // 91 bytes before the tiles; each tile is 5 bytes + its data.
+    let data_len = (MAX_MESSAGE_BYTES - 91) / MAX_GRID_TILES - 5;
+    let tiles: Vec<TileEntry> = (0..MAX_GRID_TILES as i32)
+        .map(|i| TileEntry { encoding: TileEncoding::Deflate, ..raw_tile(i, data_len) })
+        .collect();
+    let envelope = grid_sample(tiles);
+    let bytes = encode(&envelope).unwrap();
+    assert!(bytes.len() > MAX_MESSAGE_BYTES - MAX_GRID_TILES, "{} bytes", bytes.len());
+    assert_eq!(decode(&bytes), Ok(envelope));
+    // Two raw tiles do not fit.
+    let two = grid_sample(vec![raw_tile(0, GRID_TILE_CELL_COUNT), raw_tile(1, GRID_TILE_CELL_COUNT)]);
+    let len = encoded_len(&two);
+    assert!(len > MAX_MESSAGE_BYTES);
+    assert_eq!(encode(&two), Err(EncodeError::TooLarge { len, max: MAX_MESSAGE_BYTES }));
+}
+
+#[test]
+fn grid_bounds_are_enforced_on_both_sides() {
+    let many = grid_sample((0..=MAX_GRID_TILES as i32).map(|i| raw_tile(i, 1)).collect());
+    let bound = BoundsError::TooManyTiles { count: 65, max: 64 };
+    assert_eq!(encode(&many), Err(EncodeError::Bounds(bound.clone())));
+    assert_eq!(decode(&raw_encode(&many)), Err(DecodeError::Bounds(bound)));
+    let long = grid_sample(vec![raw_tile(0, 1), raw_tile(1, GRID_TILE_CELL_COUNT + 1)]);
+    let bound = BoundsError::TileDataTooLong { index: 1, len: 1025, max: 1024 };
+    assert_eq!(encode(&long), Err(EncodeError::Bounds(bound.clone())));
+    assert_eq!(decode(&raw_encode(&long)), Err(DecodeError::Bounds(bound)));
+    assert_eq!(
+        BoundsError::TileDataTooLong { index: 1, len: 1025, max: 1024 }.to_string(),
+        "tile 1: 1025 bytes of data, at most 1024 are allowed"
+    );
+}
+
+#[test]
+fn unknown_tile_encodings_are_unknown_variants() {
+    let envelope = grid_sample(vec![raw_tile(3, 4)]);
+    let mut bytes = encode(&envelope).unwrap();
+    // The tile is the last 1 (x) + 1 (y) + 1 (version) + 1 (encoding) + 1 (len) + 4 bytes.
+    let tag = bytes.len() - 4 - 2;
+    assert_eq!(bytes[tag], 0, "TileEncoding::Raw");
+    bytes[tag] = 2;
+    assert_eq!(decode(&bytes), Err(DecodeError::UnknownVariant { type_name: "TileEncoding", found: 2 }));
 }
 
 #[test]
@@ -147,9 +255,10 @@ fn huge_length_prefixes_fail_fast_without_allocating() {
 
 #[test]
 fn bad_enum_tags_are_unknown_variants() {
+    // 0 and 1 are LandmarkInfo and GridTiles.
     let mut bytes = sample_bytes();
-    bytes[at::BODY_TAG] = 1;
-    assert_eq!(decode(&bytes), Err(DecodeError::UnknownVariant { type_name: "Body", found: 1 }));
+    bytes[at::BODY_TAG] = 2;
+    assert_eq!(decode(&bytes), Err(DecodeError::UnknownVariant { type_name: "Body", found: 2 }));
     let mut bytes = sample_bytes();
     bytes[at::FIRST_SCOPE] = 2;
     assert_eq!(decode(&bytes), Err(DecodeError::UnknownVariant { type_name: "IdScope", found: 2 }));
@@ -294,8 +403,89 @@ fn envelope_with(float: impl Strategy<Value = f64> + Clone) -> impl Strategy<Val
     )
 }
 
+fn grid_envelope_with(float: impl Strategy<Value = f64> + Clone) -> impl Strategy<Value = Envelope> {
+    let encoding = prop_oneof![Just(TileEncoding::Raw), Just(TileEncoding::Deflate)];
+    let tile =
+        (any::<i32>(), any::<i32>(), any::<u32>(), encoding, prop::collection::vec(any::<u8>(), 0..40))
+            .prop_map(|(tile_x, tile_y, version, encoding, data)| TileEntry {
+                tile_x,
+                tile_y,
+                version,
+                encoding,
+                data,
+            });
+    let pose = ([float.clone(), float.clone(), float.clone()], prop::array::uniform6(float.clone()))
+        .prop_map(|(pose, cov)| PoseEstimate { pose, cov });
+    let grid = (pose, any::<u16>(), any::<u16>(), any::<u32>(), prop::collection::vec(tile, 0..=20))
+        .prop_map(|(pose, resolution_mm, tile_cells, tiles_total, tiles)| GridTiles {
+            pose,
+            resolution_mm,
+            tile_cells,
+            tiles_total,
+            tiles,
+        });
+    (robot_id(), small_or_any_u64(), small_or_any_u64(), float, grid).prop_map(
+        |(robot_id, epoch, seq, stamp_s, grid)| Envelope {
+            version: WIRE_VERSION,
+            robot_id,
+            epoch,
+            seq,
+            stamp_s,
+            body: Body::GridTiles(grid),
+        },
+    )
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(512))]
+
+    #[test]
+    fn grid_round_trip(envelope in grid_envelope_with(float())) {
+        let bytes = encode(&envelope).unwrap();
+        prop_assert_eq!(bytes.len(), encoded_len(&envelope));
+        prop_assert_eq!(decode(&bytes), Ok(envelope));
+    }
+
+    #[test]
+    fn packed_tiles_always_encode(
+        envelope in grid_envelope_with(float()),
+        sizes in prop::collection::vec(0..=GRID_TILE_CELL_COUNT, 1..80),
+    ) {
+        // Worst-case header, then as many tiles of random sizes as `tiles_fitting` allows.
+        let mut envelope = envelope;
+        envelope.robot_id = "r".repeat(MAX_ROBOT_ID_LEN);
+        envelope.epoch = u64::MAX;
+        envelope.seq = u64::MAX;
+        let candidates: Vec<TileEntry> = sizes.iter().enumerate()
+            .map(|(i, &n)| TileEntry { version: u32::MAX, ..raw_tile(i32::MIN + i as i32, n) })
+            .collect();
+        let n = tiles_fitting(&candidates);
+        prop_assert!(n >= 1, "a single tile always fits");
+        if let Body::GridTiles(grid) = &mut envelope.body {
+            (grid.resolution_mm, grid.tile_cells, grid.tiles_total) = (u16::MAX, u16::MAX, u32::MAX);
+            grid.tiles = candidates[..n].to_vec();
+        }
+        let bytes = encode(&envelope).unwrap();
+        prop_assert!(bytes.len() <= MAX_MESSAGE_BYTES);
+        if n < candidates.len() && n < MAX_GRID_TILES {
+            // With this worst-case header the budget is tight: one more tile does not fit.
+            let mut more = envelope.clone();
+            if let Body::GridTiles(grid) = &mut more.body {
+                grid.tiles.push(candidates[n].clone());
+            }
+            prop_assert!(encoded_len(&more) > MAX_MESSAGE_BYTES);
+        }
+    }
+
+    #[test]
+    fn random_tile_data_never_panics(
+        data in prop::collection::vec(any::<u8>(), 0..=GRID_TILE_CELL_COUNT + 4),
+        deflate in any::<bool>(),
+    ) {
+        let encoding = if deflate { TileEncoding::Deflate } else { TileEncoding::Raw };
+        let envelope = grid_sample(vec![TileEntry { tile_x: 0, tile_y: 0, version: 1, encoding, data }]);
+        let _ = validate(&envelope);
+    }
 
     #[test]
     fn round_trip(envelope in envelope_with(float())) {

@@ -8,9 +8,13 @@
 use std::path::{Path, PathBuf};
 use std::{env, fs};
 
+use fleetmap_proto::grid::decode_tile;
 use fleetmap_proto::{
-    Body, Envelope, IdScope, LandmarkEntry, LandmarkInfo, MAX_ENVELOPE_BYTES_WORST_CASE,
-    MAX_LANDMARK_ENTRIES, MAX_ROBOT_ID_LEN, PoseEstimate, WIRE_VERSION, decode, encode, validate,
+    Body, Envelope, GRID_MAX_RESOLUTION_MM, GRID_MAX_TILE_INDEX, GRID_TILE_CELL_COUNT, GRID_TILE_CELLS,
+    GridTiles, IdScope, LandmarkEntry, LandmarkInfo, MAX_ENVELOPE_BYTES_WORST_CASE,
+    MAX_GRID_ENVELOPE_BYTES_ONE_TILE, MAX_GRID_TILES, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES,
+    MAX_ROBOT_ID_LEN, PoseEstimate, TileCells, TileEncoding, TileEntry, WIRE_VERSION, decode, encode,
+    validate,
 };
 
 /// Builds the envelope of one fixture.
@@ -23,6 +27,10 @@ const FIXTURES: &[(&str, Constructor)] = &[
     ("local_scope", local_scope),
     ("retraction", retraction),
     ("worst_case", worst_case),
+    ("grid_no_tiles", grid_no_tiles),
+    ("grid_raw_and_deflate", grid_raw_and_deflate),
+    ("grid_max_tiles", grid_max_tiles),
+    ("grid_one_raw_tile_worst_case", grid_one_raw_tile_worst_case),
 ];
 
 fn dir() -> PathBuf {
@@ -129,6 +137,90 @@ fn worst_case() -> Envelope {
     envelope(&robot_id, u64::MAX, u64::MAX, f64::MAX, info)
 }
 
+fn grid_envelope(robot_id: &str, epoch: u64, seq: u64, stamp_s: f64, grid: GridTiles) -> Envelope {
+    Envelope {
+        version: WIRE_VERSION,
+        robot_id: robot_id.to_owned(),
+        epoch,
+        seq,
+        stamp_s,
+        body: Body::GridTiles(grid),
+    }
+}
+
+/// Raw DEFLATE of 1024 cells of −32 (free, at a typical clamp of −2 log-odds), as
+/// `grid::encode_tile` wrote it with miniz_oxide 0.9 (a literal: fixtures must not depend on
+/// the compressor's version).
+const UNIFORM_FREE_DEFLATE: [u8; 18] =
+    [237, 192, 129, 0, 0, 0, 0, 194, 48, 127, 203, 163, 4, 210, 86, 192, 171, 1];
+
+/// Raw DEFLATE of [`wall_cells`].
+const WALL_DEFLATE: [u8; 31] = [
+    237, 195, 161, 13, 0, 0, 8, 3, 65, 198, 98, 255, 73, 234, 112, 56, 60, 35, 160, 72, 205, 95, 114, 170,
+    30, 145, 166, 121, 8, 188, 90,
+];
+
+/// A wall along row `iy = 20` (+56), free cells below at four confidence levels
+/// (−32, −25, −18, −11 by column), unknown (0) above.
+fn wall_cells() -> TileCells {
+    std::array::from_fn(|i| match i / GRID_TILE_CELLS {
+        20 => 56,
+        y if y < 20 => -32 + (i % GRID_TILE_CELLS % 4) as i8 * 7,
+        _ => 0,
+    })
+}
+
+fn tile(tile_x: i32, tile_y: i32, version: u32, encoding: TileEncoding, data: &[u8]) -> TileEntry {
+    TileEntry { tile_x, tile_y, version, encoding, data: data.to_vec() }
+}
+
+fn grid_tiles(resolution_mm: u16, tiles_total: u32, tiles: Vec<TileEntry>) -> GridTiles {
+    GridTiles { pose: pose(), resolution_mm, tile_cells: GRID_TILE_CELLS as u16, tiles_total, tiles }
+}
+
+/// A grid message without tiles (a robot that has not mapped anything yet).
+fn grid_no_tiles() -> Envelope {
+    let grid =
+        GridTiles { pose: PoseEstimate { pose: [0.0; 3], cov: [0.0; 6] }, ..grid_tiles(50, 0, vec![]) };
+    grid_envelope("robot-1", 0, 0, 0.0, grid)
+}
+
+/// Both encodings, negative coordinates, versions of several varint widths.
+fn grid_raw_and_deflate() -> Envelope {
+    let raw: Vec<u8> = (0..GRID_TILE_CELL_COUNT).map(|i| (i as u8).wrapping_mul(37)).collect();
+    let tiles = vec![
+        tile(0, 0, 1, TileEncoding::Deflate, &UNIFORM_FREE_DEFLATE),
+        tile(-1, -2, 251, TileEncoding::Deflate, &WALL_DEFLATE),
+        tile(3, -4, 70_000, TileEncoding::Raw, &raw),
+    ];
+    grid_envelope("Robot_A7", 3, 1_234_568, 1_700_000_000.25, grid_tiles(50, 12, tiles))
+}
+
+/// [`MAX_GRID_TILES`] small tiles: an 8 × 8 block of free tiles around the origin.
+fn grid_max_tiles() -> Envelope {
+    let tiles = (0..MAX_GRID_TILES as i32)
+        .map(|i| tile(i % 8 - 4, i / 8 - 4, 1 + i as u32, TileEncoding::Deflate, &UNIFORM_FREE_DEFLATE))
+        .collect();
+    grid_envelope("scout_2", 1, 43, 86.0, grid_tiles(25, 64, tiles))
+}
+
+/// The largest *valid* grid envelope with one tile: longest robot id, largest epoch and seq,
+/// coarsest resolution, tile coordinates at the bound, an incompressible tile sent raw.
+fn grid_one_raw_tile_worst_case() -> Envelope {
+    let robot_id: String =
+        (0..MAX_ROBOT_ID_LEN).map(|i| char::from(b"abcdefghijklmnopqrstuvwxyz0123456789"[i % 36])).collect();
+    let raw: Vec<u8> =
+        (0..GRID_TILE_CELL_COUNT as u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 24) as u8).collect();
+    let tiles = vec![tile(-GRID_MAX_TILE_INDEX, GRID_MAX_TILE_INDEX, u32::MAX, TileEncoding::Raw, &raw)];
+    grid_envelope(
+        &robot_id,
+        u64::MAX,
+        u64::MAX,
+        f64::MAX,
+        grid_tiles(GRID_MAX_RESOLUTION_MM, u32::MAX, tiles),
+    )
+}
+
 #[test]
 fn fixtures_match_constructors() {
     let bless = env::var("FLEETMAP_BLESS").as_deref() == Ok("1");
@@ -165,4 +257,19 @@ fn every_fixture_file_has_a_constructor() {
 #[test]
 fn worst_case_fixture_has_the_worst_case_size() {
     assert_eq!(encode(&worst_case()).unwrap().len(), MAX_ENVELOPE_BYTES_WORST_CASE);
+}
+
+#[test]
+fn grid_fixture_tiles_decode_to_their_documented_cells() {
+    assert_eq!(decode_tile(TileEncoding::Deflate, &UNIFORM_FREE_DEFLATE), Ok([-32; GRID_TILE_CELL_COUNT]));
+    assert_eq!(decode_tile(TileEncoding::Deflate, &WALL_DEFLATE), Ok(wall_cells()));
+}
+
+#[test]
+fn grid_worst_case_fixture_size() {
+    // Validation keeps `tile_cells` to 1 byte (the structural worst case allows 3) and tile
+    // coordinates to 3 bytes each (5): 6 bytes under the structural single-tile worst case.
+    let len = encode(&grid_one_raw_tile_worst_case()).unwrap().len();
+    assert_eq!(len, MAX_GRID_ENVELOPE_BYTES_ONE_TILE - 6);
+    assert!(len < MAX_MESSAGE_BYTES);
 }

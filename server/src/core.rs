@@ -31,17 +31,36 @@
 //! [`ServerCore::snapshot`] recomputes those from the stored per-robot entries (a sum over at
 //! most the number of robots, exact, no running sums to drift) and serializes a new version.
 //!
+//! # Occupancy grid
+//! [`Body::GridTiles`] messages go through the same epoch rule, then each tile through
+//! [`GridStore`]: per robot and tile, the copy with the largest
+//! `(version, seq)` wins (an older one is counted as a stale tile); the merged grid is the
+//! clamped sum of the robots' quantized log-odds (see [`crate::grid`]). Every robot of the
+//! fleet must use one resolution: [`CoreConfig::grid_resolution_mm`], or else the first
+//! valid grid message's; a message with another is rejected
+//! ([`RejectReason::GridResolutionMismatch`]). The tile size is fixed by the wire format.
+//!
+//! The pose is taken from a robot's newest message of either kind (`seq` counts all of a
+//! robot's messages); `landmarks_total` and `tiles_total` from its newest message of their
+//! kind in the current epoch.
+//!
 //! # Rejections
 //! A message is rejected, counted and never applied when its key expression is not a robot
-//! key, it does not decode ([`proto::decode`]), it fails [`proto::validate()`], or its robot id
-//! differs from the key's. Rejections are counted per key robot id (an unparsable key counts
-//! under [`UNKNOWN_ROBOT`]); [`Rejection::log`] tells the shell to log one, at most once per
-//! robot per [`CoreConfig::warn_interval_s`].
+//! key, it does not decode ([`proto::decode`]), it fails [`proto::validate()`] (one bad tile
+//! or landmark entry rejects the whole message, like any other invalid field), its robot id
+//! differs from the key's, its body is not the kind its key names, or its grid resolution is
+//! not the fleet's. Rejections are counted per key robot id (an unparsable key counts under
+//! [`UNKNOWN_ROBOT`]) and per [`RejectReason::kind`]; [`Rejection::log`] tells the shell to
+//! log one, at most once per robot per [`CoreConfig::warn_interval_s`].
 
 use std::collections::{BTreeMap, HashMap};
 
-use fleetmap_proto::{self as proto, Body, Envelope, IdScope, LandmarkEntry, PoseEstimate};
+use fleetmap_proto::keys::TopicKind;
+use fleetmap_proto::{
+    self as proto, Body, Envelope, GridTiles, IdScope, LandmarkEntry, LandmarkInfo, PoseEstimate, TileCells,
+};
 
+use crate::grid::{GridStore, TileOutcome};
 use crate::map::{LandmarkView, MapVersion, MapView, RobotStatus, RobotView};
 
 /// Name under which rejections of messages with an unparsable key are counted.
@@ -66,6 +85,11 @@ pub struct CoreConfig {
     /// Most distinct key robot ids whose rejections are counted separately; rejections of
     /// further ids count under [`UNKNOWN_ROBOT`].
     pub max_rejecting_ids: usize,
+    /// The fleet's grid cell size \[mm\]; `None`: the first valid grid message fixes it.
+    pub grid_resolution_mm: Option<u16>,
+    /// Most grid tiles one robot may hold (1 KiB each); a message that would exceed it is
+    /// rejected ([`RejectReason::TooManyGridTiles`]).
+    pub max_grid_tiles_per_robot: usize,
 }
 
 impl Default for CoreConfig {
@@ -76,6 +100,8 @@ impl Default for CoreConfig {
             warn_interval_s: 60.0,
             max_robots: 10_000,
             max_rejecting_ids: 10_000,
+            grid_resolution_mm: None,
+            max_grid_tiles_per_robot: 1 << 16,
         }
     }
 }
@@ -83,10 +109,10 @@ impl Default for CoreConfig {
 /// What [`ServerCore::handle_message`] did with an accepted message.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Outcome {
-    /// The message was newer than something stored: `entries` landmark entries (and the pose,
-    /// if `pose`) replaced older state.
+    /// The message was newer than something stored: `entries` landmark entries or grid tiles
+    /// (and the pose, if `pose`) replaced older state.
     Applied {
-        /// Entries that replaced an older (or no) stored entry.
+        /// Landmark entries or grid tiles that replaced an older (or no) stored copy.
         entries: usize,
         /// Whether the message is the robot's newest so far (its pose was taken).
         pose: bool,
@@ -132,6 +158,59 @@ pub enum RejectReason {
         /// [`CoreConfig::max_robots`].
         max: usize,
     },
+    /// The body is not the kind of message its key expression names.
+    #[error("a {body} message published on a {key} key")]
+    TopicMismatch {
+        /// The kind the key names.
+        key: TopicKind,
+        /// The kind of the body.
+        body: TopicKind,
+    },
+    /// A grid message's cell size differs from the fleet's.
+    #[error(
+        "grid resolution {found_mm} mm differs from the fleet's {expected_mm} mm: every robot must use one resolution"
+    )]
+    GridResolutionMismatch {
+        /// The message's `resolution_mm`.
+        found_mm: u16,
+        /// The fleet's.
+        expected_mm: u16,
+    },
+    /// The robot would hold more than [`CoreConfig::max_grid_tiles_per_robot`] tiles.
+    #[error("robot would hold {count} grid tiles, at most {max} are kept per robot")]
+    TooManyGridTiles {
+        /// Tiles it would hold.
+        count: usize,
+        /// [`CoreConfig::max_grid_tiles_per_robot`].
+        max: usize,
+    },
+}
+
+impl RejectReason {
+    /// A short stable name of the reason, the key of the per-reason rejection counters.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Self::InvalidKey { .. } => "invalid_key",
+            Self::Decode(_) => "decode",
+            Self::Invalid(e) => match e {
+                proto::ValidationError::Entry { .. }
+                | proto::ValidationError::DuplicateEntry { .. }
+                | proto::ValidationError::TooManyEntries { .. } => "invalid_landmarks",
+                proto::ValidationError::Tile { .. }
+                | proto::ValidationError::DuplicateTile { .. }
+                | proto::ValidationError::TooManyTiles { .. }
+                | proto::ValidationError::GridResolution { .. }
+                | proto::ValidationError::GridTileCells { .. }
+                | proto::ValidationError::TooLarge { .. } => "invalid_grid",
+                _ => "invalid",
+            },
+            Self::RobotIdMismatch { .. } => "robot_id_mismatch",
+            Self::TooManyRobots { .. } => "too_many_robots",
+            Self::TopicMismatch { .. } => "topic_mismatch",
+            Self::GridResolutionMismatch { .. } => "grid_resolution_mismatch",
+            Self::TooManyGridTiles { .. } => "too_many_grid_tiles",
+        }
+    }
 }
 
 /// A rejected message: why, under which robot it was counted, and whether to log it.
@@ -160,6 +239,8 @@ pub struct CoreStats {
     pub applied: u64,
     /// Accepted messages that changed nothing (duplicates, superseded, old epoch).
     pub stale: u64,
+    /// Grid tiles ignored because the robot's stored copy was as new or newer.
+    pub stale_tiles: u64,
     /// Rejected messages.
     pub rejected: u64,
     /// Map versions built.
@@ -262,8 +343,14 @@ struct RobotState {
     pose: PoseEstimate,
     stamp_s: f64,
     landmarks_total: u32,
+    /// `(epoch, seq)` of the message `landmarks_total` came from.
+    landmarks_stamp: Option<(u64, u64)>,
+    tiles_total: u32,
+    /// `(epoch, seq)` of the message `tiles_total` came from.
+    tiles_stamp: Option<(u64, u64)>,
     messages: u64,
     stale: u64,
+    stale_tiles: u64,
     bytes: u64,
     last_message_s: f64,
     /// Global landmarks this robot holds a contribution (live or tombstone) for.
@@ -279,6 +366,10 @@ struct RobotState {
 #[derive(Debug, Clone, Default)]
 struct RejectCounter {
     count: u64,
+    /// Counts by [`RejectReason::kind`].
+    by_kind: BTreeMap<&'static str, u64>,
+    /// The last reason, as text.
+    last: String,
     last_warn_s: Option<f64>,
     suppressed: u64,
 }
@@ -291,6 +382,7 @@ pub struct ServerCore {
     robot_index: HashMap<String, u32>,
     global: BTreeMap<u32, GlobalSlot>,
     dirty_global: Vec<u32>,
+    grid: GridStore,
     rejects: HashMap<String, RejectCounter>,
     stats: CoreStats,
     version: u64,
@@ -302,6 +394,7 @@ impl ServerCore {
     /// An empty core.
     pub fn new(config: CoreConfig) -> Self {
         Self {
+            grid: GridStore::new(config.grid_resolution_mm),
             config,
             robots: Vec::new(),
             robot_index: HashMap::new(),
@@ -336,7 +429,8 @@ impl ServerCore {
 
     /// Handles a message received on key expression `key_expr`: parses the key with
     /// [`proto::keys::parse_robot_key`] for the configured fleet, then as
-    /// [`Self::handle_message`]. An unparsable key is counted under [`UNKNOWN_ROBOT`].
+    /// [`Self::handle_message`], also checking that the body is the kind the key names. An
+    /// unparsable key is counted under [`UNKNOWN_ROBOT`].
     pub fn handle_keyed_message(
         &mut self,
         now_s: f64,
@@ -344,7 +438,7 @@ impl ServerCore {
         payload: &[u8],
     ) -> Result<Outcome, Rejection> {
         match proto::keys::parse_robot_key(&self.config.fleet, key_expr) {
-            Some((robot_id, _kind)) => self.handle_message(now_s, robot_id, payload),
+            Some((robot_id, kind)) => self.handle_payload(now_s, robot_id, Some(kind), payload),
             None => {
                 let reason =
                     RejectReason::InvalidKey { key: key_expr.to_owned(), fleet: self.config.fleet.clone() };
@@ -362,6 +456,17 @@ impl ServerCore {
         key_robot_id: &str,
         payload: &[u8],
     ) -> Result<Outcome, Rejection> {
+        self.handle_payload(now_s, key_robot_id, None, payload)
+    }
+
+    /// [`Self::handle_message`], checking the body's kind against `key_kind` if given.
+    fn handle_payload(
+        &mut self,
+        now_s: f64,
+        key_robot_id: &str,
+        key_kind: Option<TopicKind>,
+        payload: &[u8],
+    ) -> Result<Outcome, Rejection> {
         if !proto::keys::valid_robot_id(key_robot_id) {
             let reason =
                 RejectReason::InvalidKey { key: key_robot_id.to_owned(), fleet: self.config.fleet.clone() };
@@ -371,6 +476,12 @@ impl ServerCore {
             Ok(envelope) => envelope,
             Err(e) => return Err(self.reject(now_s, key_robot_id, e.into())),
         };
+        let body = TopicKind::of_body(&envelope.body);
+        if let Some(key) = key_kind
+            && key != body
+        {
+            return Err(self.reject(now_s, key_robot_id, RejectReason::TopicMismatch { key, body }));
+        }
         self.handle_envelope(now_s, key_robot_id, &envelope, payload.len())
     }
 
@@ -389,9 +500,11 @@ impl ServerCore {
                 RejectReason::InvalidKey { key: key_robot_id.to_owned(), fleet: self.config.fleet.clone() };
             return Err(self.reject(now_s, UNKNOWN_ROBOT, reason));
         }
-        if let Err(e) = proto::validate(envelope) {
-            return Err(self.reject(now_s, key_robot_id, e.into()));
-        }
+        // Each grid tile is inflated once, here.
+        let cells = match proto::validate_decoding_tiles(envelope) {
+            Ok(cells) => cells,
+            Err(e) => return Err(self.reject(now_s, key_robot_id, e.into())),
+        };
         if envelope.robot_id != key_robot_id {
             let reason = RejectReason::RobotIdMismatch {
                 key: key_robot_id.to_owned(),
@@ -399,8 +512,23 @@ impl ServerCore {
             };
             return Err(self.reject(now_s, key_robot_id, reason));
         }
-        let robot = match self.robot_index.get(key_robot_id) {
-            Some(&index) => index,
+        if let Body::GridTiles(grid) = &envelope.body
+            && let Some(expected_mm) = self.grid.resolution_mm()
+            && grid.resolution_mm != expected_mm
+        {
+            let reason = RejectReason::GridResolutionMismatch { found_mm: grid.resolution_mm, expected_mm };
+            return Err(self.reject(now_s, key_robot_id, reason));
+        }
+        let known = self.robot_index.get(key_robot_id).copied();
+        if let Body::GridTiles(grid) = &envelope.body
+            && let Some(count) = self.grid_tiles_after(known, envelope.epoch, grid)
+            && count > self.config.max_grid_tiles_per_robot
+        {
+            let reason = RejectReason::TooManyGridTiles { count, max: self.config.max_grid_tiles_per_robot };
+            return Err(self.reject(now_s, key_robot_id, reason));
+        }
+        let robot = match known {
+            Some(index) => index,
             None if self.robots.len() >= self.config.max_robots => {
                 let reason = RejectReason::TooManyRobots { max: self.config.max_robots };
                 return Err(self.reject(now_s, key_robot_id, reason));
@@ -409,7 +537,7 @@ impl ServerCore {
         };
         self.stats.received += 1;
         self.stats.accepted += 1;
-        let outcome = self.apply(now_s, robot, envelope, encoded_len);
+        let outcome = self.apply(now_s, robot, envelope, encoded_len, cells);
         match outcome {
             Outcome::Applied { .. } => {
                 self.stats.applied += 1;
@@ -425,18 +553,37 @@ impl ServerCore {
         Ok(outcome)
     }
 
+    /// Tiles robot `robot` (`None`: not known yet) would hold after a grid message of `epoch`
+    /// (`None` if the message is of an older epoch and will be ignored).
+    fn grid_tiles_after(&self, robot: Option<u32>, epoch: u64, grid: &GridTiles) -> Option<usize> {
+        let Some(robot) = robot else { return Some(grid.tiles.len()) };
+        let current = self.robots[robot as usize].epoch;
+        if epoch < current {
+            return None;
+        }
+        if epoch > current {
+            return Some(grid.tiles.len());
+        }
+        let new =
+            grid.tiles.iter().filter(|t| !self.grid.robot_has_tile(robot, (t.tile_x, t.tile_y))).count();
+        Some(self.grid.robot_tile_count(robot) + new)
+    }
+
     fn add_robot(&mut self, id: &str, envelope: &Envelope) -> u32 {
         let index = u32::try_from(self.robots.len()).expect("max_robots fits in u32");
-        let Body::LandmarkInfo(info) = &envelope.body;
         self.robots.push(RobotState {
             id: id.to_owned(),
             epoch: envelope.epoch,
             newest: None,
-            pose: info.pose,
+            pose: *body_pose(&envelope.body),
             stamp_s: envelope.stamp_s,
             landmarks_total: 0,
+            landmarks_stamp: None,
+            tiles_total: 0,
+            tiles_stamp: None,
             messages: 0,
             stale: 0,
+            stale_tiles: 0,
             bytes: 0,
             last_message_s: f64::NEG_INFINITY,
             global: Vec::new(),
@@ -460,6 +607,8 @@ impl ServerCore {
         };
         let counter = self.rejects.entry(key.to_owned()).or_default();
         counter.count += 1;
+        *counter.by_kind.entry(reason.kind()).or_default() += 1;
+        counter.last = reason.to_string();
         let log = counter.last_warn_s.is_none_or(|last| now_s - last >= self.config.warn_interval_s);
         let suppressed = counter.suppressed;
         if log {
@@ -471,9 +620,15 @@ impl ServerCore {
         Rejection { robot: key.to_owned(), reason, log, suppressed }
     }
 
-    /// Applies a valid envelope of robot `robot`.
-    fn apply(&mut self, now_s: f64, robot: u32, envelope: &Envelope, encoded_len: usize) -> Outcome {
-        let Body::LandmarkInfo(info) = &envelope.body;
+    /// Applies a valid envelope of robot `robot`; `cells` are its grid tiles' decoded cells.
+    fn apply(
+        &mut self,
+        now_s: f64,
+        robot: u32,
+        envelope: &Envelope,
+        encoded_len: usize,
+        cells: Vec<TileCells>,
+    ) -> Outcome {
         let stamp = (envelope.epoch, envelope.seq);
         {
             let state = &mut self.robots[robot as usize];
@@ -488,11 +643,36 @@ impl ServerCore {
         let new_epoch = envelope.epoch > current_epoch;
         if new_epoch {
             self.discard_robot_entries(robot);
+            self.grid.discard_robot(robot);
             let state = &mut self.robots[robot as usize];
             state.epoch = envelope.epoch;
             state.newest = None;
+            (state.landmarks_total, state.landmarks_stamp) = (0, None);
+            (state.tiles_total, state.tiles_stamp) = (0, None);
         }
 
+        let changed_entries = match &envelope.body {
+            Body::LandmarkInfo(info) => self.apply_landmarks(robot, stamp, info),
+            Body::GridTiles(grid) => self.apply_grid(robot, stamp, grid, cells),
+        };
+
+        let state = &mut self.robots[robot as usize];
+        let pose = state.newest.is_none_or(|newest| stamp > newest);
+        if pose {
+            state.newest = Some(stamp);
+            state.pose = *body_pose(&envelope.body);
+            state.stamp_s = envelope.stamp_s;
+        }
+        if changed_entries > 0 || pose || new_epoch {
+            Outcome::Applied { entries: changed_entries, pose, new_epoch }
+        } else {
+            Outcome::Stale
+        }
+    }
+
+    /// Applies the entries of a valid landmark message of the robot's current epoch; returns
+    /// how many replaced an older (or no) entry.
+    fn apply_landmarks(&mut self, robot: u32, stamp: (u64, u64), info: &LandmarkInfo) -> usize {
         let mut changed_entries = 0;
         for entry in &info.entries {
             let contribution = Contribution::from_entry(robot, stamp, entry);
@@ -502,20 +682,39 @@ impl ServerCore {
             };
             changed_entries += usize::from(changed);
         }
-
         let state = &mut self.robots[robot as usize];
-        let pose = state.newest.is_none_or(|newest| stamp > newest);
-        if pose {
-            state.newest = Some(stamp);
-            state.pose = info.pose;
-            state.stamp_s = envelope.stamp_s;
-            state.landmarks_total = info.landmarks_total;
+        if state.landmarks_stamp.is_none_or(|s| stamp > s) {
+            (state.landmarks_total, state.landmarks_stamp) = (info.landmarks_total, Some(stamp));
         }
-        if changed_entries > 0 || pose || new_epoch {
-            Outcome::Applied { entries: changed_entries, pose, new_epoch }
-        } else {
-            Outcome::Stale
+        changed_entries
+    }
+
+    /// Applies the tiles of a valid grid message of the robot's current epoch; returns how
+    /// many replaced an older (or no) copy.
+    fn apply_grid(
+        &mut self,
+        robot: u32,
+        stamp: (u64, u64),
+        grid: &GridTiles,
+        cells: Vec<TileCells>,
+    ) -> usize {
+        self.grid.fix_resolution(grid.resolution_mm);
+        let state = &mut self.robots[robot as usize];
+        if state.tiles_stamp.is_none_or(|s| stamp > s) {
+            (state.tiles_total, state.tiles_stamp) = (grid.tiles_total, Some(stamp));
         }
+        let mut applied = 0;
+        for (tile, cells) in grid.tiles.iter().zip(cells) {
+            let (key, id) = ((tile.tile_x, tile.tile_y), &self.robots[robot as usize].id);
+            match self.grid.apply_tile(robot, id, key, (tile.version, stamp.1), cells) {
+                TileOutcome::Applied => applied += 1,
+                TileOutcome::Stale => {
+                    self.stats.stale_tiles += 1;
+                    self.robots[robot as usize].stale_tiles += 1;
+                }
+            }
+        }
+        applied
     }
 
     /// Removes every contribution (live or tombstone) of `robot`, marking the landmarks dirty.
@@ -641,16 +840,35 @@ impl ServerCore {
             .collect()
     }
 
+    /// The merged cells of grid tile `(tile_x, tile_y)` (recomputing dirty tiles), `None` if
+    /// no robot holds it.
+    pub fn merged_tile(&mut self, tile_x: i32, tile_y: i32) -> Option<TileCells> {
+        self.grid.merged_tile((tile_x, tile_y)).map(|cells| *cells)
+    }
+
+    /// The current grid snapshot (a new grid version if tiles changed since the last one).
+    pub fn grid_snapshot(&mut self) -> std::sync::Arc<crate::grid::GridSnapshot> {
+        self.grid.snapshot()
+    }
+
     /// Status of one robot, as served by `GET /api/v1/robots/{id}`, or `None` if the core has
     /// neither accepted nor rejected a message of it.
     pub fn robot_status(&self, robot_id: &str) -> Option<RobotStatus> {
         match self.robot_index.get(robot_id) {
-            Some(&index) => Some(self.status_of(&self.robots[index as usize])),
-            None => self.rejects.get(robot_id).map(|r| RobotStatus::rejected_only(robot_id, r.count)),
+            Some(&index) => Some(self.status_of(&self.robots[index as usize], index)),
+            None => self.rejects.get(robot_id).map(|r| Self::rejected_status(robot_id, r)),
         }
     }
 
-    fn status_of(&self, state: &RobotState) -> RobotStatus {
+    fn rejected_status(robot_id: &str, counter: &RejectCounter) -> RobotStatus {
+        let mut status = RobotStatus::rejected_only(robot_id, counter.count);
+        status.rejected_by_reason = counter.by_kind.clone();
+        status.last_rejection = Some(counter.last.clone());
+        status
+    }
+
+    fn status_of(&self, state: &RobotState, index: u32) -> RobotStatus {
+        let rejects = self.rejects.get(&state.id);
         RobotStatus {
             id: state.id.clone(),
             epoch: state.epoch,
@@ -660,11 +878,16 @@ impl ServerCore {
             last_seq: state.newest.map_or(0, |(_, seq)| seq),
             messages: state.messages,
             stale: state.stale,
-            rejected: self.rejects.get(&state.id).map_or(0, |r| r.count),
+            rejected: rejects.map_or(0, |r| r.count),
+            rejected_by_reason: rejects.map(|r| r.by_kind.clone()).unwrap_or_default(),
+            last_rejection: rejects.map(|r| r.last.clone()),
             bytes: state.bytes,
             last_message_s: Some(state.last_message_s),
             landmarks_contributed: state.live,
             landmarks_total: state.landmarks_total,
+            grid_tiles: self.grid.robot_tile_count(index),
+            grid_tiles_total: state.tiles_total,
+            stale_tiles: state.stale_tiles,
         }
     }
 
@@ -712,10 +935,19 @@ impl ServerCore {
         let view = MapView { version: self.version, frame: "world", landmarks, robots };
 
         let mut statuses: HashMap<String, RobotStatus> =
-            self.robots.iter().map(|s| (s.id.clone(), self.status_of(s))).collect();
+            self.robots.iter().zip(0..).map(|(s, index)| (s.id.clone(), self.status_of(s, index))).collect();
         for (id, counter) in &self.rejects {
-            statuses.entry(id.clone()).or_insert_with(|| RobotStatus::rejected_only(id, counter.count));
+            statuses.entry(id.clone()).or_insert_with(|| Self::rejected_status(id, counter));
         }
-        MapVersion::new(self.config.instance_id, view, statuses, self.stats, now_s)
+        let grid = self.grid.snapshot();
+        MapVersion::new(self.config.instance_id, view, statuses, self.stats, grid, now_s)
+    }
+}
+
+/// The robot pose a message carries.
+fn body_pose(body: &Body) -> &PoseEstimate {
+    match body {
+        Body::LandmarkInfo(info) => &info.pose,
+        Body::GridTiles(grid) => &grid.pose,
     }
 }

@@ -6,10 +6,21 @@
 //! | `GET /api/v1/map`         | the map (see [`crate::map`]) with `ETag`; `If-None-Match` → 304 |
 //! | `GET /api/v1/robots/{id}` | [`RobotStatus`] + `last_message_age_s`, or 404            |
 //! | `GET /api/v1/stats`       | core and ingest counters                                  |
+//! | `GET /api/v1/grid.png`    | the occupancy grid as a grayscale PNG, with `ETag`; `If-None-Match` → 304 |
+//! | `GET /api/v1/grid.pgm`    | the same as a binary PGM for ROS `map_server`, with `ETag` |
+//! | `GET /api/v1/grid.yaml`   | `map_server`'s YAML for that PGM (origin, resolution, thresholds), with `ETag` |
+//! | `GET /api/v1/grid/meta`   | resolution, tile size, bounds, version, tile counts (see [`crate::grid_render::GridMeta`]) |
+//!
+//! The three grid images take `?robot=ID` (that robot's own layer instead of the merged
+//! grid) and `?x0=&y0=&x1=&y1=` (a region in metres, all four or none); see
+//! [`crate::grid_render`] for pixels and geometry. A bad parameter is a 400
+//! `{"error": "...", "parameter": "x1"}`; an empty grid (or a robot without tiles) is a 404;
+//! an image over [`MAX_GRID_PIXELS`](crate::grid_render::MAX_GRID_PIXELS) is a 400. The ETag
+//! names the server instance, the grid version, the format, the layer and the cells covered.
 //!
 //! Errors are `{"error": "..."}` with a matching status code (404 for unknown routes and
 //! robots, 405 for other methods). Handlers only load the current version from an
-//! [`ArcSwap`]; they never wait for fusion.
+//! [`ArcSwap`]; they never wait for fusion. Images are rendered on the blocking pool.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -17,12 +28,14 @@ use std::time::Instant;
 
 use arc_swap::ArcSwap;
 use axum::Router;
-use axum::extract::{Path, State};
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use serde::Serialize;
 
+use crate::grid_render::{self, Format, GridQuery, Plan, QueryError, RenderError};
 use crate::map::{MapVersion, RobotStatus};
 
 /// The server's monotonic clock: seconds since the server started.
@@ -115,6 +128,10 @@ pub fn app(state: AppState) -> Router {
         .route("/api/v1/map", get(map))
         .route("/api/v1/robots/{id}", get(robot))
         .route("/api/v1/stats", get(stats))
+        .route("/api/v1/grid.png", get(grid_png))
+        .route("/api/v1/grid.pgm", get(grid_pgm))
+        .route("/api/v1/grid.yaml", get(grid_yaml))
+        .route("/api/v1/grid/meta", get(grid_meta))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .with_state(state)
@@ -133,15 +150,17 @@ async fn health() -> Response {
     json_bytes(StatusCode::OK, bytes::Bytes::from_static(br#"{"status":"ok"}"#))
 }
 
+/// Whether `If-None-Match` in `headers` matches `etag` (a quoted strong tag without commas).
+fn etag_matches(headers: &HeaderMap, etag: &str) -> bool {
+    headers.get(header::IF_NONE_MATCH).and_then(|v| v.to_str().ok()).is_some_and(|tags| {
+        tags.split(',').map(str::trim).any(|t| t == "*" || t == etag || t.strip_prefix("W/") == Some(etag))
+    })
+}
+
 async fn map(State(state): State<AppState>, headers: HeaderMap) -> Response {
     let version = state.map.load_full();
     let etag = HeaderValue::from_str(&version.etag).expect("an ETag is ASCII");
-    if let Some(tags) = headers.get(header::IF_NONE_MATCH).and_then(|v| v.to_str().ok())
-        && tags
-            .split(',')
-            .map(str::trim)
-            .any(|t| t == "*" || t == version.etag || t.strip_prefix("W/") == Some(&version.etag))
-    {
+    if etag_matches(&headers, &version.etag) {
         return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response();
     }
     let mut response = json_bytes(StatusCode::OK, version.json.clone());
@@ -194,6 +213,92 @@ async fn stats(State(state): State<AppState>) -> Response {
         ingest: state.ingest.snapshot(),
     };
     (StatusCode::OK, axum::Json(body)).into_response()
+}
+
+/// The query of a grid request, as `(name, value)` pairs.
+type GridParams = Result<Query<Vec<(String, String)>>, QueryRejection>;
+
+async fn grid_png(state: State<AppState>, headers: HeaderMap, params: GridParams) -> Response {
+    grid_image(state, headers, params, Format::Png).await
+}
+
+async fn grid_pgm(state: State<AppState>, headers: HeaderMap, params: GridParams) -> Response {
+    grid_image(state, headers, params, Format::Pgm).await
+}
+
+async fn grid_yaml(state: State<AppState>, headers: HeaderMap, params: GridParams) -> Response {
+    grid_image(state, headers, params, Format::Yaml).await
+}
+
+/// Plans the image, answers 304 if the client has it, else renders it.
+async fn grid_image(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    params: GridParams,
+    format: Format,
+) -> Response {
+    let pairs = match params {
+        Ok(Query(pairs)) => pairs,
+        Err(e) => return parameter_error(&QueryError { parameter: "query".into(), message: e.body_text() }),
+    };
+    let query = match GridQuery::parse(&pairs) {
+        Ok(query) => query,
+        Err(e) => return parameter_error(&e),
+    };
+    let version = state.map.load_full();
+    let plan = match Plan::new(&version.grid, &query) {
+        Ok(plan) => plan,
+        Err(e) => return render_error(&e),
+    };
+    let etag = plan.etag(version.instance_id, format);
+    let etag_value = HeaderValue::from_str(&etag).expect("an ETag is ASCII");
+    if etag_matches(&headers, &etag) {
+        return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag_value)]).into_response();
+    }
+    let body = match format {
+        Format::Yaml => Ok(Ok(plan.yaml().into_bytes())),
+        Format::Pgm => tokio::task::spawn_blocking(move || Ok(plan.pgm())).await,
+        Format::Png => tokio::task::spawn_blocking(move || plan.png()).await,
+    };
+    let body = match body {
+        Ok(Ok(body)) => body,
+        Ok(Err(e)) => return render_error(&e),
+        Err(e) => return error_response(StatusCode::INTERNAL_SERVER_ERROR, format!("rendering failed: {e}")),
+    };
+    let headers = [
+        (header::CONTENT_TYPE, HeaderValue::from_static(format.content_type())),
+        (header::ETAG, etag_value),
+        (header::CACHE_CONTROL, HeaderValue::from_static("no-cache")),
+    ];
+    (StatusCode::OK, headers, body).into_response()
+}
+
+async fn grid_meta(State(state): State<AppState>) -> Response {
+    let version = state.map.load();
+    (StatusCode::OK, axum::Json(grid_render::meta(&version.grid, &version.robots))).into_response()
+}
+
+/// A 400 `{"error": ..., "parameter": ...}`.
+fn parameter_error(e: &QueryError) -> Response {
+    #[derive(Serialize)]
+    struct ErrorBody<'a> {
+        error: &'a str,
+        parameter: &'a str,
+    }
+    (StatusCode::BAD_REQUEST, axum::Json(ErrorBody { error: &e.message, parameter: &e.parameter }))
+        .into_response()
+}
+
+fn render_error(e: &RenderError) -> Response {
+    match e {
+        RenderError::EmptyGrid | RenderError::NoRobotTiles(_) => {
+            error_response(StatusCode::NOT_FOUND, e.to_string())
+        }
+        RenderError::TooLarge { .. } => {
+            parameter_error(&QueryError { parameter: "x0,y0,x1,y1".into(), message: e.to_string() })
+        }
+        _ => error_response(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
+    }
 }
 
 async fn not_found(uri: axum::http::Uri) -> Response {

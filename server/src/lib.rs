@@ -1,9 +1,11 @@
-//! The fleetmap server: fuses every robot's landmark messages from zenoh into one map and
-//! serves it over HTTP.
+//! The fleetmap server: fuses every robot's landmark and occupancy-grid messages from zenoh
+//! into one map and serves it over HTTP.
 //!
 //! A sans-IO core inside thin async shells (see `ARCHITECTURE.md`):
 //!
 //! - [`core`]: [`ServerCore`], all fusion logic; never awaits, never reads a clock.
+//! - [`grid`]: the fused occupancy grid (per-robot tiles, merged sum), sans-IO.
+//! - [`grid_render`]: grid images (PNG, ROS `map_server` PGM + YAML) and metadata, sans-IO.
 //! - [`map`]: the immutable [`MapVersion`]s it publishes (JSON serialized once per version).
 //! - [`ingest`]: zenoh subscriber → bounded queue → fusion task → new version.
 //! - [`http`]: the axum API ([`app`]), reading only the latest version.
@@ -15,6 +17,8 @@
 pub mod bench;
 pub mod core;
 pub mod demo;
+pub mod grid;
+pub mod grid_render;
 pub mod http;
 pub mod http_client;
 pub mod ingest;

@@ -16,13 +16,18 @@
 //!
 //! Global landmarks have their numeric id as a string (`"17"`); a robot's local landmarks
 //! are `"<robot>/<landmark>"` (`"r2/5"`).
+//!
+//! A version also holds the occupancy grid's [`GridSnapshot`] (shared with the versions
+//! before it until the grid changes), which the `/api/v1/grid*` endpoints render.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
+use std::sync::Arc;
 
 use bytes::Bytes;
 use serde::Serialize;
 
 use crate::core::{CoreStats, FusedEstimate};
+use crate::grid::GridSnapshot;
 
 /// One landmark of the served map.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -101,6 +106,10 @@ pub struct RobotStatus {
     pub stale: u64,
     /// Messages rejected (counted by the robot id of their key).
     pub rejected: u64,
+    /// Rejected messages by reason ([`RejectReason::kind`](crate::core::RejectReason::kind)).
+    pub rejected_by_reason: BTreeMap<&'static str, u64>,
+    /// Why the last rejected message was rejected; `None` if none was.
+    pub last_rejection: Option<String>,
     /// Bytes of valid messages received.
     pub bytes: u64,
     /// Server time of the last valid message \[s since server start\]; `None` if none.
@@ -110,6 +119,12 @@ pub struct RobotStatus {
     pub landmarks_contributed: usize,
     /// Landmarks the robot reports holding in total.
     pub landmarks_total: u32,
+    /// Grid tiles of the robot the server holds.
+    pub grid_tiles: usize,
+    /// Grid tiles the robot reports holding in total.
+    pub grid_tiles_total: u32,
+    /// Grid tiles ignored because the server's copy was as new or newer.
+    pub stale_tiles: u64,
 }
 
 impl RobotStatus {
@@ -125,10 +140,15 @@ impl RobotStatus {
             messages: 0,
             stale: 0,
             rejected,
+            rejected_by_reason: BTreeMap::new(),
+            last_rejection: None,
             bytes: 0,
             last_message_s: None,
             landmarks_contributed: 0,
             landmarks_total: 0,
+            grid_tiles: 0,
+            grid_tiles_total: 0,
+            stale_tiles: 0,
         }
     }
 }
@@ -138,6 +158,8 @@ impl RobotStatus {
 pub struct MapVersion {
     /// Version number (0: the empty map before any message).
     pub version: u64,
+    /// The server instance (see [`CoreConfig::instance_id`](crate::core::CoreConfig::instance_id)).
+    pub instance_id: u64,
     /// Strong ETag of this version, quoted: `"<instance>-<version>"`.
     pub etag: String,
     /// The `GET /api/v1/map` body, serialized once.
@@ -148,17 +170,20 @@ pub struct MapVersion {
     pub landmarks: usize,
     /// Core counters at the time the version was built.
     pub stats: CoreStats,
+    /// The occupancy grid.
+    pub grid: Arc<GridSnapshot>,
     /// Server time when it was built \[s since server start\].
     pub built_s: f64,
 }
 
 impl MapVersion {
-    /// Serializes `view` and wraps it with the robot statuses.
+    /// Serializes `view` and wraps it with the robot statuses and the grid.
     pub fn new(
         instance_id: u64,
         view: MapView,
         robots: HashMap<String, RobotStatus>,
         stats: CoreStats,
+        grid: Arc<GridSnapshot>,
         built_s: f64,
     ) -> Self {
         // A `MapView` holds only strings, integers and floats; serde_json writes non-finite
@@ -166,18 +191,20 @@ impl MapVersion {
         let json = serde_json::to_vec(&view).expect("map view serializes");
         Self {
             version: view.version,
+            instance_id,
             etag: format!("\"{instance_id:x}-{}\"", view.version),
             json: Bytes::from(json),
             robots,
             landmarks: view.landmarks.len(),
             stats,
+            grid,
             built_s,
         }
     }
 
-    /// Version 0: no landmarks, no robots.
+    /// Version 0: no landmarks, no robots, no grid tiles.
     pub fn empty(instance_id: u64) -> Self {
         let view = MapView { version: 0, frame: "world", landmarks: Vec::new(), robots: Vec::new() };
-        Self::new(instance_id, view, HashMap::new(), CoreStats::default(), 0.0)
+        Self::new(instance_id, view, HashMap::new(), CoreStats::default(), Arc::default(), 0.0)
     }
 }

@@ -27,6 +27,7 @@ use crate::map::MapVersion;
 /// fleet = "default"
 /// publish_interval_ms = 10
 /// queue_capacity = 65536
+/// grid_resolution_mm = 50   # optional: else the first grid message fixes it
 /// ```
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -41,6 +42,8 @@ pub struct ServerConfig {
     pub publish_interval_ms: u64,
     /// Capacity of the receive queue \[samples\].
     pub queue_capacity: usize,
+    /// The fleet's occupancy-grid cell size \[mm\]; `None`: the first grid message fixes it.
+    pub grid_resolution_mm: Option<u16>,
 }
 
 impl Default for ServerConfig {
@@ -51,6 +54,7 @@ impl Default for ServerConfig {
             fleet: proto::keys::DEFAULT_FLEET.to_owned(),
             publish_interval_ms: 10,
             queue_capacity: 65_536,
+            grid_resolution_mm: None,
         }
     }
 }
@@ -71,6 +75,15 @@ impl ServerConfig {
         }
         if self.queue_capacity == 0 {
             return Err(ServerError::Config("queue_capacity must be at least 1".into()));
+        }
+        if let Some(mm) = self.grid_resolution_mm
+            && !(proto::GRID_MIN_RESOLUTION_MM..=proto::GRID_MAX_RESOLUTION_MM).contains(&mm)
+        {
+            return Err(ServerError::Config(format!(
+                "grid_resolution_mm {mm} is outside {}..={}",
+                proto::GRID_MIN_RESOLUTION_MM,
+                proto::GRID_MAX_RESOLUTION_MM
+            )));
         }
         Ok(())
     }
@@ -140,8 +153,12 @@ impl Server {
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_nanos() as u64);
         let state = AppState::new(Arc::new(ArcSwap::from_pointee(MapVersion::empty(instance_id))));
-        let core =
-            ServerCore::new(CoreConfig { fleet: config.fleet.clone(), instance_id, ..CoreConfig::default() });
+        let core = ServerCore::new(CoreConfig {
+            fleet: config.fleet.clone(),
+            instance_id,
+            grid_resolution_mm: config.grid_resolution_mm,
+            ..CoreConfig::default()
+        });
         let ingest_config = IngestConfig {
             queue_capacity: config.queue_capacity,
             publish_interval: Duration::from_millis(config.publish_interval_ms),
@@ -217,6 +234,11 @@ mod tests {
         assert!(ServerConfig::from_toml_str("htp = \"x\"").is_err());
         let bad = ServerConfig { fleet: "a/b".into(), ..ServerConfig::default() };
         assert!(bad.validate().is_err());
+        let grid = ServerConfig::from_toml_str("grid_resolution_mm = 50").unwrap();
+        assert_eq!(grid.grid_resolution_mm, Some(50));
+        grid.validate().unwrap();
+        let bad = ServerConfig { grid_resolution_mm: Some(5), ..ServerConfig::default() };
+        assert!(bad.validate().unwrap_err().to_string().contains("grid_resolution_mm 5"));
     }
 
     #[test]

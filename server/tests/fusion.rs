@@ -122,7 +122,7 @@ fn malformed_messages_are_rejected_counted_and_change_nothing() {
     let robot = good.robot_id.clone();
     let with = |edit: &dyn Fn(&mut proto::LandmarkEntry)| {
         let mut e = good.clone();
-        let proto::Body::LandmarkInfo(info) = &mut e.body;
+        let proto::Body::LandmarkInfo(info) = &mut e.body else { unreachable!("a landmark message") };
         edit(&mut info.entries[0]);
         proto::encode(&e).unwrap()
     };

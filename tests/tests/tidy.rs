@@ -95,7 +95,9 @@ fn only_proto_touches_the_wire_codec() {
 #[test]
 fn cores_do_not_await() {
     let mut violations = Vec::new();
-    for core in ["agent/src/core.rs", "server/src/core.rs"] {
+    // The cores, and the sans-IO modules beside them.
+    for core in ["agent/src/core.rs", "server/src/core.rs", "server/src/grid.rs", "server/src/grid_render.rs"]
+    {
         let path = workspace_root().join(core);
         let Ok(text) = std::fs::read_to_string(&path) else {
             violations.push(format!("{core} is missing"));

@@ -166,3 +166,32 @@ pub fn retraction(landmark: u32) -> proto::LandmarkEntry {
         information_vector: [0.0; 2],
     }
 }
+
+/// A hand-made valid grid envelope at resolution `resolution_mm` with the given tiles.
+pub fn grid_envelope(
+    robot: &str,
+    epoch: u64,
+    seq: u64,
+    resolution_mm: u16,
+    tiles: Vec<proto::TileEntry>,
+) -> proto::Envelope {
+    proto::Envelope {
+        version: proto::WIRE_VERSION,
+        robot_id: robot.to_owned(),
+        epoch,
+        seq,
+        stamp_s: seq as f64 * 0.5,
+        body: proto::Body::GridTiles(proto::GridTiles {
+            pose: proto::PoseEstimate { pose: [seq as f64, 2.0, 0.2], cov: [0.1, 0.0, 0.0, 0.1, 0.0, 0.01] },
+            resolution_mm,
+            tile_cells: proto::GRID_TILE_CELLS as u16,
+            tiles_total: tiles.len() as u32,
+            tiles,
+        }),
+    }
+}
+
+/// Tile `(x, y)` at `version` with every cell `q`.
+pub fn uniform_tile(x: i32, y: i32, version: u32, q: i8) -> proto::TileEntry {
+    proto::TileEntry::from_cells(x, y, version, &[q; proto::GRID_TILE_CELL_COUNT])
+}
