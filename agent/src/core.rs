@@ -337,7 +337,7 @@ mod tests {
             let mut max_bytes = 0;
             for k in 0..5 {
                 let envelope = agent.build_message(100.0 + k as f64);
-                let proto::Body::LandmarkInfo(info) = &envelope.body;
+                let info = envelope.body.as_landmark_info().expect("a landmark message");
                 assert_eq!(info.entries.len(), proto::MAX_LANDMARK_ENTRIES, "a full budget is used");
                 max_bytes = max_bytes.max(proto::encode(&envelope).unwrap().len());
             }
@@ -354,14 +354,14 @@ mod tests {
         let mut seen = BTreeSet::new();
         let changed_share = proto::MAX_LANDMARK_ENTRIES - AgentConfig::default().anti_entropy_entries;
         let first = agent.build_message(1.0);
-        let proto::Body::LandmarkInfo(info) = &first.body;
+        let info = first.body.as_landmark_info().expect("a landmark message");
         // The oldest changes first: landmarks 0.. were created first.
         let ids: Vec<u32> = info.entries.iter().take(changed_share).map(|e| e.landmark).collect();
         assert_eq!(ids, (0..changed_share as u32).collect::<Vec<_>>());
         // After the changed queue drains, every landmark is re-sent within ⌈N / budget⌉ + ⌈N / 4⌉.
         for k in 0..(60 / 4 + 60 / 12 + 2) {
             let envelope = agent.build_message(2.0 + k as f64);
-            let proto::Body::LandmarkInfo(info) = &envelope.body;
+            let info = envelope.body.as_landmark_info().expect("a landmark message");
             seen.extend(info.entries.iter().map(|e| e.landmark));
         }
         assert_eq!(seen.len(), 60);
@@ -373,7 +373,7 @@ mod tests {
         let mut agent = agent_with_landmarks(FilterKind::Ekf, 5);
         let envelope = agent.build_message(1.0);
         proto::validate(&envelope).unwrap();
-        let proto::Body::LandmarkInfo(info) = &envelope.body;
+        let info = envelope.body.as_landmark_info().expect("a landmark message");
         for entry in &info.entries {
             let est = agent.estimator().landmark(entry.landmark).unwrap();
             let lambda = nalgebra::Matrix2::from_row_slice(&entry.information);

@@ -457,7 +457,7 @@ mod tests {
         let mut seen = std::collections::BTreeSet::new();
         for _ in 0..flush_message_count(&agent.core) {
             let envelope = agent.core.build_message(30.0);
-            let proto::Body::LandmarkInfo(info) = envelope.body;
+            let info = envelope.body.as_landmark_info().expect("a landmark message");
             seen.extend(info.entries.iter().map(|e| e.landmark));
         }
         assert_eq!(seen.len(), count);

@@ -70,6 +70,24 @@ pub enum Body {
     GridTiles(GridTiles),
 }
 
+impl Body {
+    /// The landmark payload, if this is one.
+    pub fn as_landmark_info(&self) -> Option<&LandmarkInfo> {
+        match self {
+            Body::LandmarkInfo(info) => Some(info),
+            Body::GridTiles(_) => None,
+        }
+    }
+
+    /// The grid payload, if this is one.
+    pub fn as_grid_tiles(&self) -> Option<&GridTiles> {
+        match self {
+            Body::GridTiles(tiles) => Some(tiles),
+            Body::LandmarkInfo(_) => None,
+        }
+    }
+}
+
 /// Whose id space a landmark id belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Encode, Decode)]
 pub enum IdScope {
