@@ -7,7 +7,8 @@
 //! - [`motion`], [`measurement`]: the models, with Jacobians checked against [`numdiff`].
 //! - [`estimator`]: the interface shared by every filter, and its input types.
 //! - [`grid`]: occupancy grid maps (log-odds tiles, ray casting, likelihood field);
-//!   [`scanmatch`]: correlative + Gauss-Newton scan matching against them.
+//!   [`scanmatch`]: correlative + Gauss-Newton scan matching against them;
+//!   [`gridslam`]: a grid Rao-Blackwellized particle filter (GMapping) on them.
 
 pub mod association;
 pub mod ekf;
@@ -16,6 +17,7 @@ pub mod estimator;
 pub mod fastslam;
 pub mod geometry;
 pub mod grid;
+pub mod gridslam;
 pub mod measurement;
 pub mod metrics;
 pub mod motion;

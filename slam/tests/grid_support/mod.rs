@@ -123,3 +123,56 @@ pub fn room_mapping_poses() -> Vec<Pose2> {
         Pose2::new(-0.5, 0.4, 2.0),
     ]
 }
+
+/// A 10 m × 8 m room with a 4 m × 3 m inner block and a pillar, so that a robot circling the
+/// block drives a loop (the grid-SLAM and MCL tests).
+pub fn loop_room() -> Vec<Segment> {
+    let mut walls = rectangle(0.0, 0.0, 10.0, 8.0).to_vec();
+    walls.extend(rectangle(3.0, 2.5, 7.0, 5.5)); // the inner block
+    walls.extend(rectangle(8.8, 3.6, 9.2, 4.0)); // a pillar in the right aisle
+    walls.push(seg(0.0, 6.5, 1.0, 8.0)); // a corner cut
+    walls
+}
+
+/// The outer walls of [`loop_room`] and the inner block (the wall lines a map must not
+/// double).
+pub fn loop_room_long_walls() -> Vec<Segment> {
+    let mut walls = rectangle(0.0, 0.0, 10.0, 8.0).to_vec();
+    walls.extend(rectangle(3.0, 2.5, 7.0, 5.5));
+    walls
+}
+
+/// True poses of one counter-clockwise loop around the block of [`loop_room`], starting and
+/// ending at (1.5, 1.25) facing +x: straight legs in steps of at most `step_m`, and each 90°
+/// corner turned on the spot in three 30° steps.
+pub fn loop_path(step_m: f64) -> Vec<Pose2> {
+    let corners = [(1.5, 1.25), (8.5, 1.25), (8.5, 6.75), (1.5, 6.75), (1.5, 1.25)];
+    let mut poses = vec![Pose2::new(1.5, 1.25, 0.0)];
+    for (leg, w) in corners.windows(2).enumerate() {
+        let heading = leg as f64 * PI / 2.0;
+        let (dx, dy) = (w[1].0 - w[0].0, w[1].1 - w[0].1);
+        let length = f64::hypot(dx, dy);
+        let steps = (length / step_m).ceil() as usize;
+        for k in 1..=steps {
+            let t = k as f64 / steps as f64;
+            poses.push(Pose2::new(w[0].0 + t * dx, w[0].1 + t * dy, heading));
+        }
+        if leg < 3 {
+            for k in 1..=3 {
+                poses.push(Pose2::new(w[1].0, w[1].1, heading + k as f64 * PI / 6.0));
+            }
+        }
+    }
+    poses
+}
+
+/// Perpendicular distance from `p` to the segment's line, and whether `p` projects onto the
+/// segment at least `inset_m` from both ends.
+pub fn distance_to_wall(wall: &Segment, p: &Vector2<f64>, inset_m: f64) -> (f64, bool) {
+    let e = wall.b - wall.a;
+    let length = e.norm();
+    let u = e / length;
+    let along = (p - wall.a).dot(&u);
+    let across = (p - wall.a).perp(&u).abs();
+    (across, along >= inset_m && along <= length - inset_m)
+}

@@ -1,0 +1,49 @@
+//! Grid-RBPF cost per processed scan at the size the brief targets.
+//!
+//! - `gridslam_update/30x360`: one processed update of a 30-particle filter with the improved
+//!   proposal (per particle: `match_scan`, a likelihood field over the scan's footprint, 27
+//!   likelihood evaluations, one scan integration), 360-beam scans at 5 cm in the 10 m × 8 m
+//!   loop room, after mapping the first 8 poses of the loop. Each iteration starts from a clone
+//!   of the same filter (cheap: Arc tiles), so every sample does the same work.
+//!
+//! Run: `cargo bench -p fleetmap-slam --bench gridslam`.
+
+#[path = "../tests/grid_support/mod.rs"]
+mod grid_support;
+
+use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
+use fleetmap_slam::Pose2;
+use fleetmap_slam::gridslam::{GridSlam, GridSlamConfig};
+use grid_support::{LIDAR, loop_path, loop_room, raycast};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::hint::black_box;
+use std::time::Duration;
+
+fn bench(c: &mut Criterion) {
+    let world = loop_room();
+    let path = loop_path(0.25);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mount = Pose2::identity();
+    let mut slam = GridSlam::new(GridSlamConfig::default(), path[0], ChaCha8Rng::seed_from_u64(2)).unwrap();
+    for k in 0..8 {
+        let delta = if k == 0 { Pose2::identity() } else { path[k - 1].between(&path[k]) };
+        slam.update(&delta, &raycast(&world, &path[k], &LIDAR, &mut rng), &mount).unwrap();
+    }
+    let delta = path[7].between(&path[8]);
+    let scan = raycast(&world, &path[8], &LIDAR, &mut rng);
+
+    let mut group = c.benchmark_group("gridslam_update");
+    group.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(4));
+    group.bench_function("30x360", |b| {
+        b.iter_batched(
+            || slam.clone(),
+            |mut s| s.update(black_box(&delta), black_box(&scan), &mount).unwrap(),
+            BatchSize::LargeInput,
+        )
+    });
+    group.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

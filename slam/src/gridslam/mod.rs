@@ -1,0 +1,412 @@
+//! A grid-based Rao-Blackwellized particle filter (GMapping): Grisetti, Stachniss, Burgard,
+//! "Improved techniques for grid mapping with Rao-Blackwellized particle filters", IEEE T-RO
+//! 23(1), 2007 (the CSE-571 / IROS'05 notes in `../shared/seeds/003_*.txt`).
+//!
+//! The SLAM posterior factors as `p(x_{1:t}, m | z_{1:t}, u_{1:t−1}) =
+//! p(m | x_{1:t}, z_{1:t}) · p(x_{1:t} | z_{1:t}, u_{1:t−1})`: particles sample the path, and
+//! each carries the map of its own path, an [`OccupancyGrid`] (copy-on-write tiles, so the
+//! copies made by resampling share every tile until one of them writes to it).
+//!
+//! # One update ([`GridSlam::update`])
+//! 1. Odometry is accumulated until the robot has travelled `min_travel_m` or turned
+//!    `min_rotation_rad` since the last processed scan (GMapping's `linearUpdate` /
+//!    `angularUpdate`): scans taken while the robot stands still add nothing but
+//!    overconfidence, and every processed scan costs a proposal per particle.
+//! 2. Each particle draws its pose from the improved proposal, or from the motion prior when
+//!    scan matching fails or [`GridSlamConfig::improved_proposal`] is off, and multiplies its
+//!    weight accordingly (see `proposal.rs`).
+//! 3. Each particle integrates the scan into its own map at its new pose.
+//! 4. Weights are normalized in log space and `N_eff = 1 / Σ w̃ᵢ²` computed; when
+//!    `N_eff < resample_threshold · N` the particles are resampled systematically (§IV-B:
+//!    "selective resampling"), after which all weights are equal.
+//!
+//! The first scan is integrated at the initial pose without a proposal: there is no map to
+//! match against.
+//!
+//! # The best particle and publishing
+//! The best particle is the one of highest accumulated weight; ties keep the current one, and
+//! resampling carries it to its first copy. Grid revisions are comparable only along one
+//! particle's lineage: [`GridSlam::best_epoch`] changes exactly when the best particle becomes
+//! one whose history differs from the previous best's, so a publisher that tracks
+//! `(best_epoch, revision)` republishes every tile when the epoch changes and
+//! [`OccupancyGrid::tiles_changed_since`] otherwise.
+//!
+//! An `Err` from `update` leaves the filter unchanged (except for the random number
+//! generator's state): particles are updated in a copy that replaces them only on success.
+
+pub mod odometry;
+mod proposal;
+
+use crate::fastslam::resample::{effective_sample_size, normalize_log_weights, systematic_resample};
+use crate::geometry::Pose2;
+use crate::grid::{GridConfig, GridError, InverseSensorModel, LikelihoodFieldModel, OccupancyGrid, Scan};
+use crate::motion::OdometryMotionModel;
+use crate::scanmatch::{ScanMatchConfig, ScanMatchError};
+use proposal::{ProposalModels, propose};
+use rand::Rng;
+use thiserror::Error;
+
+/// Configuration of [`GridSlam`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GridSlamConfig {
+    /// Number of particles. Default 30 (Grisetti et al. map the Intel lab with 15–30).
+    pub particles: usize,
+    /// Resolution and clamps of every particle's map.
+    pub grid: GridConfig,
+    /// How a scan is written into a map.
+    pub sensor_model: InverseSensorModel,
+    /// Odometry noise of the motion prior.
+    pub motion: OdometryMotionModel,
+    /// Scan matching of the improved proposal.
+    pub scan_match: ScanMatchConfig,
+    /// The likelihood-field model `p(z | m, x)` of the weights.
+    pub likelihood: LikelihoodFieldModel,
+    /// Cap on the distance to the nearest obstacle in the likelihood field [m]. Default 0.3,
+    /// 3 σ_hit of the default model: beyond it the Gaussian term is below 1.1 % of its peak.
+    pub likelihood_max_distance_m: f64,
+    /// Resample when `N_eff < resample_threshold · particles`. Default 0.5 (Grisetti et al.
+    /// §IV-B, GMapping's `resampleThreshold`).
+    pub resample_threshold: f64,
+    /// Process a scan once the robot has travelled this far since the last one [m].
+    /// Default 0.1 (GMapping's `linearUpdate`).
+    pub min_travel_m: f64,
+    /// … or turned this much [rad]. Default 5° (GMapping's `angularUpdate` is 0.5 rad; 5° keeps
+    /// consecutive scans well inside the matcher's 10° window).
+    pub min_rotation_rad: f64,
+    /// Draw poses from the scan-matched Gaussian proposal (true, default) or from the motion
+    /// prior alone (false: the plain SIR filter of Murphy / Doucet, for comparison).
+    pub improved_proposal: bool,
+}
+
+impl Default for GridSlamConfig {
+    fn default() -> Self {
+        Self {
+            particles: 30,
+            grid: GridConfig::default(),
+            sensor_model: InverseSensorModel::default(),
+            motion: OdometryMotionModel::default(),
+            scan_match: ScanMatchConfig::default(),
+            likelihood: LikelihoodFieldModel::default(),
+            likelihood_max_distance_m: 0.3,
+            resample_threshold: 0.5,
+            min_travel_m: 0.1,
+            min_rotation_rad: 5f64.to_radians(),
+            improved_proposal: true,
+        }
+    }
+}
+
+impl GridSlamConfig {
+    /// Checks every parameter, naming the first one out of range.
+    pub fn validate(&self) -> Result<(), GridSlamError> {
+        let invalid = |name, reason| Err(GridSlamError::InvalidParameter { name, reason });
+        if self.particles == 0 {
+            return invalid("particles", "must be at least 1".into());
+        }
+        self.grid.validate()?;
+        self.sensor_model.validate()?;
+        self.scan_match.validate()?;
+        self.likelihood.validate()?;
+        let m = &self.motion;
+        if !m.alpha.iter().chain(&m.min_std).chain(&m.pose_std).all(|v| v.is_finite() && *v >= 0.0) {
+            return invalid("motion", format!("{m:?}: every parameter must be finite and >= 0"));
+        }
+        if !m.pose_std.iter().all(|&s| s > 0.0) {
+            return invalid("motion.pose_std", format!("{:?} must be > 0 (keeps R invertible)", m.pose_std));
+        }
+        if !(self.likelihood_max_distance_m.is_finite() && self.likelihood_max_distance_m > 0.0) {
+            return invalid(
+                "likelihood_max_distance_m",
+                format!("{} must be finite and > 0", self.likelihood_max_distance_m),
+            );
+        }
+        if !(0.0..=1.0).contains(&self.resample_threshold) {
+            return invalid("resample_threshold", format!("{} must be in [0, 1]", self.resample_threshold));
+        }
+        if !(self.min_travel_m.is_finite() && self.min_travel_m >= 0.0) {
+            return invalid("min_travel_m", format!("{} must be finite and >= 0", self.min_travel_m));
+        }
+        if !(self.min_rotation_rad.is_finite() && self.min_rotation_rad >= 0.0) {
+            return invalid("min_rotation_rad", format!("{} must be finite and >= 0", self.min_rotation_rad));
+        }
+        Ok(())
+    }
+}
+
+/// What can go wrong in [`GridSlam`].
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum GridSlamError {
+    /// A configuration parameter out of range.
+    #[error("invalid grid-SLAM parameter {name}: {reason}")]
+    InvalidParameter {
+        /// Parameter name.
+        name: &'static str,
+        /// Why it is invalid.
+        reason: String,
+    },
+    /// An input pose with NaN or infinite components.
+    #[error("{what} ({x}, {y}, {theta}) is not finite")]
+    NonFinitePose {
+        /// Which input ("odometry_delta", "robot_from_sensor", "initial_pose").
+        what: &'static str,
+        /// x [m].
+        x: f64,
+        /// y [m].
+        y: f64,
+        /// θ [rad].
+        theta: f64,
+    },
+    /// The motion model's process covariance is not positive definite.
+    #[error("odometry process covariance is not positive definite")]
+    DegenerateMotionNoise,
+    /// Every particle's weight is zero or NaN (no particle explains the scan at all).
+    #[error("every particle weight is zero or NaN")]
+    WeightsDegenerate,
+    /// The grid rejected a scan or query.
+    #[error("grid: {0}")]
+    Grid(#[from] GridError),
+    /// The scan matcher rejected its configuration or input.
+    #[error("scan match: {0}")]
+    ScanMatch(#[from] ScanMatchError),
+}
+
+/// One path hypothesis and the map built along it.
+#[derive(Debug, Clone)]
+pub struct GridParticle {
+    /// The particle's current pose.
+    pub world_from_robot: Pose2,
+    /// The particle's map.
+    pub map: OccupancyGrid,
+    /// Log of the accumulated importance weight, up to a constant shared by all particles
+    /// (normalized so that the largest is 0 after every update).
+    pub log_weight: f64,
+}
+
+/// The result of a processed update.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProcessedUpdate {
+    /// `N_eff` of the weights after this update, before any resampling.
+    pub effective_sample_size: f64,
+    /// Whether the particles were resampled.
+    pub resampled: bool,
+    /// Particles whose proposal came from a successful scan match.
+    pub matched: usize,
+    /// The best particle's index after the update.
+    pub best_index: usize,
+    /// The best particle's epoch after the update (see the module docs).
+    pub best_epoch: u64,
+}
+
+/// What [`GridSlam::update`] did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum UpdateOutcome {
+    /// The first scan was integrated at the initial pose (composed with the odometry so far).
+    FirstScan,
+    /// The robot has not moved far enough since the last processed scan: only the odometry
+    /// was accumulated.
+    Skipped {
+        /// Translation accumulated since the last processed scan [m].
+        pending_translation_m: f64,
+        /// Rotation accumulated since the last processed scan [rad].
+        pending_rotation_rad: f64,
+    },
+    /// The scan was processed.
+    Processed(ProcessedUpdate),
+}
+
+/// The grid RBPF. See the module docs.
+#[derive(Debug, Clone)]
+pub struct GridSlam<R> {
+    config: GridSlamConfig,
+    particles: Vec<GridParticle>,
+    best: usize,
+    best_epoch: u64,
+    /// Odometry since the last processed scan, `last_from_current` in the robot frame.
+    pending: Pose2,
+    initialized: bool,
+    rng: R,
+    weights: Vec<f64>,
+    indices: Vec<usize>,
+}
+
+fn check_pose(what: &'static str, p: &Pose2) -> Result<(), GridSlamError> {
+    if p.is_finite() {
+        Ok(())
+    } else {
+        Err(GridSlamError::NonFinitePose { what, x: p.x, y: p.y, theta: p.theta })
+    }
+}
+
+impl<R: Rng> GridSlam<R> {
+    /// `config.particles` particles at `initial_pose` with empty maps.
+    pub fn new(config: GridSlamConfig, initial_pose: Pose2, rng: R) -> Result<Self, GridSlamError> {
+        config.validate()?;
+        check_pose("initial_pose", &initial_pose)?;
+        let map = OccupancyGrid::new(config.grid)?;
+        let particle = GridParticle { world_from_robot: initial_pose, map, log_weight: 0.0 };
+        Ok(Self {
+            particles: vec![particle; config.particles],
+            config,
+            best: 0,
+            best_epoch: 0,
+            pending: Pose2::identity(),
+            initialized: false,
+            rng,
+            weights: Vec::new(),
+            indices: Vec::new(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &GridSlamConfig {
+        &self.config
+    }
+
+    /// Every particle.
+    pub fn particles(&self) -> &[GridParticle] {
+        &self.particles
+    }
+
+    /// Index of the best particle (highest accumulated weight).
+    pub fn best_index(&self) -> usize {
+        self.best
+    }
+
+    /// Changes whenever the best particle becomes one whose map history differs from the
+    /// previous best's (module docs): republish every tile then.
+    pub fn best_epoch(&self) -> u64 {
+        self.best_epoch
+    }
+
+    /// The best particle.
+    pub fn best_particle(&self) -> &GridParticle {
+        &self.particles[self.best]
+    }
+
+    /// The best particle's pose, composed with the odometry accumulated since the last
+    /// processed scan.
+    pub fn pose(&self) -> Pose2 {
+        self.best_particle().world_from_robot.compose(&self.pending)
+    }
+
+    /// The best particle's map.
+    pub fn map(&self) -> &OccupancyGrid {
+        &self.best_particle().map
+    }
+
+    /// Feeds one odometry increment `previous_from_current` (robot frame) and the scan taken
+    /// at the end of it by a sensor mounted at `robot_from_sensor`.
+    pub fn update(
+        &mut self,
+        odometry_delta: &Pose2,
+        scan: &Scan,
+        robot_from_sensor: &Pose2,
+    ) -> Result<UpdateOutcome, GridSlamError> {
+        check_pose("odometry_delta", odometry_delta)?;
+        check_pose("robot_from_sensor", robot_from_sensor)?;
+        scan.validate()?;
+        let pending = self.pending.compose(odometry_delta);
+
+        if !self.initialized {
+            // Every particle is at the same pose with the same (empty) map: integrate once and
+            // share the tiles.
+            let pose = self.particles[0].world_from_robot.compose(&pending);
+            let mut map = self.particles[0].map.clone();
+            map.integrate_scan(&self.config.sensor_model, &pose.compose(robot_from_sensor), scan)?;
+            for p in &mut self.particles {
+                p.world_from_robot = pose;
+                p.map = map.clone();
+            }
+            self.pending = Pose2::identity();
+            self.initialized = true;
+            return Ok(UpdateOutcome::FirstScan);
+        }
+
+        let translation = pending.x.hypot(pending.y);
+        if translation < self.config.min_travel_m && pending.theta.abs() < self.config.min_rotation_rad {
+            self.pending = pending;
+            return Ok(UpdateOutcome::Skipped {
+                pending_translation_m: translation,
+                pending_rotation_rad: pending.theta,
+            });
+        }
+
+        let config = &self.config;
+        let models = ProposalModels {
+            motion: &config.motion,
+            scan_match: &config.scan_match,
+            likelihood: &config.likelihood,
+            likelihood_max_distance_m: config.likelihood_max_distance_m,
+            improved: config.improved_proposal,
+        };
+        let control = odometry::control_of_delta(&pending);
+        let mut next = self.particles.clone();
+        let mut matched = 0;
+        for particle in &mut next {
+            let proposal = propose(
+                &models,
+                &particle.map,
+                scan,
+                robot_from_sensor,
+                &particle.world_from_robot,
+                &control,
+                &mut self.rng,
+            )?;
+            matched += usize::from(proposal.matched);
+            particle.world_from_robot = proposal.world_from_robot;
+            particle.log_weight += proposal.log_weight_increment;
+            particle.map.integrate_scan(
+                &config.sensor_model,
+                &particle.world_from_robot.compose(robot_from_sensor),
+                scan,
+            )?;
+        }
+
+        let log_weights: Vec<f64> = next.iter().map(|p| p.log_weight).collect();
+        normalize_log_weights(&log_weights, &mut self.weights).ok_or(GridSlamError::WeightsDegenerate)?;
+        let max_log_weight = log_weights.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        for p in &mut next {
+            p.log_weight -= max_log_weight;
+        }
+        let n_eff = effective_sample_size(&self.weights);
+
+        // The best particle: the current one unless another is strictly heavier.
+        let mut best = self.best;
+        for (i, p) in next.iter().enumerate() {
+            if p.log_weight > next[best].log_weight {
+                best = i;
+            }
+        }
+        let mut best_epoch = self.best_epoch + u64::from(best != self.best);
+
+        let resampled = n_eff < config.resample_threshold * config.particles as f64;
+        if resampled {
+            let u0 = self.rng.random_range(0.0..1.0 / config.particles as f64);
+            systematic_resample(&self.weights, u0, &mut self.indices);
+            let resampled_particles: Vec<GridParticle> =
+                self.indices.iter().map(|&i| GridParticle { log_weight: 0.0, ..next[i].clone() }).collect();
+            // The best particle has the largest weight, ≥ 1/N, so systematic resampling keeps at
+            // least one copy; the output is sorted, so its first copy is at the first match.
+            match self.indices.iter().position(|&i| i == best) {
+                Some(first_copy) => best = first_copy,
+                None => {
+                    best = 0;
+                    best_epoch += 1;
+                }
+            }
+            next = resampled_particles;
+        }
+
+        self.particles = next;
+        self.best = best;
+        self.best_epoch = best_epoch;
+        self.pending = Pose2::identity();
+        Ok(UpdateOutcome::Processed(ProcessedUpdate {
+            effective_sample_size: n_eff,
+            resampled,
+            matched,
+            best_index: best,
+            best_epoch,
+        }))
+    }
+}
