@@ -14,12 +14,32 @@
 //! - a fixed share ([`AgentConfig::anti_entropy_entries`]) cycling round-robin through all
 //!   landmarks, so that the server converges after losses (anti-entropy).
 //!
-//! Landmarks the estimator deleted (tentative ones never confirmed) are retracted with a
-//! zero-information entry.
+//! Landmarks the estimator deleted after they were sent (e.g. FastSLAM's best particle
+//! changed) are retracted with a zero-information entry (a tombstone). The first retraction
+//! goes in the changed share; afterwards the tombstone stays in the round-robin cycle for
+//! [`TOMBSTONE_RESENDS`] more passes, so a lost retraction is repeated like any lost entry,
+//! and is then forgotten, so that deleted ids do not lengthen the cycle forever. A landmark
+//! that comes back (the same id is live again) drops its tombstone.
 
 use fleetmap_proto as proto;
 use fleetmap_slam::{Estimator, LandmarkId, Observation, SlamError, UpdateReport, VelocityControl};
-use std::collections::{BTreeSet, HashSet, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, HashSet, VecDeque};
+
+/// The merge of sorted, disjoint live ids and tombstone ids, each tagged `true` if a tombstone.
+fn merge_sorted(
+    live: &[LandmarkId],
+    tombstones: impl Iterator<Item = LandmarkId>,
+) -> Vec<(LandmarkId, bool)> {
+    let mut merged: Vec<(LandmarkId, bool)> =
+        live.iter().map(|&id| (id, false)).chain(tombstones.map(|id| (id, true))).collect();
+    merged.sort_unstable();
+    merged
+}
+
+/// How many times a retraction is repeated by the round-robin cycle after it was first sent:
+/// the server keeps a deleted landmark only if the first copy and all of these are lost
+/// (`p⁹` for independent losses with probability `p`).
+pub const TOMBSTONE_RESENDS: u32 = 8;
 
 /// Why the core refused an input.
 #[derive(Debug, thiserror::Error)]
@@ -111,6 +131,8 @@ pub struct AgentCore {
     round_robin_from: LandmarkId,
     /// Landmarks the server may hold an entry for (sent and not retracted).
     sent: BTreeSet<LandmarkId>,
+    /// Retracted landmarks still in the round-robin cycle, with the resends they have left.
+    tombstones: BTreeMap<LandmarkId, u32>,
 }
 
 impl AgentCore {
@@ -127,6 +149,7 @@ impl AgentCore {
             dirty_set: HashSet::new(),
             round_robin_from: 0,
             sent: BTreeSet::new(),
+            tombstones: BTreeMap::new(),
         })
     }
 
@@ -197,6 +220,21 @@ impl AgentCore {
         Some(self.build_message(now_s))
     }
 
+    /// Counts one round-robin resend of a tombstone; forgets it after its last.
+    fn resent_tombstone(&mut self, id: LandmarkId) {
+        if let Some(left) = self.tombstones.get_mut(&id) {
+            *left = left.saturating_sub(1);
+            if *left == 0 {
+                self.tombstones.remove(&id);
+            }
+        }
+    }
+
+    /// Retracted landmarks whose tombstones are still being repeated.
+    pub fn tombstone_count(&self) -> usize {
+        self.tombstones.len()
+    }
+
     /// Builds a message now, regardless of the publish period.
     pub fn build_message(&mut self, now_s: f64) -> proto::Envelope {
         let budget = self.config.max_entries;
@@ -214,21 +252,34 @@ impl AgentCore {
         // One sorted id list serves the retraction check and the round-robin cycle.
         let mut ids = self.estimator.landmark_ids();
         ids.sort_unstable();
-        // Retractions of landmarks the estimator deleted go in the changed share as well.
+        // A landmark that is live again supersedes its tombstone.
+        self.tombstones.retain(|id, _| ids.binary_search(id).is_err());
+        // New retractions of landmarks the estimator deleted go in the changed share as well.
         let room = changed_budget.saturating_sub(chosen.len());
-        let retracted: Vec<LandmarkId> =
+        let mut retracted: Vec<LandmarkId> =
             self.sent.iter().copied().filter(|id| ids.binary_search(id).is_err()).take(room).collect();
-        // Fill the rest round-robin over all landmarks (anti-entropy), skipping ones chosen.
-        if !ids.is_empty() {
-            let start = ids.partition_point(|&id| id < self.round_robin_from);
+        for id in &retracted {
+            self.sent.remove(id);
+            self.tombstones.insert(*id, TOMBSTONE_RESENDS);
+        }
+        // Fill the rest round-robin over all landmarks and tombstones (anti-entropy), skipping
+        // ones chosen. Both lists are sorted and disjoint, so their merge is the sorted cycle.
+        let cycle = merge_sorted(&ids, self.tombstones.keys().copied());
+        if !cycle.is_empty() {
+            let start = cycle.partition_point(|&(id, _)| id < self.round_robin_from);
             let mut taken = 0;
-            while chosen.len() + retracted.len() < budget && taken < ids.len() {
-                let id = ids[(start + taken) % ids.len()];
+            while chosen.len() + retracted.len() < budget && taken < cycle.len() {
+                let (id, is_tombstone) = cycle[(start + taken) % cycle.len()];
                 taken += 1;
-                if !chosen.contains(&id) && !self.estimator.is_tentative(id) {
+                self.round_robin_from = id.wrapping_add(1);
+                if is_tombstone {
+                    if !retracted.contains(&id) {
+                        retracted.push(id);
+                        self.resent_tombstone(id);
+                    }
+                } else if !chosen.contains(&id) && !self.estimator.is_tentative(id) {
                     chosen.push(id);
                 }
-                self.round_robin_from = id.wrapping_add(1);
             }
         }
 
@@ -248,7 +299,6 @@ impl AgentCore {
                 information: [0.0; 4],
                 information_vector: [0.0; 2],
             });
-            self.sent.remove(&id);
         }
 
         let pose = self.estimator.pose();
@@ -409,5 +459,83 @@ mod tests {
         assert_eq!(agent.estimator().landmarks(), before);
         let bad_config = AgentConfig { robot_id: "no/slashes".into(), ..AgentConfig::default() };
         assert!(AgentCore::new(bad_config, build_estimator(FilterKind::Ekf, &params()).unwrap()).is_err());
+    }
+
+    /// A map-only estimator whose landmarks the test adds and deletes through a shared handle.
+    struct ScriptedMap(std::sync::Arc<std::sync::Mutex<std::collections::BTreeMap<LandmarkId, Vector2>>>);
+    type Vector2 = nalgebra::Vector2<f64>;
+
+    impl Estimator for ScriptedMap {
+        fn name(&self) -> &'static str {
+            "scripted"
+        }
+        fn predict(&mut self, _: &VelocityControl, _: f64) -> Result<(), SlamError> {
+            Ok(())
+        }
+        fn update(&mut self, _: &[Observation]) -> Result<UpdateReport, SlamError> {
+            Ok(UpdateReport::default())
+        }
+        fn pose(&self) -> Pose2 {
+            Pose2::identity()
+        }
+        fn pose_covariance(&self) -> nalgebra::Matrix3<f64> {
+            nalgebra::Matrix3::identity()
+        }
+        fn landmark_count(&self) -> usize {
+            self.0.lock().unwrap().len()
+        }
+        fn landmark_ids(&self) -> Vec<LandmarkId> {
+            self.0.lock().unwrap().keys().copied().collect()
+        }
+        fn landmark(&self, id: LandmarkId) -> Option<fleetmap_slam::LandmarkEstimate> {
+            let mean = *self.0.lock().unwrap().get(&id)?;
+            Some(fleetmap_slam::LandmarkEstimate { id, mean, cov: nalgebra::Matrix2::identity() })
+        }
+    }
+
+    fn retractions(envelope: &proto::Envelope) -> Vec<LandmarkId> {
+        let info = envelope.body.as_landmark_info().expect("a landmark message");
+        info.entries.iter().filter(|e| e.information == [0.0; 4]).map(|e| e.landmark).collect()
+    }
+
+    #[test]
+    fn a_lost_retraction_is_repeated_by_the_round_robin_and_then_forgotten() {
+        let map = std::sync::Arc::new(std::sync::Mutex::new(std::collections::BTreeMap::new()));
+        for id in 0..40 {
+            map.lock().unwrap().insert(id, Vector2::new(id as f64, 0.0));
+        }
+        let mut agent = AgentCore::new(AgentConfig::default(), Box::new(ScriptedMap(map.clone()))).unwrap();
+        // Every landmark is sent once by the round-robin (4 per message).
+        for k in 0..10 {
+            assert!(retractions(&agent.build_message(k as f64)).is_empty());
+        }
+        map.lock().unwrap().remove(&7);
+        // The first retraction goes out at once; this copy is "lost" (never delivered).
+        assert_eq!(retractions(&agent.build_message(10.0)), vec![7]);
+        assert_eq!(agent.tombstone_count(), 1);
+        // The cycle now has 39 live ids + 1 tombstone; 4 slots per message, so each pass takes
+        // 10 messages, and the tombstone is repeated once per pass, TOMBSTONE_RESENDS times.
+        let mut repeats = 0;
+        for k in 0..(10 * (TOMBSTONE_RESENDS as usize + 2)) {
+            let retracted = retractions(&agent.build_message(11.0 + k as f64));
+            assert!(retracted.iter().all(|&id| id == 7), "{retracted:?}");
+            repeats += retracted.len();
+        }
+        assert_eq!(repeats, TOMBSTONE_RESENDS as usize);
+        assert_eq!(agent.tombstone_count(), 0, "forgotten after its last resend");
+
+        // A landmark that comes back drops its tombstone and is sent live.
+        map.lock().unwrap().remove(&8);
+        assert_eq!(retractions(&agent.build_message(100.0)), vec![8]);
+        map.lock().unwrap().insert(8, Vector2::new(8.0, 1.0));
+        let mut live_again = false;
+        for k in 0..20 {
+            let envelope = agent.build_message(101.0 + k as f64);
+            assert!(retractions(&envelope).is_empty());
+            let info = envelope.body.as_landmark_info().unwrap();
+            live_again |= info.entries.iter().any(|e| e.landmark == 8 && e.information != [0.0; 4]);
+        }
+        assert!(live_again);
+        assert_eq!(agent.tombstone_count(), 0);
     }
 }
