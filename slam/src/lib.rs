@@ -8,7 +8,8 @@
 //! - [`estimator`]: the interface shared by every filter, and its input types.
 //! - [`grid`]: occupancy grid maps (log-odds tiles, ray casting, likelihood field);
 //!   [`scanmatch`]: correlative + Gauss-Newton scan matching against them;
-//!   [`gridslam`]: a grid Rao-Blackwellized particle filter (GMapping) on them.
+//!   [`gridslam`]: a grid Rao-Blackwellized particle filter (GMapping) on them;
+//!   [`mcl`]: KLD-sampling (augmented) Monte Carlo localization against a fixed grid.
 
 pub mod association;
 pub mod ekf;
@@ -18,6 +19,7 @@ pub mod fastslam;
 pub mod geometry;
 pub mod grid;
 pub mod gridslam;
+pub mod mcl;
 pub mod measurement;
 pub mod metrics;
 pub mod motion;
