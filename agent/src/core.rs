@@ -91,18 +91,22 @@ impl Default for AgentConfig {
     }
 }
 
+/// The checks every publisher's configuration shares: a robot id that is valid in a key
+/// expression, and a finite, non-negative publish period. `Err` says which and why.
+pub(crate) fn check_publisher_config(robot_id: &str, publish_period_s: f64) -> Result<(), String> {
+    if !proto::keys::valid_robot_id(robot_id) {
+        return Err(format!("invalid robot id {robot_id:?}"));
+    }
+    if !(publish_period_s.is_finite() && publish_period_s >= 0.0) {
+        return Err(format!("publish_period_s {publish_period_s} must be >= 0"));
+    }
+    Ok(())
+}
+
 impl AgentConfig {
     /// Checks the configuration.
     pub fn validate(&self) -> Result<(), AgentError> {
-        if !proto::keys::valid_robot_id(&self.robot_id) {
-            return Err(AgentError::Config(format!("invalid robot id {:?}", self.robot_id)));
-        }
-        if !(self.publish_period_s.is_finite() && self.publish_period_s >= 0.0) {
-            return Err(AgentError::Config(format!(
-                "publish_period_s {} must be >= 0",
-                self.publish_period_s
-            )));
-        }
+        check_publisher_config(&self.robot_id, self.publish_period_s).map_err(AgentError::Config)?;
         if self.max_entries == 0 || self.max_entries > proto::MAX_LANDMARK_ENTRIES {
             return Err(AgentError::Config(format!(
                 "max_entries {} must be in 1..={}",
@@ -305,13 +309,12 @@ impl AgentCore {
         let c = self.estimator.pose_covariance();
         let seq = self.next_seq;
         self.next_seq += 1;
-        proto::Envelope {
-            version: proto::WIRE_VERSION,
-            robot_id: self.config.robot_id.clone(),
-            epoch: self.config.epoch,
+        proto::Envelope::new(
+            self.config.robot_id.clone(),
+            self.config.epoch,
             seq,
-            stamp_s: now_s,
-            body: proto::Body::LandmarkInfo(proto::LandmarkInfo {
+            now_s,
+            proto::Body::LandmarkInfo(proto::LandmarkInfo {
                 pose: proto::PoseEstimate {
                     pose: [pose.x, pose.y, pose.theta],
                     cov: [c[(0, 0)], c[(0, 1)], c[(0, 2)], c[(1, 1)], c[(1, 2)], c[(2, 2)]],
@@ -319,7 +322,7 @@ impl AgentCore {
                 landmarks_total: u32::try_from(self.estimator.landmark_count()).unwrap_or(u32::MAX),
                 entries,
             }),
-        }
+        )
     }
 }
 

@@ -30,14 +30,20 @@
 //! times, rigidly fitted ([`rigid_alignment_2d`]) onto the fixes, leaving out the GPS jumps
 //! ([`VictoriaDataset::gps_jumps`]). There is no landmark ground truth (`landmark_rmse_m`
 //! null) and no heading truth (`nees_mean` null). Noise: see [`victoria_models`].
+//!
+//! # CARMEN
+//! Laser logs with corrected poses, run through the grid RBPF (`--filter grid-rbpf`): see
+//! [`crate::eval_carmen`]. The report has the same shape, with `grid` statistics added and
+//! `map.png` in the report directory.
 
 use crate::core::{AgentConfig, AgentCore};
 use crate::datasets::mrclam::MrclamDataset;
 use crate::datasets::victoria::{AckermannGeometry, VictoriaDataset};
 use crate::datasets::{PoseTrack, ReplayEvent, TimedPose};
+use crate::eval_carmen::GridEvalStats;
 use crate::filters::{FilterKind, FilterParams, build_estimator};
 use crate::progress::Progress;
-use crate::report::{AteSample, PlotData};
+use crate::report::{AteSample, GrayImage, PlotData};
 use anyhow::Context;
 use fleetmap_proto as proto;
 use fleetmap_slam::metrics::{Mean, Rmse, pose_nees};
@@ -62,6 +68,8 @@ pub enum DatasetKind {
     Mrclam,
     /// Victoria Park: the `ascii/` directory (`inputs.dat`, `measurements.dat`, `gps.dat`).
     Victoria,
+    /// A CARMEN laser log file with corrected poses (e.g. `intel-corrected.log`).
+    Carmen,
 }
 
 impl DatasetKind {
@@ -70,6 +78,7 @@ impl DatasetKind {
         match self {
             DatasetKind::Mrclam => "mrclam",
             DatasetKind::Victoria => "victoria",
+            DatasetKind::Carmen => "carmen",
         }
     }
 }
@@ -80,13 +89,14 @@ pub struct DatasetEvalArgs {
     /// Dataset format.
     #[arg(long, value_enum)]
     pub dataset: DatasetKind,
-    /// Dataset directory (`.../MRCLAM_Dataset6`, `.../victoria_park/ascii`).
+    /// Dataset directory (`.../MRCLAM_Dataset6`, `.../victoria_park/ascii`) or CARMEN log file.
     #[arg(long)]
     pub path: PathBuf,
     /// MR.CLAM robot number (1–5); ignored for Victoria Park.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=5))]
     pub robot: u8,
-    /// Local filter (Victoria Park needs one that handles unknown correspondences: ekf).
+    /// Local filter (Victoria Park needs one that handles unknown correspondences: ekf;
+    /// CARMEN needs grid-rbpf).
     #[arg(long, value_enum, default_value = "ekf")]
     pub filter: FilterKind,
     /// Particles, for particle filters (ignored by ekf and seif).
@@ -149,7 +159,7 @@ pub struct DroppedCounts {
 /// [`EvalReport`](crate::eval::EvalReport) where the quantity is the same.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct DatasetEvalReport {
-    /// Dataset format (`mrclam`, `victoria`).
+    /// Dataset format (`mrclam`, `victoria`, `carmen`).
     pub dataset: &'static str,
     /// Dataset name (the directory name, e.g. `MRCLAM_Dataset6`).
     pub name: String,
@@ -201,9 +211,15 @@ pub struct DatasetEvalReport {
     pub wall_s: f64,
     /// Steps per wall-clock second of the replay.
     pub steps_per_s: f64,
+    /// Grid-filter statistics (`grid-rbpf` runs only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub grid: Option<GridEvalStats>,
     /// Trajectories and maps for the plot (not serialized).
     #[serde(skip)]
     pub plot: PlotData,
+    /// The final occupancy grid as an image, for `map.png` (grid runs; not serialized).
+    #[serde(skip)]
+    pub map_image: Option<GrayImage>,
 }
 
 /// Runs the dataset evaluation, prints its report (a table, or one JSON object with
@@ -231,9 +247,16 @@ pub fn evaluate_dataset(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalRep
     {
         anyhow::bail!("--max-seconds {s} must be finite and >= 0");
     }
+    if args.filter.is_grid() && args.dataset != DatasetKind::Carmen {
+        anyhow::bail!(
+            "filter grid-rbpf maps laser scans, but {} has landmark observations only; use --dataset carmen",
+            args.dataset.as_str()
+        );
+    }
     match args.dataset {
         DatasetKind::Mrclam => evaluate_mrclam(args),
         DatasetKind::Victoria => evaluate_victoria(args),
+        DatasetKind::Carmen => crate::eval_carmen::evaluate_carmen(args),
     }
 }
 
@@ -241,7 +264,7 @@ pub fn evaluate_dataset(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalRep
 fn uses_particles(kind: FilterKind) -> bool {
     match kind {
         FilterKind::Ekf | FilterKind::Seif => false,
-        FilterKind::Fastslam1 | FilterKind::Fastslam2 => true,
+        FilterKind::Fastslam1 | FilterKind::Fastslam2 | FilterKind::GridRbpf => true,
     }
 }
 
@@ -249,7 +272,7 @@ fn uses_particles(kind: FilterKind) -> bool {
 fn handles_unknown_correspondences(kind: FilterKind) -> bool {
     match kind {
         FilterKind::Ekf | FilterKind::Fastslam1 | FilterKind::Fastslam2 => true,
-        FilterKind::Seif => false,
+        FilterKind::Seif | FilterKind::GridRbpf => false,
     }
 }
 
@@ -446,7 +469,9 @@ fn evaluate_mrclam(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalReport> 
         load_s,
         wall_s: replay.wall_s,
         steps_per_s: replay.steps as f64 / replay.wall_s.max(1e-9),
+        grid: None,
         plot,
+        map_image: None,
     })
 }
 
@@ -593,7 +618,9 @@ fn evaluate_victoria(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalReport
         load_s,
         wall_s: replay.wall_s,
         steps_per_s: replay.steps as f64 / replay.wall_s.max(1e-9),
+        grid: None,
         plot,
+        map_image: None,
     })
 }
 
@@ -774,6 +801,17 @@ fn print_table(r: &DatasetEvalReport) {
     println!("landmark RMSE       {} m (alignment: {})", fmt_opt(r.landmark_rmse_m, 4), r.landmark_alignment);
     println!("NEES mean (3 dof)   {}", fmt_opt(r.nees_mean, 3));
     println!("messages            {} (max {} bytes)", r.messages, r.max_message_bytes);
+    if let Some(g) = &r.grid {
+        println!(
+            "grid updates        {} processed: {:.2} ms mean, {:.2} ms p99, {:.2} ms max",
+            g.processed_updates, g.ms_per_update_mean, g.ms_per_update_p99, g.ms_per_update_max
+        );
+        println!(
+            "grid                {} tiles; {} best-lineage changes, {} resamplings; {} tiles sent in {} bytes",
+            g.tiles, g.best_epoch_changes, g.resamplings, g.tiles_sent, g.message_bytes_total
+        );
+        println!("scans/s             {:.1}", g.scans_per_s);
+    }
     let d = &r.dropped;
     println!(
         "dropped             {} unknown-barcode rows, {} robot sightings unused, {} events before start, {} after end ({} rows re-sorted)",

@@ -1,4 +1,9 @@
 //! Builds the configured local estimator for an agent.
+//!
+//! The landmark filters (EKF, SEIF, FastSLAM) are [`Estimator`]s run by
+//! [`AgentCore`](crate::AgentCore); `grid-rbpf` is the lidar grid RBPF, run by
+//! [`GridCore`](crate::grid_core::GridCore) instead ([`FilterKind::is_grid`]), which
+//! [`build_estimator`] refuses.
 
 use fleetmap_slam::ekf::{EkfConfig, EkfSlam};
 use fleetmap_slam::fastslam::{FastSlam, FastSlamConfig, FastSlamVariant};
@@ -8,7 +13,7 @@ use rand::SeedableRng;
 
 /// Which landmark filter an agent runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "kebab-case")]
 pub enum FilterKind {
     /// EKF-SLAM with a dense covariance (reference; O(N²) per update).
     Ekf,
@@ -18,6 +23,8 @@ pub enum FilterKind {
     Fastslam1,
     /// FastSLAM 2.0: particles with a proposal that includes the current measurement.
     Fastslam2,
+    /// Grid RBPF (GMapping-style) on lidar scans: an occupancy grid, no landmarks (run by GridCore).
+    GridRbpf,
 }
 
 impl FilterKind {
@@ -28,7 +35,13 @@ impl FilterKind {
             FilterKind::Seif => "seif",
             FilterKind::Fastslam1 => "fastslam1",
             FilterKind::Fastslam2 => "fastslam2",
+            FilterKind::GridRbpf => "grid-rbpf",
         }
+    }
+
+    /// Whether this is the lidar grid filter (run by `GridCore`, not `AgentCore`).
+    pub fn is_grid(self) -> bool {
+        matches!(self, FilterKind::GridRbpf)
     }
 }
 
@@ -129,6 +142,13 @@ pub fn build_estimator(
                 ..FastSlamConfig::default()
             };
             Box::new(FastSlam::new(config, rand_chacha::ChaCha8Rng::seed_from_u64(params.seed))?)
+        }
+        FilterKind::GridRbpf => {
+            return Err(SlamError::InvalidParameter {
+                name: "filter",
+                reason: "grid-rbpf maps lidar scans into a grid (GridCore), it is not a landmark estimator"
+                    .into(),
+            });
         }
     })
 }

@@ -1,18 +1,21 @@
 //! The fleetmap robot agent.
 //!
 //! - [`core`]: the sans-IO agent core (local SLAM + what to send), no `.await`, no clock.
+//! - [`grid_core`]: the sans-IO occupancy-grid core (grid RBPF + which tiles to send).
 //! - [`filters`]: builds the configured estimator (EKF-SLAM, SEIF, FastSLAM 1.0/2.0).
 //! - [`source`]: the simulator as a robot data source.
-//! - [`datasets`]: loaders for real datasets (UTIAS MR.CLAM, Victoria Park).
-//! - [`eval`], [`eval_dataset`], [`report`]: offline evaluation of one robot through the
-//!   same core, on a simulated scenario or a dataset, with plots.
+//! - [`datasets`]: loaders for real datasets (UTIAS MR.CLAM, Victoria Park, CARMEN).
+//! - [`eval`], [`eval_dataset`], [`eval_carmen`], [`report`]: offline evaluation of one robot
+//!   through the same cores, on a simulated scenario or a dataset, with plots.
 //! - [`shell`]: the thin tokio + zenoh shell that runs a core online.
 
 pub mod core;
 pub mod datasets;
 pub mod eval;
+pub mod eval_carmen;
 pub mod eval_dataset;
 pub mod filters;
+pub mod grid_core;
 mod progress;
 pub mod report;
 pub mod shell;

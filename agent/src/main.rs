@@ -18,7 +18,8 @@ enum Command {
     /// Run one robot online: local SLAM, messages to the server over zenoh.
     Run(fleetmap_agent::shell::RunArgs),
     /// Run one robot offline through the agent core and report accuracy and speed: a simulated
-    /// scenario (`--scenario`) or a real dataset (`--dataset mrclam|victoria --path DIR`).
+    /// scenario (`--scenario`) or a real dataset (`--dataset mrclam|victoria --path DIR`,
+    /// `--dataset carmen --path FILE --filter grid-rbpf`).
     Eval(EvalCli),
 }
 
@@ -46,7 +47,8 @@ struct EvalCli {
     /// Real dataset format.
     #[arg(long, value_enum, requires = "path")]
     dataset: Option<DatasetKind>,
-    /// Dataset directory (`.../MRCLAM_Dataset6`, `.../victoria_park/ascii`).
+    /// Dataset directory (`.../MRCLAM_Dataset6`, `.../victoria_park/ascii`) or CARMEN log file
+    /// (`.../intel-corrected.log`).
     #[arg(long)]
     path: Option<PathBuf>,
     /// Robot: a scenario robot name (default `r1`) or an MR.CLAM robot number 1-5 (default 1).
@@ -68,7 +70,8 @@ struct EvalCli {
     /// Print one JSON object on stdout instead of a table.
     #[arg(long)]
     json: bool,
-    /// Datasets: also write `DIR/metrics.json`, `DIR/ate.csv` and `DIR/trajectory.png`.
+    /// Datasets: also write `DIR/metrics.json`, `DIR/ate.csv` and `DIR/trajectory.png` (and
+    /// `DIR/map.png` for grid-rbpf).
     #[arg(long, value_name = "DIR")]
     report: Option<PathBuf>,
     /// Datasets: replay at most this many seconds from the start.
@@ -108,7 +111,11 @@ impl EvalCli {
         };
         let args = DatasetEvalArgs {
             robot,
-            filter: self.filter.unwrap_or(FilterKind::Ekf),
+            filter: self.filter.unwrap_or(if dataset == DatasetKind::Carmen {
+                FilterKind::GridRbpf
+            } else {
+                FilterKind::Ekf
+            }),
             particles: self.particles,
             active_landmarks: self.active_landmarks,
             json: self.json,

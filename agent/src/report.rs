@@ -2,7 +2,8 @@
 //! `DIR/ate.csv` (every ATE sample: time, estimate, reference, error, to find where an error
 //! comes from), and `DIR/trajectory.png`, a plot of the estimated against the reference trajectory (ground
 //! truth or GPS), dead reckoning, and the estimated against the surveyed landmarks, with a
-//! colour key and axes in metres at equal scale.
+//! colour key and axes in metres at equal scale. Grid runs also write `DIR/map.png`, the
+//! final occupancy grid in grayscale ([`GrayImage`]).
 //!
 //! The plot is drawn with `plotters`' bitmap backend, built without any font feature so that
 //! it needs no system library (fontconfig/freetype). Text — title, tick labels, key — is drawn
@@ -48,8 +49,8 @@ pub struct AteSample {
     pub reference_m: [f64; 2],
 }
 
-/// Writes `dir/metrics.json`, `dir/ate.csv` and `dir/trajectory.png` for `report` (creating
-/// `dir`).
+/// Writes `dir/metrics.json`, `dir/ate.csv`, `dir/trajectory.png` and, for grid runs,
+/// `dir/map.png` for `report` (creating `dir`).
 pub fn write_report(dir: &Path, report: &DatasetEvalReport) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating report directory {}", dir.display()))?;
     let json = serde_json::to_string_pretty(report)?;
@@ -58,7 +59,77 @@ pub fn write_report(dir: &Path, report: &DatasetEvalReport) -> anyhow::Result<()
     let ate = dir.join("ate.csv");
     std::fs::write(&ate, ate_csv(&report.plot.ate_samples))
         .with_context(|| format!("writing {}", ate.display()))?;
+    if let Some(image) = &report.map_image {
+        image.write_png(&dir.join("map.png"))?;
+    }
     plot_trajectory(&dir.join("trajectory.png"), &report.plot)
+}
+
+/// Most pixels of a [`GrayImage`] of a grid; larger grids are drawn at an integer fraction of
+/// their resolution (the cell at each block's lower-left corner).
+pub const MAX_MAP_PIXELS: usize = 4096 * 4096;
+
+/// An 8-bit grayscale image of an occupancy grid: `255·(1 − p)` per cell, so occupied is
+/// black, free is white and unknown (p = 0.5) is mid-gray, as in ROS `map_server` images.
+/// Row 0 is the top (largest y); column 0 the smallest x.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GrayImage {
+    /// Width [px].
+    pub width: u32,
+    /// Height [px].
+    pub height: u32,
+    /// Grid cells per pixel along each axis (1 unless the grid exceeds [`MAX_MAP_PIXELS`]).
+    pub cells_per_px: u32,
+    /// Pixels, row by row from the top.
+    pub pixels: Vec<u8>,
+}
+
+impl GrayImage {
+    /// The image of `grid` over the bounding box of its tiles (a 1 × 1 unknown pixel if it
+    /// has none).
+    pub fn of_grid(grid: &fleetmap_slam::grid::OccupancyGrid) -> Self {
+        use fleetmap_slam::grid::{CellIndex, TILE_SIDE, probability_from_log_odds};
+        let Some(rect) = fleetmap_slam::grid::CellRect::bounding(grid.tiles().flat_map(|(index, _)| {
+            let min = index.min_cell();
+            [min, CellIndex { x: min.x + TILE_SIDE - 1, y: min.y + TILE_SIDE - 1 }]
+        })) else {
+            return Self { width: 1, height: 1, cells_per_px: 1, pixels: vec![127] };
+        };
+        let (w_cells, h_cells) = (rect.width(), rect.height());
+        let mut step = 1usize;
+        while w_cells.div_ceil(step) * h_cells.div_ceil(step) > MAX_MAP_PIXELS {
+            step += 1;
+        }
+        let (width, height) = (w_cells.div_ceil(step), h_cells.div_ceil(step));
+        let mut pixels = vec![127u8; width * height];
+        for (index, tile) in grid.tiles() {
+            for (k, &l) in tile.log_odds().iter().enumerate() {
+                let cell = index.cell_at(k);
+                let (dx, dy) = ((cell.x - rect.min.x) as usize, (cell.y - rect.min.y) as usize);
+                if dx % step != 0 || dy % step != 0 {
+                    continue;
+                }
+                let (col, row) = (dx / step, height - 1 - dy / step);
+                let p = probability_from_log_odds(l);
+                pixels[row * width + col] = (255.0 * (1.0 - p)).round().clamp(0.0, 255.0) as u8;
+            }
+        }
+        Self { width: width as u32, height: height as u32, cells_per_px: step as u32, pixels }
+    }
+
+    /// Writes the image as a PNG (gray drawn as RGB by `plotters`' bitmap backend).
+    pub fn write_png(&self, path: &Path) -> anyhow::Result<()> {
+        let draw = || -> DrawResult<()> {
+            let mut backend = BitMapBackend::new(path, (self.width, self.height));
+            for (k, &v) in self.pixels.iter().enumerate() {
+                let (x, y) = ((k as u32 % self.width) as i32, (k as u32 / self.width) as i32);
+                backend.draw_pixel((x, y), RGBColor(v, v, v).to_backend_color())?;
+            }
+            backend.present()?;
+            Ok(())
+        };
+        draw().map_err(|e| anyhow::anyhow!("drawing {}: {e}", path.display()))
+    }
 }
 
 /// The ATE samples as CSV with a header line.

@@ -6,17 +6,20 @@
 //! - [`client_config`] / [`open_client`]: a zenoh *client* session to the server's router.
 //!   Connecting retries forever (`connect/timeout_ms = -1`), so an agent can start before
 //!   the server; multicast and gossip scouting are off (the endpoint is explicit).
-//! - [`Link`]: a bounded queue in front of a zenoh publisher on
-//!   [`robot_topic`](proto::keys::robot_topic)`(fleet, robot, Landmarks)`. Its task waits for
+//! - [`Link`]: a bounded queue in front of zenoh publishers on
+//!   [`robot_topic`](proto::keys::robot_topic)`(fleet, robot, kind)`, one per
+//!   [`TopicKind`](proto::keys::TopicKind) (`landmarks`, `grid`); each message goes to the key
+//!   of its body's kind. Its task waits for
 //!   the session (however long opening takes), then publishes every queued message with
 //!   reliability `Reliable` (zenoh's default; its setter is behind zenoh's `unstable`
 //!   feature) and congestion control `Drop` (messages are state: the next one
 //!   supersedes a lost one, and anti-entropy repairs the rest). The SLAM loop never waits on
 //!   the network: when the queue is full, the message is dropped and counted.
-//! - [`drive`]: the agent loop. It steps a [`RobotAgent`] (an [`AgentCore`] and its
-//!   [`SimRobotSource`]) through the scenario paced at `speed` simulated seconds per wall
-//!   second, hands every due message to the link, and at the end flushes the whole final map
-//!   (enough messages for the round-robin share to cover every landmark).
+//! - [`drive`]: the agent loop. It steps a [`RobotAgent`] (an [`AgentCore`] for landmark
+//!   filters or a [`GridCore`] for `grid-rbpf`, and its [`SimRobotSource`]) through the
+//!   scenario paced at `speed` simulated seconds per wall second, hands every due message to
+//!   the link, and at the end flushes the whole final map (enough messages for the
+//!   round-robin share to cover every landmark or tile).
 
 use std::future::Future;
 use std::sync::Arc;
@@ -31,7 +34,10 @@ use tokio::task::JoinHandle;
 
 use crate::core::{AgentConfig, AgentCore};
 use crate::filters::{FilterKind, build_estimator, params_for_scenario};
-use crate::source::{SimRobotSource, load_scenario};
+use crate::grid_core::{GridCore, GridCoreConfig};
+use crate::source::{SimRobotSource, grid_scan, load_scenario};
+use fleetmap_slam::gridslam::GridSlamConfig;
+use rand::SeedableRng;
 
 /// Arguments of `fleetmap-agent run`.
 #[derive(Debug, Clone, clap::Args)]
@@ -45,9 +51,12 @@ pub struct RunArgs {
     /// Scenario: a TOML file, or the name of a shipped scenario (e.g. `fleet_4_200`).
     #[arg(long)]
     pub scenario: String,
-    /// Local filter.
+    /// Local filter (`grid-rbpf` needs a scenario with a `[lidar]`, e.g. `office`).
     #[arg(long, value_enum, default_value = "seif")]
     pub filter: FilterKind,
+    /// Particles, for particle filters (default: 100 for FastSLAM, 30 for grid-rbpf).
+    #[arg(long)]
+    pub particles: Option<usize>,
     /// Simulator seed (default: the scenario's own). Every agent of a fleet must use the same.
     #[arg(long)]
     pub seed: Option<u64>,
@@ -79,7 +88,8 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
     let scenario = load_scenario(&args.scenario)?;
     let seed = args.seed.unwrap_or(scenario.seed);
     let epoch = args.epoch.unwrap_or_else(default_epoch);
-    let mut agent = RobotAgent::new(&scenario, seed, &args.robot_id, args.filter, epoch)?;
+    let mut agent =
+        RobotAgent::with_particles(&scenario, seed, &args.robot_id, args.filter, epoch, args.particles)?;
     let config = client_config(&args.connect)?;
     tracing::info!(robot = %args.robot_id, connect = ?args.connect, epoch, "agent starting; connecting in the background");
     let link = Link::spawn(open_client(config), &args.fleet, &args.robot_id, Link::DEFAULT_CAPACITY);
@@ -138,9 +148,19 @@ pub async fn open_client(config: zenoh::Config) -> anyhow::Result<zenoh::Session
     zenoh::open(config).await.map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))
 }
 
-/// One simulated robot: its agent core and its data source.
+/// Grid RBPF particles of `run` and `demo` when not given.
+pub const DEFAULT_GRID_PARTICLES: usize = 30;
+
+/// What maps a robot: a landmark filter in an [`AgentCore`], or the grid RBPF in a [`GridCore`].
+/// Both boxed: the cores differ in size by hundreds of bytes, and a robot has one of them.
+enum Mapper {
+    Landmarks(Box<AgentCore>),
+    Grid(Box<GridCore>),
+}
+
+/// One simulated robot: its agent core (landmark or grid) and its data source.
 pub struct RobotAgent {
-    core: AgentCore,
+    mapper: Mapper,
     source: SimRobotSource,
 }
 
@@ -155,9 +175,42 @@ impl RobotAgent {
         filter: FilterKind,
         epoch: u64,
     ) -> anyhow::Result<Self> {
+        Self::with_particles(scenario, seed, robot_id, filter, epoch, None)
+    }
+
+    /// [`RobotAgent::new`] with `particles` for a particle filter (`None`: its default). A
+    /// `grid-rbpf` robot maps its lidar scans with [`DEFAULT_GRID_PARTICLES`] by default, its
+    /// filter seeded with `seed`, and needs a scenario with a lidar.
+    pub fn with_particles(
+        scenario: &Scenario,
+        seed: u64,
+        robot_id: &str,
+        filter: FilterKind,
+        epoch: u64,
+        particles: Option<usize>,
+    ) -> anyhow::Result<Self> {
         let source = SimRobotSource::new(scenario, seed, robot_id)?;
-        let params =
+        let mut params =
             params_for_scenario(source.simulation(), source.robot_index()).context("robot start pose")?;
+        if filter.is_grid() {
+            let robot_from_sensor = source.robot_from_sensor().with_context(|| {
+                format!(
+                    "filter grid-rbpf needs a lidar, and scenario {:?} has none",
+                    source.simulation().name()
+                )
+            })?;
+            let config = GridCoreConfig { robot_id: robot_id.to_owned(), epoch, ..GridCoreConfig::default() };
+            let slam = GridSlamConfig {
+                particles: particles.unwrap_or(DEFAULT_GRID_PARTICLES),
+                ..GridSlamConfig::default()
+            };
+            let rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let core = GridCore::new(config, slam, params.initial_pose, robot_from_sensor, rng)?;
+            return Ok(Self { mapper: Mapper::Grid(Box::new(core)), source });
+        }
+        if let Some(particles) = particles {
+            params.particles = particles;
+        }
         let estimator = build_estimator(filter, &params)?;
         let anonymous = matches!(source.simulation().sensor().config().mode, fleetmap_sim::IdMode::Anonymous);
         let config = AgentConfig {
@@ -166,17 +219,33 @@ impl RobotAgent {
             scope: if anonymous { proto::IdScope::Local } else { proto::IdScope::Global },
             ..AgentConfig::default()
         };
-        Ok(Self { core: AgentCore::new(config, estimator)?, source })
+        Ok(Self { mapper: Mapper::Landmarks(Box::new(AgentCore::new(config, estimator)?)), source })
     }
 
     /// Wraps an existing core and source.
     pub fn from_parts(core: AgentCore, source: SimRobotSource) -> Self {
-        Self { core, source }
+        Self { mapper: Mapper::Landmarks(Box::new(core)), source }
     }
 
-    /// The agent core.
-    pub fn core(&self) -> &AgentCore {
-        &self.core
+    /// Wraps an existing grid core and source.
+    pub fn from_grid_parts(core: GridCore, source: SimRobotSource) -> Self {
+        Self { mapper: Mapper::Grid(Box::new(core)), source }
+    }
+
+    /// The landmark agent core (`None` for a grid robot).
+    pub fn core(&self) -> Option<&AgentCore> {
+        match &self.mapper {
+            Mapper::Landmarks(core) => Some(core),
+            Mapper::Grid(_) => None,
+        }
+    }
+
+    /// The grid core (`None` for a landmark robot).
+    pub fn grid_core(&self) -> Option<&GridCore> {
+        match &self.mapper {
+            Mapper::Grid(core) => Some(core),
+            Mapper::Landmarks(_) => None,
+        }
     }
 
     /// The data source (simulator truth).
@@ -186,7 +255,73 @@ impl RobotAgent {
 
     /// The robot id.
     pub fn robot_id(&self) -> &str {
-        &self.core.config().robot_id
+        match &self.mapper {
+            Mapper::Landmarks(core) => &core.config().robot_id,
+            Mapper::Grid(core) => &core.config().robot_id,
+        }
+    }
+
+    /// Minimum time between two messages [s].
+    fn publish_period_s(&self) -> f64 {
+        match &self.mapper {
+            Mapper::Landmarks(core) => core.config().publish_period_s,
+            Mapper::Grid(core) => core.config().publish_period_s,
+        }
+    }
+
+    /// Feeds one simulated step to the core; returns the message due, if any.
+    fn step(&mut self, sample: &crate::source::RobotSample) -> anyhow::Result<Option<proto::Envelope>> {
+        match &mut self.mapper {
+            Mapper::Landmarks(core) => {
+                core.handle_control(sample.t_s, &sample.control, sample.dt_s)?;
+                if !sample.observations.is_empty() {
+                    core.handle_observations(sample.t_s, &sample.observations)?;
+                }
+                Ok(core.poll_outbound(sample.t_s))
+            }
+            Mapper::Grid(core) => {
+                match &sample.lidar {
+                    Some(scan) => {
+                        let scan = grid_scan(scan, self.source.lidar_range_margin_m());
+                        core.handle_scan(sample.t_s, &sample.odometry_delta, &scan)?;
+                    }
+                    None => core.handle_odometry(sample.t_s, &sample.odometry_delta)?,
+                }
+                Ok(core.poll_outbound(sample.t_s))
+            }
+        }
+    }
+
+    /// A message now, regardless of the publish period (the final flush and the heartbeat).
+    fn build_message(&mut self, now_s: f64) -> proto::Envelope {
+        match &mut self.mapper {
+            Mapper::Landmarks(core) => core.build_message(now_s),
+            Mapper::Grid(core) => core.build_message(now_s),
+        }
+    }
+
+    /// Messages after which the whole final map has been sent once more.
+    fn flush_message_count(&self) -> usize {
+        match &self.mapper {
+            Mapper::Landmarks(core) => flush_message_count(core),
+            Mapper::Grid(core) => core.flush_message_count(),
+        }
+    }
+
+    /// Landmarks in the map (0 for a grid robot).
+    fn landmark_count(&self) -> usize {
+        match &self.mapper {
+            Mapper::Landmarks(core) => core.estimator().landmark_count(),
+            Mapper::Grid(_) => 0,
+        }
+    }
+
+    /// Tiles in the map (0 for a landmark robot).
+    fn tile_count(&self) -> usize {
+        match &self.mapper {
+            Mapper::Grid(core) => core.map().tile_count(),
+            Mapper::Landmarks(_) => 0,
+        }
     }
 }
 
@@ -228,17 +363,20 @@ pub struct DriveReport {
     pub bytes_total: u64,
     /// Landmarks in the robot's final map.
     pub landmarks: usize,
+    /// Occupancy-grid tiles in the robot's final map (grid robots).
+    pub tiles: usize,
     /// Wall-clock time \[s\].
     pub wall_s: f64,
 }
 
 /// Runs `agent` through the rest of its scenario, sending its messages through `link`.
 ///
-/// Each step is `handle_control` then `handle_observations`, then `poll_outbound`; the loop
+/// Each step is `handle_control` then `handle_observations` (landmark robots) or
+/// `handle_odometry` / `handle_scan` (grid robots), then `poll_outbound`; the loop
 /// sleeps to keep `speed`, and yields every step it is behind (always at speed 0), so other
 /// tasks keep running.
 /// With [`DriveOptions::final_flush`], the final map is then sent in full: enough messages
-/// for the round-robin share to pass over every landmark once after the last change.
+/// for the round-robin share to pass over every landmark (or tile) once after the last change.
 pub async fn drive(
     agent: &mut RobotAgent,
     link: &Link,
@@ -258,12 +396,7 @@ pub async fn drive(
             // yield until tokio's cooperative budget runs out, ~128 steps later).
             tokio::task::yield_now().await;
         }
-        let core = &mut agent.core;
-        core.handle_control(sample.t_s, &sample.control, sample.dt_s)?;
-        if !sample.observations.is_empty() {
-            core.handle_observations(sample.t_s, &sample.observations)?;
-        }
-        if let Some(envelope) = core.poll_outbound(sample.t_s) {
+        if let Some(envelope) = agent.step(&sample)? {
             send(link, &envelope, &mut report)?;
         }
         report.steps += 1;
@@ -273,7 +406,8 @@ pub async fn drive(
             tracing::info!(
                 robot = %report.robot_id,
                 t_s = sample.t_s,
-                landmarks = core.estimator().landmark_count(),
+                landmarks = agent.landmark_count(),
+                tiles = agent.tile_count(),
                 messages = report.messages,
                 dropped = report.dropped,
                 "progress"
@@ -281,14 +415,15 @@ pub async fn drive(
         }
     }
     if options.final_flush {
-        for _ in 0..flush_message_count(&agent.core) {
-            let envelope = agent.core.build_message(report.t_s);
+        for _ in 0..agent.flush_message_count() {
+            let envelope = agent.build_message(report.t_s);
             send(link, &envelope, &mut report)?;
             // Let the publisher task drain the queue between messages.
             tokio::task::yield_now().await;
         }
     }
-    report.landmarks = agent.core.estimator().landmark_count();
+    report.landmarks = agent.landmark_count();
+    report.tiles = agent.tile_count();
     report.wall_s = started.elapsed().as_secs_f64();
     Ok(report)
 }
@@ -296,14 +431,14 @@ pub async fn drive(
 /// Re-sends the final map forever: one message per publish period (each with the
 /// round-robin share), so a server that comes up or restarts later still gets it.
 pub async fn heartbeat(agent: &mut RobotAgent, link: &Link) -> anyhow::Result<()> {
-    let period = Duration::from_secs_f64(agent.core.config().publish_period_s.max(0.05));
+    let period = Duration::from_secs_f64(agent.publish_period_s().max(0.05));
     let mut report = DriveReport::default();
     let mut t_s = agent.source.simulation().t_s();
     let mut ticker = tokio::time::interval(period);
     loop {
         ticker.tick().await;
         t_s += period.as_secs_f64();
-        let envelope = agent.core.build_message(t_s);
+        let envelope = agent.build_message(t_s);
         send(link, &envelope, &mut report)?;
     }
 }
@@ -321,7 +456,7 @@ fn send(link: &Link, envelope: &proto::Envelope, report: &mut DriveReport) -> an
     report.bytes_total += bytes.len() as u64;
     report.messages += 1;
     report.last_seq = Some(envelope.seq);
-    if !link.try_send(bytes) {
+    if !link.try_send_kind(proto::keys::TopicKind::of_body(&envelope.body), bytes) {
         report.dropped += 1;
     }
     Ok(())
@@ -340,7 +475,7 @@ pub struct LinkSummary {
 
 /// A bounded outbound queue drained by a zenoh publisher task. See the [module docs](self).
 pub struct Link {
-    tx: mpsc::Sender<Vec<u8>>,
+    tx: mpsc::Sender<(proto::keys::TopicKind, Vec<u8>)>,
     task: JoinHandle<anyhow::Result<LinkSummary>>,
     connected: Arc<AtomicBool>,
     published: Arc<AtomicU64>,
@@ -350,29 +485,40 @@ impl Link {
     /// Default queue capacity \[messages\].
     pub const DEFAULT_CAPACITY: usize = 256;
 
-    /// Spawns the publisher task: it awaits `session`, declares the publisher on robot
-    /// `robot_id`'s landmarks topic of `fleet`, publishes every queued message and closes the
-    /// session when the link is finished.
+    /// Spawns the publisher task: it awaits `session`, declares a publisher on each of robot
+    /// `robot_id`'s topics of `fleet` (landmarks, grid), publishes every queued message on its
+    /// kind's topic and closes the session when the link is finished.
     pub fn spawn<F>(session: F, fleet: &str, robot_id: &str, capacity: usize) -> Self
     where
         F: Future<Output = anyhow::Result<zenoh::Session>> + Send + 'static,
     {
-        let (tx, mut rx) = mpsc::channel::<Vec<u8>>(capacity.max(1));
-        let key = proto::keys::robot_topic(fleet, robot_id, proto::keys::TopicKind::Landmarks);
+        let (tx, mut rx) = mpsc::channel::<(proto::keys::TopicKind, Vec<u8>)>(capacity.max(1));
+        let keys: Vec<(proto::keys::TopicKind, String)> = proto::keys::TopicKind::ALL
+            .iter()
+            .map(|&kind| (kind, proto::keys::robot_topic(fleet, robot_id, kind)))
+            .collect();
         let connected = Arc::new(AtomicBool::new(false));
         let published = Arc::new(AtomicU64::new(0));
         let (connected2, published2) = (connected.clone(), published.clone());
         let task = tokio::spawn(async move {
             let session = session.await?;
-            let publisher = session
-                .declare_publisher(key.clone())
-                .congestion_control(zenoh::qos::CongestionControl::Drop)
-                .await
-                .map_err(|e| anyhow::anyhow!("declaring the publisher on {key}: {e}"))?;
+            let mut publishers = Vec::with_capacity(keys.len());
+            for (kind, key) in &keys {
+                let publisher = session
+                    .declare_publisher(key.clone())
+                    .congestion_control(zenoh::qos::CongestionControl::Drop)
+                    .await
+                    .map_err(|e| anyhow::anyhow!("declaring the publisher on {key}: {e}"))?;
+                publishers.push((*kind, key.clone(), publisher));
+            }
             connected2.store(true, Ordering::Relaxed);
-            tracing::info!(%key, "zenoh session open, publishing");
+            tracing::info!(keys = ?keys.iter().map(|(_, k)| k).collect::<Vec<_>>(), "zenoh session open, publishing");
             let mut summary = LinkSummary { connected: true, ..LinkSummary::default() };
-            while let Some(bytes) = rx.recv().await {
+            while let Some((kind, bytes)) = rx.recv().await {
+                let Some((_, key, publisher)) = publishers.iter().find(|(k, ..)| *k == kind) else {
+                    summary.failed += 1;
+                    continue;
+                };
                 match publisher.put(bytes).await {
                     Ok(()) => {
                         summary.published += 1;
@@ -388,7 +534,7 @@ impl Link {
             }
             // Queue closed and drained: give the transport a moment to flush, then close.
             tokio::time::sleep(Duration::from_millis(100)).await;
-            drop(publisher);
+            drop(publishers);
             if let Err(e) = session.close().await {
                 tracing::warn!("closing the zenoh session: {e}");
             }
@@ -397,9 +543,15 @@ impl Link {
         Self { tx, task, connected, published }
     }
 
-    /// Queues one encoded message; `false` (message dropped) if the queue is full.
+    /// Queues one encoded landmark message; `false` (message dropped) if the queue is full.
     pub fn try_send(&self, bytes: Vec<u8>) -> bool {
-        self.tx.try_send(bytes).is_ok()
+        self.try_send_kind(proto::keys::TopicKind::Landmarks, bytes)
+    }
+
+    /// Queues one encoded message for the topic of `kind` (the kind of its body); `false`
+    /// (message dropped) if the queue is full.
+    pub fn try_send_kind(&self, kind: proto::keys::TopicKind, bytes: Vec<u8>) -> bool {
+        self.tx.try_send((kind, bytes)).is_ok()
     }
 
     /// Whether the session is open and the publisher declared.
@@ -449,17 +601,48 @@ mod tests {
         let mut agent = RobotAgent::new(&scenario, 1, "r1", FilterKind::Ekf, 1).unwrap();
         for _ in 0..300 {
             let sample = agent.source.next_sample().unwrap();
-            agent.core.handle_control(sample.t_s, &sample.control, sample.dt_s).unwrap();
-            agent.core.handle_observations(sample.t_s, &sample.observations).unwrap();
+            agent.step(&sample).unwrap();
         }
-        let count = agent.core.estimator().landmark_count();
+        let count = agent.landmark_count();
         assert!(count > 5);
         let mut seen = std::collections::BTreeSet::new();
-        for _ in 0..flush_message_count(&agent.core) {
-            let envelope = agent.core.build_message(30.0);
+        for _ in 0..agent.flush_message_count() {
+            let envelope = agent.build_message(30.0);
             let info = envelope.body.as_landmark_info().expect("a landmark message");
             seen.extend(info.entries.iter().map(|e| e.landmark));
         }
         assert_eq!(seen.len(), count);
+    }
+
+    #[test]
+    fn a_grid_robot_maps_its_lidar_and_the_flush_covers_every_tile() {
+        let scenario = fleetmap_sim::scenarios::load("office").unwrap();
+        let mut agent =
+            RobotAgent::with_particles(&scenario, 1, "r2", FilterKind::GridRbpf, 1, Some(2)).unwrap();
+        assert!(agent.core().is_none());
+        let mut messages = 0;
+        for _ in 0..60 {
+            let sample = agent.source.next_sample().unwrap();
+            if let Some(envelope) = agent.step(&sample).unwrap() {
+                assert_eq!(proto::keys::TopicKind::of_body(&envelope.body), proto::keys::TopicKind::Grid);
+                messages += 1;
+            }
+        }
+        assert!(messages > 0);
+        let tiles = agent.tile_count();
+        assert!(tiles > 4, "{tiles} tiles");
+        let mut seen = std::collections::BTreeSet::new();
+        for _ in 0..agent.flush_message_count() {
+            let envelope = agent.build_message(10.0);
+            assert!(proto::encode(&envelope).unwrap().len() <= proto::MAX_MESSAGE_BYTES);
+            let grid = envelope.body.as_grid_tiles().expect("a grid message");
+            seen.extend(grid.tiles.iter().map(|t| (t.tile_x, t.tile_y)));
+        }
+        assert!(seen.len() >= tiles, "{} of {tiles} tiles", seen.len());
+
+        // A scenario without a lidar cannot run the grid filter.
+        let no_lidar = fleetmap_sim::scenarios::load("single_20").unwrap();
+        let error = RobotAgent::new(&no_lidar, 1, "r1", FilterKind::GridRbpf, 1).err().unwrap();
+        assert!(format!("{error:#}").contains("lidar"), "{error:#}");
     }
 }

@@ -2,10 +2,16 @@
 //!
 //! For now the only source is the simulator ([`SimRobotSource`]): one robot of a scenario,
 //! with its ground truth. Dataset replay and live sensors come later behind the same shape.
+//!
+//! Besides the controls and landmark detections, a sample carries the step's lidar scan (if
+//! the scenario has a lidar and it fired) and the odometry increment of the step for the grid
+//! filter: the measured control held for `dt_s`, integrated exactly along its arc
+//! ([`VelocityMotionModel::predict`] from the identity).
 
 use anyhow::Context;
-use fleetmap_sim::{DetectionTruth, Scenario, Simulation};
-use fleetmap_slam::{Observation, Pose2, VelocityControl};
+use fleetmap_sim::{DetectionTruth, LidarScan, Scenario, Simulation};
+use fleetmap_slam::grid::Scan;
+use fleetmap_slam::{Observation, Pose2, VelocityControl, VelocityMotionModel};
 use std::path::Path;
 
 /// Loads a scenario from a TOML file, or a shipped scenario by name (`fleet_4_200`).
@@ -44,6 +50,24 @@ pub struct RobotSample {
     pub truth: Vec<DetectionTruth>,
     /// True pose at the end of the step, `world_from_robot`.
     pub true_pose: Pose2,
+    /// Odometry increment of the step, `previous_from_current` (from the measured control).
+    pub odometry_delta: Pose2,
+    /// The lidar scan at the end of the step, if the lidar fired.
+    pub lidar: Option<LidarScan>,
+}
+
+/// A simulated lidar scan as the grid filter's [`Scan`]: the simulator marks "no return" as
+/// `+∞`, which the grid reads as no return since it is `≥ range_max_m`; `range_max_m` is the
+/// lidar's range plus `range_margin_m` (noisy returns of walls near the maximum range may
+/// exceed it by a few σ and are still hits).
+pub fn grid_scan(scan: &LidarScan, range_margin_m: f64) -> Scan {
+    Scan {
+        angle_min_rad: scan.angle_min_rad,
+        angle_increment_rad: scan.angle_increment_rad,
+        range_min_m: 0.0,
+        range_max_m: f64::from(scan.max_range_m) + range_margin_m.max(0.0),
+        ranges_m: scan.ranges_m.clone(),
+    }
 }
 
 /// One robot of a simulated scenario.
@@ -72,6 +96,16 @@ impl SimRobotSource {
         self.robot_index
     }
 
+    /// The lidar's mount, `robot_from_sensor`, if the scenario has a lidar.
+    pub fn robot_from_sensor(&self) -> Option<Pose2> {
+        self.sim.lidar().map(|l| l.robot_from_sensor())
+    }
+
+    /// Scan range margin for [`grid_scan`]: 5 σ of the lidar's range noise [m].
+    pub fn lidar_range_margin_m(&self) -> f64 {
+        self.sim.lidar().map_or(0.0, |l| 5.0 * l.config().range_std_m)
+    }
+
     /// Total steps the scenario runs.
     pub fn total_steps(&self) -> u64 {
         self.sim.total_steps()
@@ -89,6 +123,12 @@ impl SimRobotSource {
             observations: robot.observations,
             truth: robot.truth,
             true_pose: robot.true_pose,
+            odometry_delta: VelocityMotionModel::default().predict(
+                &Pose2::identity(),
+                &robot.measured_control,
+                robot.dt_s,
+            ),
+            lidar: robot.lidar,
         })
     }
 }

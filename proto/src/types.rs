@@ -61,6 +61,13 @@ pub struct Envelope {
     pub body: Body,
 }
 
+impl Envelope {
+    /// An envelope of the current [`WIRE_VERSION`].
+    pub fn new(robot_id: String, epoch: u64, seq: u64, stamp_s: f64, body: Body) -> Self {
+        Self { version: WIRE_VERSION, robot_id, epoch, seq, stamp_s, body }
+    }
+}
+
 /// Message payloads.
 #[derive(Debug, Clone, PartialEq, Encode, Decode)]
 pub enum Body {

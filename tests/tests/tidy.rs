@@ -96,8 +96,13 @@ fn only_proto_touches_the_wire_codec() {
 fn cores_do_not_await() {
     let mut violations = Vec::new();
     // The cores, and the sans-IO modules beside them.
-    for core in ["agent/src/core.rs", "server/src/core.rs", "server/src/grid.rs", "server/src/grid_render.rs"]
-    {
+    for core in [
+        "agent/src/core.rs",
+        "agent/src/grid_core.rs",
+        "server/src/core.rs",
+        "server/src/grid.rs",
+        "server/src/grid_render.rs",
+    ] {
         let path = workspace_root().join(core);
         let Ok(text) = std::fs::read_to_string(&path) else {
             violations.push(format!("{core} is missing"));

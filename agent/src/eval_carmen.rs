@@ -1,0 +1,276 @@
+//! `fleetmap-agent eval --dataset carmen --path FILE --filter grid-rbpf`: replay a CARMEN
+//! laser log through the same [`GridCore`] that runs online and score the best particle's
+//! trajectory against the log's corrected poses.
+//!
+//! # Replay
+//! The loader ([`crate::datasets::carmen`]) gives the scans in line order with their laser
+//! poses, which in GMapping's corrected logs are the corrected trajectory. The SLAM input is
+//! [`noisy_odometry`] between consecutive laser poses, with [`DEFAULT_ODOMETRY_ALPHA`] and
+//! the run's `--seed` (the same stream `bench/mrpt_rbpf` feeds MRPT), so
+//! `robot_from_sensor` is the identity and the estimated poses are laser poses. The filter
+//! starts at the first corrected pose (known start), so the ATE needs no alignment.
+//!
+//! Scans are converted to [`Scan`]s with `range_max_m` at the loader's no-return band
+//! ([`LaserScan::max_range_m`] − [`NO_RETURN_MARGIN_M`]), `range_min_m` =
+//! [`MIN_RANGE_M`], and the inverse sensor model uses readings up to [`USABLE_RANGE_M`] (the
+//! `maxDistanceInsertion` of the MRPT baseline in `bench/mrpt_rbpf`), clearing along longer
+//! beams and no-returns to that range.
+//!
+//! The core's clock is the scan time since the first scan when the log's timestamps are
+//! usable ([`CarmenLog::timestamps_usable`]), else the scan index × [`NOMINAL_SCAN_PERIOD_S`].
+//!
+//! # Metrics
+//! - ATE RMSE: after every scan, the best particle's current pose (the online estimate, as
+//!   published) against that scan's corrected pose; no alignment.
+//! - Dead reckoning: the same noisy increments chained from the same start, same ATE.
+//! - Speed: wall time of the replay, scans/s, and the mean and p99 wall time of the
+//!   *processed* updates (scans skipped for too little motion cost almost nothing).
+//! - Publisher: every message [`GridCore::poll_outbound`] produced, encoded; count, largest
+//!   and total bytes, and the tiles of the final map.
+
+use crate::datasets::carmen::{
+    CarmenLog, DEFAULT_ODOMETRY_ALPHA, LaserScan, NO_RETURN_MARGIN_M, OdometryNoise, dead_reckon,
+    noisy_odometry,
+};
+use crate::eval_dataset::{DatasetEvalArgs, DatasetEvalReport, DatasetKind, DroppedCounts};
+use crate::grid_core::{GridCore, GridCoreConfig};
+use crate::progress::Progress;
+use crate::report::{AteSample, GrayImage, PlotData};
+use anyhow::Context;
+use fleetmap_proto as proto;
+use fleetmap_slam::grid::{InverseSensorModel, Scan};
+use fleetmap_slam::gridslam::{GridSlamConfig, UpdateOutcome};
+use fleetmap_slam::metrics::Rmse;
+use fleetmap_slam::{OdometryMotionModel, Pose2};
+use rand::SeedableRng;
+use std::time::Instant;
+
+/// Readings below this are invalid [m] (a SICK reports nothing this close).
+pub const MIN_RANGE_M: f64 = 0.02;
+
+/// Readings beyond this are integrated as free space up to it, not as hits [m].
+pub const USABLE_RANGE_M: f64 = 30.0;
+
+/// Scan period assumed when the log's timestamps are unusable [s].
+pub const NOMINAL_SCAN_PERIOD_S: f64 = 0.2;
+
+/// Grid-filter statistics of a dataset run (the `grid` object of the JSON report).
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct GridEvalStats {
+    /// Scans the filter processed (the rest were skipped for too little motion).
+    pub processed_updates: u64,
+    /// Mean wall time of a processed update [ms].
+    pub ms_per_update_mean: f64,
+    /// 99th percentile of the wall time of a processed update [ms].
+    pub ms_per_update_p99: f64,
+    /// Largest wall time of a processed update [ms].
+    pub ms_per_update_max: f64,
+    /// Scans per wall-clock second of the replay (skipped ones included).
+    pub scans_per_s: f64,
+    /// Tiles in the best particle's final map.
+    pub tiles: usize,
+    /// Times the best particle's lineage changed (every tile was queued again).
+    pub best_epoch_changes: u64,
+    /// Resamplings.
+    pub resamplings: u64,
+    /// Encoded bytes of all publisher messages.
+    pub message_bytes_total: u64,
+    /// Tile entries in all publisher messages.
+    pub tiles_sent: u64,
+}
+
+/// A CARMEN scan as the grid filter's [`Scan`] (see the module docs).
+pub fn carmen_scan(scan: &LaserScan) -> Scan {
+    Scan {
+        angle_min_rad: scan.angle_min_rad,
+        angle_increment_rad: scan.angle_increment_rad,
+        range_min_m: MIN_RANGE_M,
+        range_max_m: f64::from(scan.max_range_m - NO_RETURN_MARGIN_M),
+        ranges_m: scan.ranges_m.clone(),
+    }
+}
+
+/// The `p`-quantile (0..=1) of `values` by the nearest-rank method; 0 when empty.
+fn quantile(values: &[f64], p: f64) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    let rank = (p * sorted.len() as f64).ceil() as usize;
+    sorted[rank.clamp(1, sorted.len()) - 1]
+}
+
+/// Runs the CARMEN evaluation of `args` (a `--filter grid-rbpf` run).
+pub fn evaluate_carmen(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalReport> {
+    if !args.filter.is_grid() {
+        anyhow::bail!(
+            "filter {} needs landmarks, but CARMEN logs hold laser scans; use --filter grid-rbpf",
+            args.filter.as_str()
+        );
+    }
+    if args.particles == 0 {
+        anyhow::bail!("--particles must be at least 1");
+    }
+    let load_started = Instant::now();
+    let log = CarmenLog::load(&args.path)
+        .with_context(|| format!("loading the CARMEN log {}", args.path.display()))?;
+    let first = log.scans.first().with_context(|| format!("{}: no laser scans", args.path.display()))?;
+    let noise = OdometryNoise { alpha: DEFAULT_ODOMETRY_ALPHA };
+    let increments = noisy_odometry(&log.scans, &noise, args.seed)?;
+    let load_s = load_started.elapsed().as_secs_f64();
+
+    let start = first.world_from_laser;
+    let t0_s = first.t_s;
+    let times_usable = log.timestamps_usable();
+    let time_of = |index: usize, scan: &LaserScan| {
+        if times_usable { scan.t_s - t0_s } else { index as f64 * NOMINAL_SCAN_PERIOD_S }
+    };
+    let slam_config = GridSlamConfig {
+        particles: args.particles,
+        sensor_model: InverseSensorModel {
+            usable_range_m: Some(USABLE_RANGE_M),
+            ..InverseSensorModel::default()
+        },
+        ..GridSlamConfig::default()
+    };
+    let config = GridCoreConfig { robot_id: "r1".into(), ..GridCoreConfig::default() };
+    let mut core = GridCore::new(
+        config.clone(),
+        slam_config,
+        start,
+        Pose2::identity(),
+        rand_chacha::ChaCha8Rng::seed_from_u64(args.seed),
+    )?;
+    let dead_reckoning = dead_reckon(start, &increments);
+    // `predict` does not use the model's noise parameters.
+    let odometry = OdometryMotionModel::default();
+
+    let progress = Progress::new(log.scans.len() as u64, args.json, "scans");
+    let started = Instant::now();
+    let (mut ate, mut dead_reckoning_ate) = (Rmse::default(), Rmse::default());
+    let mut plot = PlotData {
+        reference_label: "corrected poses".into(),
+        reference_as_points: false,
+        ..PlotData::default()
+    };
+    let mut update_ms = Vec::new();
+    let mut grid = GridEvalStats::default();
+    let (mut messages, mut max_message_bytes) = (0u64, 0usize);
+    let (mut scans, mut events_after_end, mut duration_s) = (0u64, 0u64, 0.0);
+    let mut last_epoch = core.slam().best_epoch();
+    for (index, scan) in log.scans.iter().enumerate() {
+        let now_s = time_of(index, scan);
+        if args.max_seconds.is_some_and(|limit| now_s > limit) {
+            events_after_end = (log.scans.len() - index) as u64;
+            break;
+        }
+        let delta = match index.checked_sub(1) {
+            Some(k) => odometry.predict(&Pose2::identity(), &increments[k]),
+            None => Pose2::identity(),
+        };
+        let update_started = Instant::now();
+        let outcome = core
+            .handle_scan(now_s, &delta, &carmen_scan(scan))
+            .with_context(|| format!("grid update with the scan of line {}", scan.line))?;
+        if let UpdateOutcome::Processed(processed) = outcome {
+            update_ms.push(update_started.elapsed().as_secs_f64() * 1e3);
+            grid.resamplings += u64::from(processed.resampled);
+            if processed.best_epoch != last_epoch {
+                grid.best_epoch_changes += 1;
+                last_epoch = processed.best_epoch;
+            }
+        }
+        if let Some(envelope) = core.poll_outbound(now_s) {
+            let bytes = proto::encode(&envelope).context("encoding a grid message")?;
+            max_message_bytes = max_message_bytes.max(bytes.len());
+            grid.message_bytes_total += bytes.len() as u64;
+            grid.tiles_sent += envelope.body.as_grid_tiles().map_or(0, |g| g.tiles.len() as u64);
+            messages += 1;
+        }
+        let estimate = core.pose();
+        let reference = scan.world_from_laser;
+        let reckoned = dead_reckoning[index];
+        ate.add((estimate.translation() - reference.translation()).norm());
+        dead_reckoning_ate.add((reckoned.translation() - reference.translation()).norm());
+        let (e, r, d) = (xy(&estimate), xy(&reference), xy(&reckoned));
+        plot.estimate.push(e);
+        plot.reference.push(r);
+        plot.dead_reckoning.push(d);
+        plot.ate_samples.push(AteSample { t_s: now_s, estimate_m: e, reference_m: r });
+        scans += 1;
+        duration_s = now_s;
+        progress.tick(index as u64 + 1);
+    }
+    progress.finish();
+    let wall_s = started.elapsed().as_secs_f64();
+
+    grid.processed_updates = update_ms.len() as u64;
+    grid.ms_per_update_mean = update_ms.iter().sum::<f64>() / update_ms.len().max(1) as f64;
+    grid.ms_per_update_p99 = quantile(&update_ms, 0.99);
+    grid.ms_per_update_max = update_ms.iter().copied().fold(0.0, f64::max);
+    grid.scans_per_s = scans as f64 / wall_s.max(1e-9);
+    grid.tiles = core.map().tile_count();
+    plot.title = format!(
+        "CARMEN {}, grid-rbpf {} particles: ATE {} m (dead reckoning {} m)",
+        log.name(),
+        args.particles,
+        fmt_opt(ate.value(), 3),
+        fmt_opt(dead_reckoning_ate.value(), 2)
+    );
+
+    Ok(DatasetEvalReport {
+        dataset: DatasetKind::Carmen.as_str(),
+        name: log.name(),
+        robot: config.robot_id,
+        filter: args.filter.as_str(),
+        particles: Some(args.particles),
+        seed: Some(args.seed),
+        duration_s,
+        steps: scans,
+        controls: scans.saturating_sub(1),
+        scans,
+        observations: 0,
+        landmarks: 0,
+        landmarks_true: None,
+        ate_rmse_m: ate.value(),
+        dead_reckoning_ate_rmse_m: dead_reckoning_ate.value(),
+        ate_alignment: "none",
+        ate_samples: ate.count(),
+        landmark_rmse_m: None,
+        landmark_alignment: "none",
+        nees_mean: None,
+        messages,
+        max_message_bytes,
+        dropped: DroppedCounts { events_after_end, ..DroppedCounts::default() },
+        load_s,
+        wall_s,
+        steps_per_s: scans as f64 / wall_s.max(1e-9),
+        grid: Some(grid),
+        plot,
+        map_image: Some(GrayImage::of_grid(core.map())),
+    })
+}
+
+fn xy(pose: &Pose2) -> [f64; 2] {
+    [pose.x, pose.y]
+}
+
+fn fmt_opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or("n/a".to_string(), |v| format!("{v:.digits$}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_by_nearest_rank() {
+        let values: Vec<f64> = (1..=100).map(f64::from).collect();
+        assert_eq!(quantile(&values, 0.99), 99.0);
+        assert_eq!(quantile(&values, 1.0), 100.0);
+        assert_eq!(quantile(&values, 0.0), 1.0);
+        assert_eq!(quantile(&[], 0.5), 0.0);
+        assert_eq!(quantile(&[3.0], 0.99), 3.0);
+    }
+}

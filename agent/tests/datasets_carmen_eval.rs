@@ -1,0 +1,91 @@
+//! The CARMEN grid-RBPF evaluation on the committed fixture (the first 180 scans of the
+//! corrected Intel Research Lab log): it runs, its ATE beats dead reckoning by a wide margin,
+//! `--report` writes `map.png` with free and occupied pixels, and bad input gives clear errors.
+
+use fleetmap_agent::FilterKind;
+use fleetmap_agent::eval_dataset::{DatasetEvalArgs, DatasetKind, evaluate_dataset};
+use fleetmap_agent::report::write_report;
+use std::path::{Path, PathBuf};
+
+fn fixture() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/carmen/intel-excerpt.log")
+}
+
+fn args(path: PathBuf) -> DatasetEvalArgs {
+    DatasetEvalArgs {
+        filter: FilterKind::GridRbpf,
+        particles: 10,
+        seed: 1,
+        json: true,
+        ..DatasetEvalArgs::new(DatasetKind::Carmen, path)
+    }
+}
+
+/// ATE bound as a fraction of the same run's dead-reckoning ATE.
+///
+/// Derivation (release build, this fixture, 10 particles): seeds 1, 2, 3 gave ATE 0.99, 0.38,
+/// 0.67 m against dead reckoning 4.38, 13.67, 7.22 m, i.e. ratios 0.23, 0.03, 0.09 (30
+/// particles, seed 1: 0.71 m, ratio 0.16). The worst of them has 2× headroom under 0.5, and a
+/// filter that follows its odometry (lost scan matching) scores ≈ 1.
+const ATE_OVER_DEAD_RECKONING_MAX: f64 = 0.5;
+
+#[test]
+fn grid_rbpf_on_the_intel_excerpt_beats_dead_reckoning_and_writes_the_map() {
+    let report = evaluate_dataset(&args(fixture())).unwrap();
+    assert_eq!(report.dataset, "carmen");
+    assert_eq!(report.filter, "grid-rbpf");
+    assert_eq!(report.name, "intel-excerpt");
+    assert_eq!((report.scans, report.ate_samples), (180, 180));
+    assert_eq!(report.ate_alignment, "none");
+    let ate = report.ate_rmse_m.unwrap();
+    let dead_reckoning = report.dead_reckoning_ate_rmse_m.unwrap();
+    assert!(
+        ate <= ATE_OVER_DEAD_RECKONING_MAX * dead_reckoning,
+        "ATE {ate:.3} m vs dead reckoning {dead_reckoning:.3} m"
+    );
+    let grid = report.grid.as_ref().expect("grid statistics");
+    assert!(grid.processed_updates > 100 && grid.processed_updates <= 180, "{grid:?}");
+    assert!(grid.ms_per_update_p99 >= grid.ms_per_update_mean && grid.ms_per_update_mean > 0.0);
+    assert!(grid.tiles > 50, "{grid:?}");
+    assert!(report.messages > 0 && report.max_message_bytes <= fleetmap_proto::MAX_MESSAGE_BYTES);
+    let json = serde_json::to_value(&report).unwrap();
+    assert!(json["grid"]["ms_per_update_p99"].as_f64().is_some(), "{json}");
+
+    let dir = tempfile::tempdir().unwrap();
+    write_report(dir.path(), &report).unwrap();
+    for file in ["metrics.json", "ate.csv", "trajectory.png", "map.png"] {
+        let len = std::fs::metadata(dir.path().join(file)).map(|m| m.len()).unwrap_or(0);
+        assert!(len > 0, "{file} missing or empty");
+    }
+    let csv = std::fs::read_to_string(dir.path().join("ate.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 180);
+    let png = std::fs::read(dir.path().join("map.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    // The image in the report: occupied (dark), free (light) and unknown (mid-gray) pixels.
+    let image = report.map_image.as_ref().unwrap();
+    assert_eq!(image.pixels.len(), (image.width * image.height) as usize);
+    assert!(image.pixels.iter().any(|&p| p < 64), "no occupied pixel");
+    assert!(image.pixels.iter().any(|&p| p > 192), "no free pixel");
+    assert!(image.pixels.contains(&127), "no unknown pixel");
+}
+
+#[test]
+fn bad_paths_and_filters_are_clear_errors() {
+    let missing = evaluate_dataset(&args(PathBuf::from("/nonexistent/intel.log"))).unwrap_err();
+    let message = format!("{missing:#}");
+    assert!(message.contains("/nonexistent/intel.log"), "{message}");
+
+    let landmark_filter = DatasetEvalArgs { filter: FilterKind::Ekf, ..args(fixture()) };
+    let message = format!("{:#}", evaluate_dataset(&landmark_filter).unwrap_err());
+    assert!(message.contains("grid-rbpf"), "{message}");
+
+    let grid_on_landmarks = DatasetEvalArgs {
+        dataset: DatasetKind::Victoria,
+        ..args(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/victoria"))
+    };
+    let message = format!("{:#}", evaluate_dataset(&grid_on_landmarks).unwrap_err());
+    assert!(message.contains("--dataset carmen"), "{message}");
+
+    let no_particles = DatasetEvalArgs { particles: 0, ..args(fixture()) };
+    assert!(evaluate_dataset(&no_particles).is_err());
+}

@@ -1,0 +1,129 @@
+//! Live grid test: a real server and two `grid-rbpf` agents on the simulated `office` floor,
+//! each its own zenoh client session over loopback TCP, publishing `GridTiles` on their `grid`
+//! keys; the merged occupancy grid is then read back over real HTTP (`/api/v1/grid/meta`,
+//! `/api/v1/grid.png`).
+
+use std::time::{Duration, Instant};
+
+use fleetmap_agent::FilterKind;
+use fleetmap_agent::shell::{self, DriveOptions, Link, RobotAgent};
+use fleetmap_proto as proto;
+use fleetmap_server::http_client::HttpClient;
+use fleetmap_server::{Server, ServerConfig};
+
+/// A free TCP port on loopback: bind port 0, read the port, release it.
+fn free_port() -> u16 {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind 127.0.0.1:0");
+    listener.local_addr().unwrap().port()
+}
+
+/// Particles per robot: few, so that the test runs in seconds unoptimized; the map only has
+/// to be recognisable, not accurate.
+const PARTICLES: usize = 4;
+
+/// Simulated seconds: ~10 m of corridor per robot.
+const DURATION_S: f64 = 15.0;
+
+/// Pixel values of `server::grid_render` (`map_saver`'s): occupied and free.
+const OCCUPIED_PX: u8 = 0;
+const FREE_PX: u8 = 254;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_grid_agents_build_one_occupancy_grid_over_zenoh_and_http() {
+    let zenoh_port = free_port();
+    let config = ServerConfig {
+        zenoh: vec![format!("tcp/127.0.0.1:{zenoh_port}")],
+        http: "127.0.0.1:0".into(),
+        ..ServerConfig::default()
+    };
+    let server = Server::start(&config).await.unwrap();
+    let addr = server.http_addr();
+    let mut scenario = fleetmap_sim::scenarios::load("office").unwrap();
+    scenario.duration_s = DURATION_S;
+    scenario.validate().unwrap();
+
+    let robots = ["r1", "r2"];
+    let mut tasks = Vec::new();
+    for id in robots {
+        let mut agent = RobotAgent::with_particles(
+            &scenario,
+            scenario.seed,
+            id,
+            FilterKind::GridRbpf,
+            1,
+            Some(PARTICLES),
+        )
+        .unwrap();
+        let client = shell::client_config(&[format!("tcp/127.0.0.1:{zenoh_port}")]).unwrap();
+        let link =
+            Link::spawn(shell::open_client(client), proto::keys::DEFAULT_FLEET, id, Link::DEFAULT_CAPACITY);
+        tasks.push(tokio::spawn(async move {
+            // Connect first, so that no message is dropped for want of a session.
+            let deadline = Instant::now() + Duration::from_secs(10);
+            while !link.is_connected() {
+                assert!(Instant::now() < deadline, "{id} never connected");
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+            let options = DriveOptions { speed: 0.0, ..DriveOptions::default() };
+            let report = shell::drive(&mut agent, &link, &options).await.unwrap();
+            (report, link)
+        }));
+    }
+    let mut reports = Vec::new();
+    let mut links = Vec::new();
+    for task in tasks {
+        let (report, link) = task.await.unwrap();
+        assert_eq!(report.dropped, 0, "{report:?}");
+        assert!(report.tiles > 0 && report.messages > 0, "{report:?}");
+        assert!(report.max_message_bytes <= proto::MAX_MESSAGE_BYTES, "{report:?}");
+        reports.push(report);
+        links.push(link);
+    }
+
+    // The final flush sends every tile once more: the server ends up with all of each robot's.
+    let mut http = HttpClient::connect(addr).await.unwrap();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let meta = loop {
+        let response = http.get("/api/v1/grid/meta", &[]).await.unwrap();
+        assert_eq!(response.status, 200);
+        let meta = response.json().unwrap();
+        let complete = reports.iter().all(|report| {
+            meta["robots"].as_array().unwrap().iter().any(|r| {
+                r["id"] == report.robot_id.as_str() && r["tiles"].as_u64() == Some(report.tiles as u64)
+            })
+        });
+        if complete {
+            break meta;
+        }
+        assert!(Instant::now() < deadline, "the server never held every robot's tiles: {meta}; {reports:?}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert_eq!(meta["resolution_m"].as_f64(), Some(0.05), "{meta}");
+    assert!(meta["tiles"].as_u64().unwrap() > 0, "{meta}");
+    for robot in meta["robots"].as_array().unwrap() {
+        assert!(robot["tiles"].as_u64().unwrap() > 0, "{meta}");
+    }
+
+    let response = http.get("/api/v1/grid.png", &[]).await.unwrap();
+    assert_eq!(response.status, 200);
+    let decoder = png::Decoder::new(std::io::Cursor::new(response.body));
+    let mut reader = decoder.read_info().expect("a PNG header");
+    let mut pixels = vec![0; reader.output_buffer_size()];
+    let frame = reader.next_frame(&mut pixels).expect("decodable PNG data");
+    assert_eq!(frame.color_type, png::ColorType::Grayscale);
+    let size = meta["size_px"].as_array().unwrap();
+    assert_eq!(
+        [u64::from(frame.width), u64::from(frame.height)],
+        [size[0].as_u64().unwrap(), size[1].as_u64().unwrap()]
+    );
+    let pixels = &pixels[..frame.buffer_size()];
+    let occupied = pixels.iter().filter(|&&p| p == OCCUPIED_PX).count();
+    let free = pixels.iter().filter(|&&p| p == FREE_PX).count();
+    assert!(occupied > 100, "{occupied} occupied pixels");
+    assert!(free > occupied, "{free} free pixels, {occupied} occupied");
+
+    for link in links {
+        link.finish(Duration::from_secs(2)).await.unwrap();
+    }
+    server.shutdown().await.unwrap();
+}
