@@ -1,10 +1,12 @@
 //! Grid-RBPF cost per processed scan at the size the brief targets.
 //!
 //! - `gridslam_update/30x360`: one processed update of a 30-particle filter with the improved
-//!   proposal (per particle: `match_scan`, a likelihood field over the scan's footprint, 27
-//!   likelihood evaluations, one scan integration), 360-beam scans at 5 cm in the 10 m × 8 m
-//!   loop room, after mapping the first 8 poses of the loop. Each iteration starts from a clone
-//!   of the same filter (cheap: Arc tiles), so every sample does the same work.
+//!   proposal (per particle: a scan match in a window sized from the motion noise, whose
+//!   distance transform also serves the 27 likelihood evaluations, and one scan integration),
+//!   360-beam scans at 5 cm in the 10 m × 8 m loop room, after mapping the first 8 poses of the
+//!   loop. Each iteration starts from a clone of the same filter (cheap: Arc tiles), so every
+//!   sample does the same work. The state benchmarked has 30 distinct particles (printed), so
+//!   none of the sharing of plans between resampled copies applies here.
 //!
 //! - `mcl_update/1000`: one KLD-sampling MCL update (`fleetmap_slam::mcl`) from a tracked set
 //!   of 1000 particles (`min_particles = max_particles = 1000`, so the KLD bound does not cut
@@ -39,6 +41,18 @@ fn bench(c: &mut Criterion) {
     }
     let delta = path[7].between(&path[8]);
     let scan = raycast(&world, &path[8], &LIDAR, &mut rng);
+
+    // Resampled copies (same pose, same tiles) share one proposal plan: say how many there are.
+    let particles = slam.particles();
+    let distinct = (0..particles.len())
+        .filter(|&i| {
+            !(0..i).any(|j| {
+                particles[j].world_from_robot == particles[i].world_from_robot
+                    && particles[j].map.shares_storage_with(&particles[i].map)
+            })
+        })
+        .count();
+    eprintln!("gridslam_update: {distinct} distinct particle states of {}", particles.len());
 
     let mut group = c.benchmark_group("gridslam_update");
     group.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(4));

@@ -11,7 +11,7 @@
 //! [`LikelihoodField`] computes a region at once with a separable exact transform after
 //! Felzenszwalb and Huttenlocher ("Distance Transforms of Sampled Functions", Theory of
 //! Computing 8, 2012): one 1D pass over the columns, then one over the rows, in O(cells) for
-//! the small caps used here (see `squared_distance_transform`). It pays off when many queries
+//! the small caps used here (see `squared_distance_transform_int`). It pays off when many queries
 //! fall in one region (scan matching, or one field per map shared by many poses).
 //! [`NearestObstacleSearch`] scans the `(2k+1)²` cells around each query instead (k = max
 //! distance in cells), with no set-up: the better choice for a few hundred queries against a
@@ -34,7 +34,7 @@ pub trait ObstacleDistance {
 }
 
 /// `√(d² in cells²) · resolution`, in one place so that both methods round identically.
-fn distance_m(squared_cells: f64, resolution_m: f64) -> f32 {
+pub(crate) fn distance_m(squared_cells: f64, resolution_m: f64) -> f32 {
     (squared_cells.sqrt() * resolution_m) as f32
 }
 
@@ -175,10 +175,42 @@ pub(crate) fn squared_distances_in_cells(
     max_distance_m: f64,
     occupied_log_odds: f32,
 ) -> Result<(Raster<f32>, f64), GridError> {
+    let d = squared_distances_int(grid, region, max_distance_m, occupied_log_odds)?;
+    Ok((d.raster.map(|v| d.value(v)), d.cap_sq))
+}
+
+/// The squared distances of [`squared_distances_in_cells`] as computed: whole cells², with
+/// `unreached` standing for "at the cap".
+#[derive(Debug, Clone)]
+pub(crate) struct SquaredDistances {
+    /// Whole cells² below the cap, or `unreached`.
+    pub raster: Raster<i32>,
+    /// `⌊cap_sq⌋ + 1`.
+    pub unreached: i32,
+    /// The cap [cells²].
+    pub cap_sq: f64,
+}
+
+impl SquaredDistances {
+    /// The value [`squared_distances_in_cells`] stores for `v`: `min(v, cap_sq)` as f32.
+    #[inline]
+    pub fn value(&self, v: i32) -> f32 {
+        if v < self.unreached { v as f32 } else { self.cap_sq as f32 }
+    }
+}
+
+/// [`squared_distances_in_cells`] before the conversion to f32.
+pub(crate) fn squared_distances_int(
+    grid: &OccupancyGrid,
+    region: CellRect,
+    max_distance_m: f64,
+    occupied_log_odds: f32,
+) -> Result<SquaredDistances, GridError> {
     check_max_distance(max_distance_m, grid.resolution_m())?;
     let (cap_sq, radius) = cap(max_distance_m, grid.resolution_m());
     let occupied = grid.occupancy_raster(region.expanded(radius), occupied_log_odds)?;
-    Ok((squared_distance_transform(&occupied, cap_sq, radius as usize, region), cap_sq))
+    let (raster, unreached) = squared_distance_transform_int(&occupied, cap_sq, radius as usize, region);
+    Ok(SquaredDistances { raster, unreached, cap_sq })
 }
 
 /// Caps up to this many cells use the windowed row pass; larger ones the lower envelope.
@@ -201,17 +233,23 @@ const WINDOWED_MAX_RADIUS: usize = 16;
 /// integer arithmetic. Only the cells of `output` (inside the raster) are returned; obstacles
 /// beyond the raster are not seen. (In the envelope, values and sums stay below 2⁵³ since a side
 /// is at most 2²⁶ cells; its cross-multiplied comparisons use i128.)
-pub(crate) fn squared_distance_transform(
+///
+/// Returns whole cells² below the cap and `⌊cap_sq⌋ + 1` (also returned) at or beyond it;
+/// [`SquaredDistances::value`] turns them into the capped value.
+pub(crate) fn squared_distance_transform_int(
     occupied: &Raster<bool>,
     cap_sq: f64,
     radius: usize,
     output: CellRect,
-) -> Raster<f32> {
+) -> (Raster<i32>, i32) {
     let rect = occupied.rect();
     let (w, h) = (rect.width(), rect.height());
     debug_assert!(w * h <= MAX_RASTER_CELLS);
     debug_assert!(rect.contains(output.min) && rect.contains(output.max));
     debug_assert!((radius as f64).powi(2) <= cap_sq && cap_sq < (radius as f64 + 1.0).powi(2));
+    if radius <= WINDOWED_MAX_RADIUS {
+        return windowed_squared_distance_transform(occupied, cap_sq, radius, output);
+    }
     // cap_sq ≤ 10⁸ (check_max_distance), so every value below fits an i32 with room for the
     // `+ dx²` of the row pass; the envelope path widens to i64/i128.
     let unreached = cap_sq.floor() as i32 + 1;
@@ -244,44 +282,89 @@ pub(crate) fn squared_distance_transform(
         *v = if *v < far { *v * *v } else { unreached };
     }
 
-    if radius <= WINDOWED_MAX_RADIUS {
-        let mut row_in = vec![0i32; w];
-        for row in values.chunks_exact_mut(w) {
-            row_in.copy_from_slice(row);
-            for dx in 1..=radius.min(w.saturating_sub(1)) {
-                let step = (dx * dx) as i32;
-                // An obstacle dx to the left, then dx to the right.
-                for (out, &f) in row[dx..].iter_mut().zip(&row_in[..w - dx]) {
-                    *out = (*out).min(f + step);
-                }
-                for (out, &f) in row[..w - dx].iter_mut().zip(&row_in[dx..]) {
-                    *out = (*out).min(f + step);
-                }
-            }
+    let mut envelope = Envelope::with_capacity(w);
+    let mut wide_row = vec![0i64; w];
+    for row in values.chunks_exact_mut(w) {
+        for (d, &v) in wide_row.iter_mut().zip(row.iter()) {
+            *d = i64::from(v);
         }
-    } else {
-        let mut envelope = Envelope::with_capacity(w);
-        let mut wide_row = vec![0i64; w];
-        for row in values.chunks_exact_mut(w) {
-            for (d, &v) in wide_row.iter_mut().zip(row.iter()) {
-                *d = i64::from(v);
+        envelope.transform(&mut wide_row);
+        for (v, &d) in row.iter_mut().zip(&wide_row) {
+            // Clamped here already, so that the i32 cannot overflow.
+            *v = d.min(i64::from(unreached)) as i32;
+        }
+    }
+    let mut out = Raster::filled(output, 0i32).expect("inside the input raster");
+    let run = output.width();
+    for (y, out_row) in (output.min.y..=output.max.y).zip(out.values_mut().chunks_exact_mut(run)) {
+        let start = rect.index_of_unchecked(CellIndex::new(output.min.x, y));
+        out_row.copy_from_slice(&values[start..start + run]);
+    }
+    (out, unreached)
+}
+
+/// [`squared_distance_transform_int`] for a cap of at most [`WINDOWED_MAX_RADIUS`] cells, the same
+/// values computed in `i16` (every value is at most `(radius + 1)² + radius²` < 2¹⁰), which
+/// vectorizes twice as wide as `i32` and has a native minimum on every x86-64.
+fn windowed_squared_distance_transform(
+    occupied: &Raster<bool>,
+    cap_sq: f64,
+    radius: usize,
+    output: CellRect,
+) -> (Raster<i32>, i32) {
+    debug_assert!(radius <= WINDOWED_MAX_RADIUS);
+    let rect = occupied.rect();
+    let (w, h) = (rect.width(), rect.height());
+    let unreached = cap_sq.floor() as i16 + 1;
+    let far = radius as i16 + 1;
+    let occupied = occupied.values();
+
+    // Column distances capped at `far`, down then up, whole rows at a time.
+    let mut values = vec![0i16; w * h];
+    for y in 0..h {
+        let (done, rest) = values.split_at_mut(y * w);
+        let (row, mask) = (&mut rest[..w], &occupied[y * w..][..w]);
+        if y == 0 {
+            for (v, &o) in row.iter_mut().zip(mask) {
+                *v = if o { 0 } else { far };
             }
-            envelope.transform(&mut wide_row);
-            for (v, &d) in row.iter_mut().zip(&wide_row) {
-                // Clamped here already, so that the i32 cannot overflow.
-                *v = d.min(i64::from(unreached)) as i32;
+        } else {
+            for ((v, &o), &a) in row.iter_mut().zip(mask).zip(&done[(y - 1) * w..]) {
+                *v = if o { 0 } else { (a + 1).min(far) };
             }
         }
     }
-    let mut out = Raster::filled(output, 0.0f32).expect("inside the input raster");
+    for y in (0..h.saturating_sub(1)).rev() {
+        let (head, tail) = values.split_at_mut((y + 1) * w);
+        for (v, &b) in head[y * w..].iter_mut().zip(&tail[..w]) {
+            *v = (*v).min(b + 1);
+        }
+    }
+    for v in &mut values {
+        *v = if *v < far { *v * *v } else { unreached };
+    }
+    let mut row_in = vec![0i16; w];
+    for row in values.chunks_exact_mut(w) {
+        row_in.copy_from_slice(row);
+        for dx in 1..=radius.min(w.saturating_sub(1)) {
+            let step = (dx * dx) as i16;
+            for (out, &f) in row[dx..].iter_mut().zip(&row_in[..w - dx]) {
+                *out = (*out).min(f + step);
+            }
+            for (out, &f) in row[..w - dx].iter_mut().zip(&row_in[dx..]) {
+                *out = (*out).min(f + step);
+            }
+        }
+    }
+    let mut out = Raster::filled(output, 0i32).expect("inside the input raster");
     let run = output.width();
     for (y, out_row) in (output.min.y..=output.max.y).zip(out.values_mut().chunks_exact_mut(run)) {
         let start = rect.index_of_unchecked(CellIndex::new(output.min.x, y));
         for (o, &v) in out_row.iter_mut().zip(&values[start..start + run]) {
-            *o = (f64::from(v)).min(cap_sq) as f32;
+            *o = i32::from(v);
         }
     }
-    out
+    (out, i32::from(unreached))
 }
 
 fn wide(x: i64) -> i128 {

@@ -217,6 +217,15 @@ impl OccupancyGrid {
         }
     }
 
+    /// True when both grids hold the very same storage for every tile (neither has written to
+    /// any since one was cloned from the other): they are equal in every cell and revision.
+    pub fn shares_storage_with(&self, other: &OccupancyGrid) -> bool {
+        self.revision == other.revision
+            && self.config == other.config
+            && self.tiles.len() == other.tiles.len()
+            && self.tiles.iter().zip(&other.tiles).all(|((i, a), (j, b))| i == j && Arc::ptr_eq(a, b))
+    }
+
     /// Adds each `(cell, Δl)` to the cell's log-odds, clamping after each addition; one
     /// revision for the whole call. Returns the new revision.
     pub fn add_log_odds(&mut self, updates: &[(CellIndex, f32)]) -> Result<u32, GridError> {

@@ -180,9 +180,88 @@ impl Iterator for CellRay {
     }
 }
 
+/// Calls `visit` on the cells of [`CellRay::new`]`(start, end)` in the same order, until it
+/// returns `false`. The same exact traversal, with the cross-multiplied keys in `i64` whenever
+/// the segment is shorter than 2³⁰ sub-cells (10⁶ cells) per axis — then every key is below
+/// 2⁶¹ — instead of `i128`, and the axis chosen by one comparison: the inner loop of scan
+/// integration.
+pub(crate) fn walk_cells(start: SubcellPoint, end: SubcellPoint, mut visit: impl FnMut(CellIndex) -> bool) {
+    const SHORT: i64 = 1 << 30;
+    let (dx, dy) = ((end.x - start.x).abs(), (end.y - start.y).abs());
+    if dx >= SHORT || dy >= SHORT {
+        for cell in CellRay::new(start, end) {
+            if !visit(cell) {
+                return;
+            }
+        }
+        return;
+    }
+    // Each axis' crossing key and its tie-break flag folded into one integer,
+    // `2·key + enters_after`, so that `CellRay`'s lexicographic `(key, enters_after)` order is
+    // one comparison; an axis with no crossings left gets `i64::MAX`, above every other key
+    // (all below 2⁶²), so that the comparison alone picks the other axis.
+    let axis = |start: i64, end: i64, other_extent: i64| {
+        let start_cell = start >> SUBCELL_SHIFT;
+        let end_cell = end >> SUBCELL_SHIFT;
+        let (step, distance) = if end >= start {
+            (1, ((start_cell + 1) << SUBCELL_SHIFT) - start)
+        } else {
+            (-1, start - (start_cell << SUBCELL_SHIFT))
+        };
+        let remaining = (end_cell - start_cell).unsigned_abs();
+        let key = 2 * distance * other_extent + i64::from(step < 0);
+        (step, remaining, if remaining > 0 { key } else { i64::MAX }, 2 * SUBCELLS_PER_CELL * other_extent)
+    };
+    let (sx, mut rx, mut kx, kx_step) = axis(start.x, end.x, dy);
+    let (sy, mut ry, mut ky, ky_step) = axis(start.y, end.y, dx);
+    let mut cell = start.cell();
+    loop {
+        if !visit(cell) || (rx == 0 && ry == 0) {
+            return;
+        }
+        // Less: x first; greater: y first; equal (same parameter, same tie flag): diagonal.
+        let (step_x, step_y) = (kx <= ky, kx >= ky);
+        if step_x {
+            cell.x += sx;
+            rx -= 1;
+            kx = if rx > 0 { kx + kx_step } else { i64::MAX };
+        }
+        if step_y {
+            cell.y += sy;
+            ry -= 1;
+            ky = if ry > 0 { ky + ky_step } else { i64::MAX };
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn walk_cells_visits_the_cells_of_cell_ray() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = |span: i64| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state % (2 * span as u64 + 1)) as i64 - span
+        };
+        for k in 0..2000 {
+            // Some end points on cell boundaries and corners, most anywhere.
+            let span = if k % 3 == 0 { 40 } else { 40 * SUBCELLS_PER_CELL };
+            let scale = if k % 3 == 0 { SUBCELLS_PER_CELL } else { 1 };
+            let a = SubcellPoint { x: next(span) * scale, y: next(span) * scale };
+            let b = SubcellPoint { x: next(span) * scale, y: next(span) * scale };
+            let expected: Vec<_> = CellRay::new(a, b).collect();
+            let mut walked = Vec::new();
+            walk_cells(a, b, |c| {
+                walked.push(c);
+                true
+            });
+            assert_eq!(walked, expected, "{a:?} -> {b:?}");
+        }
+    }
 
     const S: i64 = SUBCELLS_PER_CELL;
 

@@ -5,7 +5,7 @@
 //! the obstacle depth `α/2` of the measured range, `l_free` if it lies closer, and the prior
 //! `l_0` otherwise (beyond the reading, or outside the beam); a reading of `z_max` marks
 //! nothing occupied. This module computes the same assignment by casting each beam through
-//! the grid ([`CellRay`]) instead of visiting every cell of the field:
+//! the grid ([`CellRay`](super::CellRay)) instead of visiting every cell of the field:
 //!
 //! - the cell holding a hit's end point gets `l_occ` (the obstacle depth `α` is one cell);
 //! - every other cell the beam passes through, from the sensor's cell on, gets `l_free`;
@@ -27,7 +27,7 @@
 use super::error::GridError;
 use super::index::{CellIndex, CellRect};
 use super::raster::{MAX_RASTER_CELLS, Raster};
-use super::raycast::{CellRay, SubcellPoint};
+use super::raycast::{SubcellPoint, walk_cells};
 use super::scan::{Reading, Scan};
 use super::{OccupancyGrid, log_odds_from_probability};
 use crate::geometry::Pose2;
@@ -163,15 +163,16 @@ impl OccupancyGrid {
         }
         for &(end, hit) in &beams {
             let end_cell = end.cell();
-            for cell in CellRay::new(origin, end) {
+            walk_cells(origin, end, |cell| {
                 if hit && cell == end_cell {
-                    break;
+                    return false;
                 }
                 let mark = &mut values[local(cell)];
                 if *mark == UNMARKED {
                     *mark = FREE;
                 }
-            }
+                true
+            });
         }
         let cells_marked = values.iter().filter(|&&m| m != UNMARKED).count();
         let hits = beams.iter().filter(|(_, hit)| *hit).count();

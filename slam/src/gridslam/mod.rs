@@ -14,7 +14,11 @@
 //!    overconfidence, and every processed scan costs a proposal per particle.
 //! 2. Each particle draws its pose from the improved proposal, or from the motion prior when
 //!    scan matching fails or [`GridSlamConfig::improved_proposal`] is off, and multiplies its
-//!    weight accordingly (see `proposal.rs`).
+//!    weight accordingly (see `proposal.rs`). The matcher's window is sized per particle from
+//!    the motion noise ([`GridSlamConfig::match_window_sigmas`]). Particles that resampling
+//!    copied from one another (same pose, same tile storage) share the deterministic part of
+//!    the proposal (match, lattice scoring, Gaussian), computed once; each still draws its own
+//!    pose.
 //! 3. Each particle integrates the scan into its own map at its new pose.
 //! 4. Weights are normalized in log space and `N_eff = 1 / Σ w̃ᵢ²` computed; when
 //!    `N_eff < resample_threshold · N` the particles are resampled systematically (§IV-B:
@@ -42,7 +46,7 @@ use crate::geometry::Pose2;
 use crate::grid::{GridConfig, GridError, InverseSensorModel, LikelihoodFieldModel, OccupancyGrid, Scan};
 use crate::motion::OdometryMotionModel;
 use crate::scanmatch::{ScanMatchConfig, ScanMatchError};
-use proposal::{ProposalModels, propose};
+use proposal::{Plan, ProposalModels, draw, plan as make_plan};
 use rand::Rng;
 use thiserror::Error;
 
@@ -76,6 +80,25 @@ pub struct GridSlamConfig {
     /// Draw poses from the scan-matched Gaussian proposal (true, default) or from the motion
     /// prior alone (false: the plain SIR filter of Murphy / Doucet, for comparison).
     pub improved_proposal: bool,
+    /// Size the matcher's search window per particle from the motion noise: `±k σ` of the
+    /// odometry prediction on each axis (σ from the diagonal of the motion model's process
+    /// covariance; the larger of x and y for both), at least [`Self::min_match_window_m`] /
+    /// [`Self::min_match_window_rad`] and at most [`ScanMatchConfig::linear_window_m`] /
+    /// [`ScanMatchConfig::angular_window_rad`]; the branch-and-bound depth is cut to what such a
+    /// window needs (it does not change the lattice optimum, only the work). Default `Some(5.0)`:
+    /// a particle's own map and pose are consistent, so only the odometry error of one step
+    /// separates its prediction from its match. `None` searches the fixed window of
+    /// `scan_match`.
+    pub match_window_sigmas: Option<f64>,
+    /// Smallest linear half-window with [`Self::match_window_sigmas`] [m]. Default 0.1 (two
+    /// cells at 5 cm): odometry that is better than its model says still slips.
+    pub min_match_window_m: f64,
+    /// Smallest angular half-window with [`Self::match_window_sigmas`] [rad]. Default 2°.
+    pub min_match_window_rad: f64,
+    /// Use every `match_beam_stride`-th hit of a scan for the proposal: the scan match, the
+    /// lattice scoring and the weights (GMapping's `lskip`; AMCL weights with 30–60 beams).
+    /// Every beam is still integrated into the maps. Default 1 (every hit).
+    pub match_beam_stride: usize,
 }
 
 impl Default for GridSlamConfig {
@@ -92,6 +115,10 @@ impl Default for GridSlamConfig {
             min_travel_m: 0.1,
             min_rotation_rad: 5f64.to_radians(),
             improved_proposal: true,
+            match_window_sigmas: Some(5.0),
+            min_match_window_m: 0.1,
+            min_match_window_rad: 2f64.to_radians(),
+            match_beam_stride: 1,
         }
     }
 }
@@ -128,6 +155,26 @@ impl GridSlamConfig {
         }
         if !(self.min_rotation_rad.is_finite() && self.min_rotation_rad >= 0.0) {
             return invalid("min_rotation_rad", format!("{} must be finite and >= 0", self.min_rotation_rad));
+        }
+        if self.match_beam_stride == 0 {
+            return invalid("match_beam_stride", "must be at least 1".into());
+        }
+        if let Some(k) = self.match_window_sigmas
+            && !(k.is_finite() && k > 0.0)
+        {
+            return invalid("match_window_sigmas", format!("{k} must be finite and > 0"));
+        }
+        if !(self.min_match_window_m.is_finite() && self.min_match_window_m >= 0.0) {
+            return invalid(
+                "min_match_window_m",
+                format!("{} must be finite and >= 0", self.min_match_window_m),
+            );
+        }
+        if !(self.min_match_window_rad.is_finite() && self.min_match_window_rad >= 0.0) {
+            return invalid(
+                "min_match_window_rad",
+                format!("{} must be finite and >= 0", self.min_match_window_rad),
+            );
         }
         Ok(())
     }
@@ -338,15 +385,49 @@ impl<R: Rng> GridSlam<R> {
             likelihood: &config.likelihood,
             likelihood_max_distance_m: config.likelihood_max_distance_m,
             improved: config.improved_proposal,
+            window: config
+                .match_window_sigmas
+                .map(|k| (k, config.min_match_window_m, config.min_match_window_rad)),
         };
         let control = odometry::control_of_delta(&pending);
+        let points: Vec<_> =
+            scan.hit_points_in_sensor().into_iter().step_by(config.match_beam_stride).collect();
         let mut next = self.particles.clone();
         let mut matched = 0;
-        for particle in &mut next {
-            let proposal = propose(
+        // Particles copied from one another by resampling (same pose, same tile storage) have the
+        // same plan: compute it once per group, at the group's first particle, so that errors and
+        // the random draws come in the same order as one plan per particle would give.
+        let mut plans: Vec<(usize, Plan)> = Vec::new();
+        for (i, particle) in self.particles.iter().enumerate() {
+            // Compared as they were before this update (`next` changes as particles are drawn).
+            let shared = plans.iter().find(|(j, _)| {
+                let other = &self.particles[*j];
+                other.world_from_robot == particle.world_from_robot
+                    && other.map.shares_storage_with(&particle.map)
+            });
+            let plan = match shared {
+                Some((_, plan)) => *plan,
+                None => {
+                    let plan = make_plan(
+                        &models,
+                        &particle.map,
+                        scan,
+                        &points,
+                        robot_from_sensor,
+                        &particle.world_from_robot,
+                        &control,
+                    )?;
+                    plans.push((i, plan));
+                    plan
+                }
+            };
+            let particle = &mut next[i];
+            let proposal = draw(
+                &plan,
                 &models,
                 &particle.map,
                 scan,
+                &points,
                 robot_from_sensor,
                 &particle.world_from_robot,
                 &control,

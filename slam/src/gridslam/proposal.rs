@@ -27,13 +27,14 @@
 use super::GridSlamError;
 use super::odometry::{PoseGaussian, sample_odometry_motion, sample_pose_gaussian};
 use crate::geometry::{Pose2, wrap_angle};
+use crate::grid::distance::{distance_m, squared_distances_int};
 use crate::grid::{
-    CellRect, LikelihoodField, LikelihoodFieldModel, NearestObstacleSearch, OccupancyGrid, Scan,
-    scan_log_likelihood,
+    CellIndex, CellRect, GridError, LikelihoodFieldModel, NearestObstacleSearch, ObstacleDistance,
+    OccupancyGrid, Scan,
 };
 use crate::motion::{OdometryControl, OdometryMotionModel};
-use crate::scanmatch::{ScanMatchConfig, ScanMatchError, match_scan};
-use nalgebra::{Matrix3, Vector3};
+use crate::scanmatch::{ScanMatchConfig, ScanMatchError, floor_coord, match_points};
+use nalgebra::{Matrix3, Vector2, Vector3};
 use rand::Rng;
 
 /// Models shared by every particle's proposal.
@@ -43,6 +44,30 @@ pub(crate) struct ProposalModels<'a> {
     pub likelihood: &'a LikelihoodFieldModel,
     pub likelihood_max_distance_m: f64,
     pub improved: bool,
+    /// `(k, min linear [m], min angular [rad])` of `GridSlamConfig::match_window_sigmas`.
+    pub window: Option<(f64, f64, f64)>,
+}
+
+/// The matcher's configuration for one particle: the window scaled to the motion noise
+/// (`GridSlamConfig::match_window_sigmas`), and the branch-and-bound depth cut to the
+/// smallest whose top-level nodes still cover the window in two per axis.
+fn scaled_window(
+    models: &ProposalModels<'_>,
+    motion_covariance: &Matrix3<f64>,
+    resolution_m: f64,
+) -> ScanMatchConfig {
+    let mut config = *models.scan_match;
+    if let Some((k, min_linear, min_angular)) = models.window {
+        let linear_std = motion_covariance[(0, 0)].max(motion_covariance[(1, 1)]).sqrt();
+        let angular_std = motion_covariance[(2, 2)].sqrt();
+        config.linear_window_m = (k * linear_std).max(min_linear).min(config.linear_window_m);
+        config.angular_window_rad = (k * angular_std).max(min_angular).min(config.angular_window_rad);
+        let window_cells = (config.linear_window_m / resolution_m).ceil() as u32;
+        // 2^depth ≥ window + 1: the nodes from −W in steps of 2^depth reach +W in two.
+        let depth = u32::BITS - window_cells.leading_zeros();
+        config.branch_depth = config.branch_depth.min(depth);
+    }
+    config
 }
 
 /// The drawn pose and the log of the weight factor.
@@ -61,39 +86,188 @@ pub(crate) fn log_sum_exp(values: &[f64]) -> f64 {
     max + values.iter().map(|v| (v - max).exp()).sum::<f64>().ln()
 }
 
-/// Draws the particle's new pose (module docs).
-pub(crate) fn propose(
+/// `ln p(z_k | x, m)` of a hit by the squared distance [cells²] to its nearest obstacle, as
+/// stored in a transform capped at `likelihood_max_distance_m`: the same values
+/// [`crate::grid::scan_log_likelihood`] computes from a [`crate::grid::LikelihoodField`], one `ln` per
+/// distinct distance instead of one per beam.
+struct BeamLikelihoodTable {
+    /// By whole cells² below the cap.
+    by_squared_cells: Vec<f64>,
+    /// The cap as stored (f32), and its value.
+    cap_f32: f32,
+    at_cap: f64,
+    /// Beyond the field (a point outside its region).
+    beyond: f64,
+}
+
+impl BeamLikelihoodTable {
+    fn new(model: &LikelihoodFieldModel, max_distance_m: f64, resolution_m: f64, range_max_m: f64) -> Self {
+        let cells = max_distance_m / resolution_m;
+        let cap_sq = cells * cells;
+        let at = |d2: f64| model.beam_log_likelihood(f64::from(distance_m(d2, resolution_m)), range_max_m);
+        let cap_f32 = cap_sq as f32;
+        Self {
+            by_squared_cells: (0..=cap_sq as usize).map(|k| at(k as f64)).collect(),
+            cap_f32,
+            at_cap: at(f64::from(cap_f32)),
+            beyond: model.beam_log_likelihood(max_distance_m, range_max_m),
+        }
+    }
+
+    /// The beam's log-likelihood from a squared distance of a transform capped at this
+    /// table's cap or higher.
+    #[inline]
+    fn at(&self, squared_cells: f32) -> f64 {
+        let d2 = squared_cells.min(self.cap_f32);
+        if d2 == self.cap_f32 { self.at_cap } else { self.by_squared_cells[d2 as usize] }
+    }
+}
+
+/// The deterministic part of a particle's proposal: the Gaussian to draw from and the weight
+/// factor, or the motion prior. It depends only on the particle's pose and map, so particles
+/// that resampling copied from one another (same pose, same tiles) share one.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum Plan {
+    /// Draw from `N(mean, covariance)` and add `log_weight_increment`.
+    Gaussian { mean: Pose2, covariance: Matrix3<f64>, log_weight_increment: f64 },
+    /// Draw from the motion model and weight by `p(z | m, x)` at the drawn pose.
+    MotionPrior,
+}
+
+/// Draws the pose of a [`Plan`] and its weight factor. `points` are the hits the plan used.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn draw(
+    plan: &Plan,
     models: &ProposalModels<'_>,
     map: &OccupancyGrid,
     scan: &Scan,
+    points: &[Vector2<f64>],
     robot_from_sensor: &Pose2,
     previous: &Pose2,
     control: &OdometryControl,
     rng: &mut impl Rng,
 ) -> Result<Proposal, GridSlamError> {
+    match plan {
+        Plan::Gaussian { mean, covariance, log_weight_increment } => {
+            let pose =
+                sample_pose_gaussian(mean, covariance, rng).expect("Σ + Σ_q is positive definite: Σ_q is");
+            Ok(Proposal {
+                world_from_robot: pose,
+                log_weight_increment: *log_weight_increment,
+                matched: true,
+            })
+        }
+        Plan::MotionPrior => {
+            let occupied = models.scan_match.occupied_log_odds;
+            let pose = sample_odometry_motion(models.motion, previous, control, rng);
+            let search = NearestObstacleSearch::new(map, models.likelihood_max_distance_m, occupied)?;
+            // `scan_log_likelihood` over the same hits as the matched proposals' weights.
+            let sensor = pose.compose(robot_from_sensor);
+            if !sensor.is_finite() {
+                return Err(GridError::OutOfBounds {
+                    what: "world_from_sensor",
+                    x_m: sensor.x,
+                    y_m: sensor.y,
+                }
+                .into());
+            }
+            let log_likelihood = points
+                .iter()
+                .map(|p| {
+                    let distance = search.distance_to_obstacle_m(&sensor.transform_point(p));
+                    models.likelihood.beam_log_likelihood(distance, scan.range_max_m)
+                })
+                .sum();
+            Ok(Proposal { world_from_robot: pose, log_weight_increment: log_likelihood, matched: false })
+        }
+    }
+}
+
+/// The [`Plan`] of a particle at `previous` with map `map`. `points` are the scan's hits in the
+/// sensor frame ([`Scan::hit_points_in_sensor`]); the scan and the models are already validated.
+pub(crate) fn plan(
+    models: &ProposalModels<'_>,
+    map: &OccupancyGrid,
+    scan: &Scan,
+    points: &[Vector2<f64>],
+    robot_from_sensor: &Pose2,
+    previous: &Pose2,
+    control: &OdometryControl,
+) -> Result<Plan, GridSlamError> {
     let occupied = models.scan_match.occupied_log_odds;
     if models.improved {
         let predicted = models.motion.predict(previous, control);
-        match match_scan(map, scan, &predicted.compose(robot_from_sensor), models.scan_match) {
-            Ok(m) => {
+        let motion_covariance = models.motion.process_covariance(previous, control);
+        let r = map.resolution_m();
+        let scan_match = scaled_window(models, &motion_covariance, r);
+        match match_points(
+            map,
+            points,
+            &predicted.compose(robot_from_sensor),
+            &scan_match,
+            models.likelihood_max_distance_m,
+            false,
+        ) {
+            Ok((m, pyramid)) => {
                 let matched = m.world_from_sensor.compose(&robot_from_sensor.inverse());
-                let r = map.resolution_m();
-                let motion_covariance = models.motion.process_covariance(previous, control);
                 let steps = Vector3::new(r, r, m.angular_step_rad)
                     .zip_map(&motion_covariance.diagonal(), |step, var| step.min(var.sqrt()));
                 let motion = PoseGaussian::new(models.motion.predict(previous, control), &motion_covariance)
                     .ok_or(GridSlamError::DegenerateMotionNoise)?;
                 // One field for all K poses: the end points of every lattice pose lie within two
                 // cells of those at x̂ (one cell of translation, one of rotation at the farthest
-                // point), so the region is the end points' box grown by two cells.
-                let points: Vec<_> = scan
-                    .hit_points_in_sensor()
-                    .iter()
-                    .map(|p| map.cell_of(&m.world_from_sensor.transform_point(p)))
-                    .collect::<Result<_, _>>()?;
-                let region = CellRect::bounding(points).expect("a match has end points").expanded(2);
-                let field =
-                    LikelihoodField::compute(map, region, models.likelihood_max_distance_m, occupied)?;
+                // point), so the region is the end points' box grown by two cells. The matcher's
+                // table already holds the squared distances over a larger rect, exact up to the
+                // likelihood field's cap: read them there.
+                let (ms, mc) = m.world_from_sensor.theta.sin_cos();
+                let (mut lo, mut hi) =
+                    (CellIndex::new(i32::MAX, i32::MAX), CellIndex::new(i32::MIN, i32::MIN));
+                for p in points {
+                    let w = Vector2::new(
+                        m.world_from_sensor.x + mc * p.x - ms * p.y,
+                        m.world_from_sensor.y + ms * p.x + mc * p.y,
+                    );
+                    let c = map.cell_of(&w)?;
+                    lo = CellIndex::new(lo.x.min(c.x), lo.y.min(c.y));
+                    hi = CellIndex::new(hi.x.max(c.x), hi.y.max(c.y));
+                }
+                let region = CellRect::spanning(lo, hi).expanded(2);
+                let shared = pyramid.squared_cells();
+                let own;
+                let field = if shared.raster.rect().contains(region.min)
+                    && shared.raster.rect().contains(region.max)
+                {
+                    shared
+                } else {
+                    own = squared_distances_int(map, region, models.likelihood_max_distance_m, occupied)?;
+                    &own
+                };
+                let table = BeamLikelihoodTable::new(
+                    models.likelihood,
+                    models.likelihood_max_distance_m,
+                    r,
+                    scan.range_max_m,
+                );
+                let field_rect = field.raster.rect();
+                let field_values = field.raster.values();
+                // The stored values are 0..=unreached: one table read per beam where that is
+                // small (always, for caps of a few cells).
+                let by_value: Vec<f64> = if field.unreached <= 1 << 12 {
+                    (0..=field.unreached).map(|v| table.at(field.value(v))).collect()
+                } else {
+                    Vec::new()
+                };
+                let beam = |x: f64, y: f64| -> f64 {
+                    match (floor_coord(x / r), floor_coord(y / r)) {
+                        (Some(cx), Some(cy)) if region.contains(CellIndex::new(cx, cy)) => {
+                            let i = (cy - field_rect.min.y) as usize * field_rect.width()
+                                + (cx - field_rect.min.x) as usize;
+                            let v = field_values[i];
+                            by_value.get(v as usize).copied().unwrap_or_else(|| table.at(field.value(v)))
+                        }
+                        _ => table.beyond,
+                    }
+                };
                 let mut lattice = Vec::with_capacity(27);
                 let mut log_tau = Vec::with_capacity(27);
                 for i in -1..=1 {
@@ -104,12 +278,20 @@ pub(crate) fn propose(
                                 matched.y + f64::from(j) * steps[1],
                                 matched.theta + f64::from(k) * steps[2],
                             );
-                            let z = scan_log_likelihood(
-                                &field,
-                                &x.compose(robot_from_sensor),
-                                scan,
-                                models.likelihood,
-                            )?;
+                            let sensor = x.compose(robot_from_sensor);
+                            if !sensor.is_finite() {
+                                return Err(GridError::OutOfBounds {
+                                    what: "world_from_sensor",
+                                    x_m: sensor.x,
+                                    y_m: sensor.y,
+                                }
+                                .into());
+                            }
+                            let (s, c) = sensor.theta.sin_cos();
+                            let z: f64 = points
+                                .iter()
+                                .map(|p| beam(sensor.x + c * p.x - s * p.y, sensor.y + s * p.x + c * p.y))
+                                .sum();
                             log_tau.push(z + motion.log_density(&x));
                             lattice.push(x);
                         }
@@ -137,13 +319,11 @@ pub(crate) fn propose(
                         matched.y + mean_offset[1],
                         matched.theta + mean_offset[2],
                     );
-                    let pose = sample_pose_gaussian(&mean, &covariance, rng)
-                        .expect("Σ + Σ_q is positive definite: Σ_q is");
                     let cell_volume = steps.iter().product::<f64>();
-                    return Ok(Proposal {
-                        world_from_robot: pose,
+                    return Ok(Plan::Gaussian {
+                        mean,
+                        covariance,
                         log_weight_increment: log_eta + cell_volume.ln(),
-                        matched: true,
                     });
                 }
                 // Every τ_j underflowed: the match lies where the motion model says the robot
@@ -153,9 +333,5 @@ pub(crate) fn propose(
             Err(e) => return Err(e.into()),
         }
     }
-    let pose = sample_odometry_motion(models.motion, previous, control, rng);
-    let search = NearestObstacleSearch::new(map, models.likelihood_max_distance_m, occupied)?;
-    let log_likelihood =
-        scan_log_likelihood(&search, &pose.compose(robot_from_sensor), scan, models.likelihood)?;
-    Ok(Proposal { world_from_robot: pose, log_weight_increment: log_likelihood, matched: false })
+    Ok(Plan::MotionPrior)
 }

@@ -47,6 +47,23 @@ pub(crate) fn interpolate(
     let (u0, v0) = (u0 as i64, v0 as i64);
     let values = raster.values();
     let (mut value, mut du, mut dv) = (0.0, 0.0, 0.0);
+    if u0 >= 1 && v0 >= 1 && u0 + 2 < w && v0 + 2 < h {
+        // Inside: no sample to clamp (the same sums as below, in the same order).
+        let (w, base) = (w as usize, (u0 - 1) as usize);
+        for (j, (&wyj, &dwyj)) in wy.iter().zip(&dwy).enumerate() {
+            let row = &values[(v0 as usize + j - 1) * w + base..][..4];
+            let (mut along, mut d_along) = (0.0, 0.0);
+            for ((&wxi, &dwxi), &f) in wx.iter().zip(&dwx).zip(row) {
+                let f = f64::from(f);
+                along += wxi * f;
+                d_along += dwxi * f;
+            }
+            value += wyj * along;
+            du += wyj * d_along;
+            dv += dwyj * along;
+        }
+        return (value, Vector2::new(du, dv) / resolution_m);
+    }
     for (j, (&wyj, &dwyj)) in wy.iter().zip(&dwy).enumerate() {
         let row = (v0 + j as i64 - 1).clamp(0, h - 1) * w;
         let (mut along, mut d_along) = (0.0, 0.0);

@@ -15,7 +15,7 @@
 //! Cells beyond the table read as 0, which is below every kernel value, so the bound holds
 //! at the edges too.
 
-use crate::grid::distance::squared_distances_in_cells;
+use crate::grid::distance::{SquaredDistances, squared_distances_int};
 use crate::grid::{CellRect, GridError, OccupancyGrid, Raster};
 
 /// The kernel is capped at this many σ (where it is e^−4.5 ≈ 0.011).
@@ -28,8 +28,11 @@ pub(crate) const LOG_KERNEL_FLOOR: f32 = -(KERNEL_CAP_SIGMAS * KERNEL_CAP_SIGMAS
 #[derive(Debug, Clone)]
 pub(crate) struct LookupPyramid {
     levels: Vec<Raster<f32>>,
-    /// Squared distance to the nearest obstacle [cells²], capped.
-    squared_cells: Raster<f32>,
+    /// Squared distance to the nearest obstacle [cells²], capped at the larger of the kernel's
+    /// cap and the one a caller asked for (see [`Self::build_with`]).
+    squared_cells: SquaredDistances,
+    /// The kernel's cap [cells²] as stored by a transform capped there (`(3σ / r)²` as f32).
+    kernel_cap_f32: f32,
     /// `r² / 2σ²`: `ln S = −d²[cells²] · this`.
     log_kernel_per_cell_sq: f64,
 }
@@ -37,6 +40,7 @@ pub(crate) struct LookupPyramid {
 impl LookupPyramid {
     /// The table over `rect` of `grid` with Gaussian kernel std `kernel_sigma_m`, and `depth`
     /// pooled levels.
+    #[cfg(test)]
     pub(crate) fn build(
         grid: &OccupancyGrid,
         rect: CellRect,
@@ -44,22 +48,52 @@ impl LookupPyramid {
         occupied_log_odds: f32,
         depth: u32,
     ) -> Result<Self, GridError> {
-        let (squared_cells, cap_sq) =
-            squared_distances_in_cells(grid, rect, KERNEL_CAP_SIGMAS * kernel_sigma_m, occupied_log_odds)?;
+        Self::build_with(grid, rect, kernel_sigma_m, occupied_log_odds, depth, 0.0)
+    }
+
+    /// [`Self::build`], keeping the squared distances over `rect` exact up to the larger of the
+    /// kernel's cap and `distance_cap_m` (one transform then serves both the table and a
+    /// caller's likelihood field). The table is the same whatever `distance_cap_m`.
+    pub(crate) fn build_with(
+        grid: &OccupancyGrid,
+        rect: CellRect,
+        kernel_sigma_m: f64,
+        occupied_log_odds: f32,
+        depth: u32,
+        distance_cap_m: f64,
+    ) -> Result<Self, GridError> {
+        let kernel_cap_m = KERNEL_CAP_SIGMAS * kernel_sigma_m;
+        let squared_cells =
+            squared_distances_int(grid, rect, kernel_cap_m.max(distance_cap_m), occupied_log_odds)?;
+        let kernel_cap_cells = kernel_cap_m / grid.resolution_m();
+        let cap_sq = kernel_cap_cells * kernel_cap_cells;
+        // What a transform capped at the kernel's cap would hold: min(d², cap) as f32.
+        let kernel_cap_f32 = cap_sq as f32;
         let per_cell_sq = grid.resolution_m().powi(2) / (2.0 * kernel_sigma_m * kernel_sigma_m);
         // Below the cap the transform's values are whole numbers of cells², so the kernel is a
         // table of ⌊cap⌋ + 1 values instead of one `exp` per cell.
         let kernel_of_integer: Vec<f32> =
             (0..=cap_sq as usize).map(|d2| (-(d2 as f64) * per_cell_sq).exp() as f32).collect();
         let capped = (-cap_sq * per_cell_sq).exp() as f32;
-        let base = squared_cells
-            .map(|d2| if f64::from(d2) < cap_sq { kernel_of_integer[d2 as usize] } else { capped });
-        let mut levels = vec![base];
+        let kernel = |v: i32| {
+            let d2 = squared_cells.value(v).min(kernel_cap_f32);
+            if f64::from(d2) < cap_sq { kernel_of_integer[d2 as usize] } else { capped }
+        };
+        // The stored values are 0..=unreached: one table read per cell.
+        let unreached = squared_cells.unreached;
+        let base = if unreached <= 1 << 12 {
+            let by_value: Vec<f32> = (0..=unreached).map(kernel).collect();
+            squared_cells.raster.map(|v| by_value[v.clamp(0, unreached) as usize])
+        } else {
+            squared_cells.raster.map(kernel)
+        };
+        let mut levels = Vec::with_capacity(depth as usize + 1);
+        levels.push(base);
         for h in 1..=depth {
             let next = max_pool(levels.last().expect("level 0 exists"), 1 << (h - 1));
             levels.push(next);
         }
-        Ok(Self { levels, squared_cells, log_kernel_per_cell_sq: per_cell_sq })
+        Ok(Self { levels, squared_cells, kernel_cap_f32, log_kernel_per_cell_sq: per_cell_sq })
     }
 
     /// Level `h` (0 = the kernel table itself).
@@ -67,13 +101,18 @@ impl LookupPyramid {
         &self.levels[h as usize]
     }
 
+    /// The squared distances [cells²] over the table's rect (see [`Self::build_with`]).
+    pub(crate) fn squared_cells(&self) -> &SquaredDistances {
+        &self.squared_cells
+    }
+
     /// `ln` of level 0 at row-major position `index`: the per-point log-likelihood `−d² / 2σ²`
     /// (d capped at 3σ); [`LOG_KERNEL_FLOOR`] beyond the table.
     pub(crate) fn log_kernel_at(&self, index: usize) -> f32 {
-        self.squared_cells
-            .values()
-            .get(index)
-            .map_or(LOG_KERNEL_FLOOR, |&d2| (-f64::from(d2) * self.log_kernel_per_cell_sq) as f32)
+        self.squared_cells.raster.values().get(index).map_or(LOG_KERNEL_FLOOR, |&v| {
+            let d2 = self.squared_cells.value(v);
+            (-f64::from(d2.min(self.kernel_cap_f32)) * self.log_kernel_per_cell_sq) as f32
+        })
     }
 }
 
@@ -81,12 +120,16 @@ impl LookupPyramid {
 fn max_pool(input: &Raster<f32>, shift: usize) -> Raster<f32> {
     let rect = input.rect();
     let (w, h) = (rect.width(), rect.height());
-    let mut out = input.clone();
+    let mut out = Raster::filled(rect, 0.0f32).expect("same size as the input");
     let values = out.values_mut();
-    for (out_row, in_row) in values.chunks_exact_mut(w).zip(input.values().chunks_exact(w)) {
-        for x in 0..w.saturating_sub(shift) {
-            out_row[x] = in_row[x].max(in_row[x + shift]);
+    let input = input.values();
+    // Rows first, straight from the input (no copy of it).
+    for (out_row, in_row) in values.chunks_exact_mut(w).zip(input.chunks_exact(w)) {
+        let split = w.saturating_sub(shift);
+        for ((o, &a), &b) in out_row[..split].iter_mut().zip(&in_row[..split]).zip(&in_row[shift..]) {
+            *o = a.max(b);
         }
+        out_row[split..].copy_from_slice(&in_row[split..]);
     }
     // In place: row y reads row y + shift, which this increasing sweep has not written yet.
     for y in 0..h.saturating_sub(shift) {

@@ -49,7 +49,7 @@ mod lookup;
 mod refine;
 
 use crate::geometry::Pose2;
-use crate::grid::{CellRect, GridError, OccupancyGrid, Scan};
+use crate::grid::{CellIndex, CellRect, GridError, OccupancyGrid, Scan};
 use nalgebra::{Matrix3, Vector2, Vector3};
 use thiserror::Error;
 
@@ -226,11 +226,39 @@ pub fn match_scan(
 ) -> Result<Match, ScanMatchError> {
     config.validate()?;
     scan.validate()?;
+    let points = scan.hit_points_in_sensor();
+    Ok(match_points(map, &points, world_from_sensor_prior, config, 0.0, true)?.0)
+}
+
+/// `⌊v⌋` as an integer cell coordinate, or `None` beyond [`crate::grid::MAX_CELL_COORD`] (and
+/// for NaN): the same as [`crate::grid::cell_of_point`]'s, without a libm call.
+#[inline]
+pub(crate) fn floor_coord(v: f64) -> Option<i32> {
+    // Also rejects NaN.
+    if v.is_nan() || v.abs() >= crate::grid::MAX_CELL_COORD as f64 {
+        return None;
+    }
+    let t = v as i64;
+    Some((if (t as f64) > v { t - 1 } else { t }) as i32)
+}
+
+/// [`match_scan`] on end points already in the sensor frame (`config` and the scan already
+/// validated), also returning the lookup table, whose squared distances are exact up to
+/// `distance_cap_m` as well as the kernel's cap (see `LookupPyramid::build_with`). Without
+/// `with_covariance` the match's covariance is left zero (and `lattice_poses` 0), for callers
+/// that only use the pose.
+pub(crate) fn match_points(
+    map: &OccupancyGrid,
+    points: &[Vector2<f64>],
+    world_from_sensor_prior: &Pose2,
+    config: &ScanMatchConfig,
+    distance_cap_m: f64,
+    with_covariance: bool,
+) -> Result<(Match, lookup::LookupPyramid), ScanMatchError> {
     let prior = world_from_sensor_prior;
     if !prior.is_finite() {
         return Err(ScanMatchError::NonFinitePrior { x: prior.x, y: prior.y, theta: prior.theta });
     }
-    let points = scan.hit_points_in_sensor();
     if points.len() < config.min_points {
         return Err(ScanMatchError::TooFewPoints { usable: points.len(), required: config.min_points });
     }
@@ -258,32 +286,45 @@ pub fn match_scan(
     let angles: Vec<f64> =
         (-angular_steps..=angular_steps).map(|k| prior.theta + k as f64 * angular_step).collect();
 
-    // The end points' cells per rotation, at the prior translation.
-    let mut rotated_cells = Vec::with_capacity(angles.len());
+    // The end points' cells per rotation, at the prior translation, in one flat buffer.
+    let n_points = points.len();
+    let mut rotated_cells = Vec::with_capacity(angles.len() * n_points);
+    let (mut min, mut max) = (CellIndex::new(i32::MAX, i32::MAX), CellIndex::new(i32::MIN, i32::MIN));
     for &theta in &angles {
         let (s, c) = theta.sin_cos();
-        let cells = points
-            .iter()
-            .map(|p| map.cell_of(&Vector2::new(prior.x + c * p.x - s * p.y, prior.y + s * p.x + c * p.y)))
-            .collect::<Result<Vec<_>, _>>()?;
-        rotated_cells.push(cells);
+        for p in points {
+            let (x, y) = (prior.x + c * p.x - s * p.y, prior.y + s * p.x + c * p.y);
+            let (Some(cx), Some(cy)) = (floor_coord(x / resolution), floor_coord(y / resolution)) else {
+                return Err(GridError::OutOfBounds { what: "point", x_m: x, y_m: y }.into());
+            };
+            min = CellIndex::new(min.x.min(cx), min.y.min(cy));
+            max = CellIndex::new(max.x.max(cx), max.y.max(cy));
+            rotated_cells.push(CellIndex::new(cx, cy));
+        }
     }
-    let reach = CellRect::bounding(rotated_cells.iter().flatten().copied()).expect("min_points >= 4");
+    let reach = CellRect::spanning(min, max);
     // Room for every translation of every search node (so no translated point leaves its row of
     // the table), and for the 4×4 bicubic neighbourhood.
     let rect = reach.expanded(window_cells + (1 << config.branch_depth) + 2);
-    let pyramid = lookup::LookupPyramid::build(
+    let pyramid = lookup::LookupPyramid::build_with(
         map,
         rect,
         config.kernel_sigma_m,
         config.occupied_log_odds,
         config.branch_depth,
+        distance_cap_m,
     )?;
+    let width = rect.width();
     let rotations = correlative::Rotations {
-        width: rect.width(),
+        width,
         cells: rotated_cells
-            .iter()
-            .map(|cells| cells.iter().map(|&c| rect.index_of(c).expect("inside rect")).collect())
+            .chunks_exact(n_points)
+            .map(|cells| {
+                cells
+                    .iter()
+                    .map(|&c| (c.y - rect.min.y) as usize * width + (c.x - rect.min.x) as usize)
+                    .collect()
+            })
             .collect(),
     };
 
@@ -305,13 +346,25 @@ pub fn match_scan(
     let table = pyramid.level(0);
     let half_box = Vector3::new(resolution, resolution, angular_step);
     let refined =
-        refine::gauss_newton(table, resolution, &points, correlative, half_box, config.max_refine_iterations);
-    let (lattice_covariance, lattice_poses) =
-        correlative::lattice_covariance(&pyramid, &rotations, window_cells, &best, resolution, angular_step);
-    let covariance =
-        lattice_covariance + refinement_covariance(&refined.at_pose, points.len(), config, &half_box);
+        refine::gauss_newton(table, resolution, points, correlative, half_box, config.max_refine_iterations);
+    let (covariance, lattice_poses) = if with_covariance {
+        let (lattice_covariance, lattice_poses) = correlative::lattice_covariance(
+            &pyramid,
+            &rotations,
+            window_cells,
+            &best,
+            resolution,
+            angular_step,
+        );
+        (
+            lattice_covariance + refinement_covariance(&refined.at_pose, points.len(), config, &half_box),
+            lattice_poses,
+        )
+    } else {
+        (Matrix3::zeros(), 0)
+    };
 
-    Ok(Match {
+    let matched = Match {
         world_from_sensor: Pose2::from_vector(&refined.pose),
         covariance,
         score: refined.at_pose.total_value / n,
@@ -322,7 +375,8 @@ pub fn match_scan(
         nodes_scored,
         lattice_poses,
         refine_iterations: refined.iterations,
-    })
+    };
+    Ok((matched, pyramid))
 }
 
 /// `(JᵀJ / σ̂² + Λ_w)⁻¹` (module docs, step 4).
