@@ -256,31 +256,7 @@ pub(crate) fn squared_distance_transform_int(
     let far = radius as i32 + 1;
     let occupied = occupied.values();
 
-    // Column distances, capped at `far`: sweep down, then up taking the minimum, one whole row
-    // at a time so that memory is read in order.
-    let mut values = vec![0i32; w * h];
-    for y in 0..h {
-        let (done, rest) = values.split_at_mut(y * w);
-        let (row, mask) = (&mut rest[..w], &occupied[y * w..][..w]);
-        if y == 0 {
-            for (v, &o) in row.iter_mut().zip(mask) {
-                *v = if o { 0 } else { far };
-            }
-        } else {
-            for ((v, &o), &a) in row.iter_mut().zip(mask).zip(&done[(y - 1) * w..]) {
-                *v = if o { 0 } else { (a + 1).min(far) };
-            }
-        }
-    }
-    for y in (0..h.saturating_sub(1)).rev() {
-        let (head, tail) = values.split_at_mut((y + 1) * w);
-        for (v, &b) in head[y * w..].iter_mut().zip(&tail[..w]) {
-            *v = (*v).min(b + 1);
-        }
-    }
-    for v in &mut values {
-        *v = if *v < far { *v * *v } else { unreached };
-    }
+    let mut values = squared_column_distances(occupied, w, h, far, 1, unreached);
 
     let mut envelope = Envelope::with_capacity(w);
     let mut wide_row = vec![0i64; w];
@@ -303,6 +279,42 @@ pub(crate) fn squared_distance_transform_int(
     (out, unreached)
 }
 
+/// Squared vertical distance to the nearest occupied cell of the same column, for a row-major
+/// `occupied` mask of `w` × `h` cells: capped at `far` cells, then squared, with `unreached` for
+/// cells at or beyond the cap. Sweeps down, then up taking the minimum, one whole row at a time
+/// so that memory is read in order. Generic over the integer width (i32 for the envelope path,
+/// i16 for the windowed one).
+fn squared_column_distances<T>(occupied: &[bool], w: usize, h: usize, far: T, one: T, unreached: T) -> Vec<T>
+where
+    T: Copy + Ord + Default + std::ops::Add<Output = T> + std::ops::Mul<Output = T>,
+{
+    let zero = T::default();
+    let mut values = vec![zero; w * h];
+    for y in 0..h {
+        let (done, rest) = values.split_at_mut(y * w);
+        let (row, mask) = (&mut rest[..w], &occupied[y * w..][..w]);
+        if y == 0 {
+            for (v, &o) in row.iter_mut().zip(mask) {
+                *v = if o { zero } else { far };
+            }
+        } else {
+            for ((v, &o), &a) in row.iter_mut().zip(mask).zip(&done[(y - 1) * w..]) {
+                *v = if o { zero } else { (a + one).min(far) };
+            }
+        }
+    }
+    for y in (0..h.saturating_sub(1)).rev() {
+        let (head, tail) = values.split_at_mut((y + 1) * w);
+        for (v, &b) in head[y * w..].iter_mut().zip(&tail[..w]) {
+            *v = (*v).min(b + one);
+        }
+    }
+    for v in &mut values {
+        *v = if *v < far { *v * *v } else { unreached };
+    }
+    values
+}
+
 /// [`squared_distance_transform_int`] for a cap of at most [`WINDOWED_MAX_RADIUS`] cells, the same
 /// values computed in `i16` (every value is at most `(radius + 1)² + radius²` < 2¹⁰), which
 /// vectorizes twice as wide as `i32` and has a native minimum on every x86-64.
@@ -319,30 +331,7 @@ fn windowed_squared_distance_transform(
     let far = radius as i16 + 1;
     let occupied = occupied.values();
 
-    // Column distances capped at `far`, down then up, whole rows at a time.
-    let mut values = vec![0i16; w * h];
-    for y in 0..h {
-        let (done, rest) = values.split_at_mut(y * w);
-        let (row, mask) = (&mut rest[..w], &occupied[y * w..][..w]);
-        if y == 0 {
-            for (v, &o) in row.iter_mut().zip(mask) {
-                *v = if o { 0 } else { far };
-            }
-        } else {
-            for ((v, &o), &a) in row.iter_mut().zip(mask).zip(&done[(y - 1) * w..]) {
-                *v = if o { 0 } else { (a + 1).min(far) };
-            }
-        }
-    }
-    for y in (0..h.saturating_sub(1)).rev() {
-        let (head, tail) = values.split_at_mut((y + 1) * w);
-        for (v, &b) in head[y * w..].iter_mut().zip(&tail[..w]) {
-            *v = (*v).min(b + 1);
-        }
-    }
-    for v in &mut values {
-        *v = if *v < far { *v * *v } else { unreached };
-    }
+    let mut values = squared_column_distances(occupied, w, h, far, 1, unreached);
     let mut row_in = vec![0i16; w];
     for row in values.chunks_exact_mut(w) {
         row_in.copy_from_slice(row);
