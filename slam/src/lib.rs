@@ -10,7 +10,10 @@
 //!   [`scanmatch`]: correlative + Gauss-Newton scan matching against them;
 //!   [`gridslam`]: a grid Rao-Blackwellized particle filter (GMapping) on them;
 //!   [`mcl`]: KLD-sampling (augmented) Monte Carlo localization against a fixed grid.
+//! - [`alignment`]: inter-robot map alignment — landmark correspondence search without ids,
+//!   pairwise consistency maximization over relative-pose candidates, SE(2) fusion.
 
+pub mod alignment;
 pub mod association;
 pub mod ekf;
 pub mod error;
