@@ -12,6 +12,7 @@
 //!   [`mcl`]: KLD-sampling (augmented) Monte Carlo localization against a fixed grid.
 //! - [`alignment`]: inter-robot map alignment — landmark correspondence search without ids,
 //!   pairwise consistency maximization over relative-pose candidates, SE(2) fusion.
+//! - [`posegraph`]: SE(2) pose-graph optimization (sparse GN / LM) and g2o import/export.
 
 pub mod alignment;
 pub mod association;
@@ -27,6 +28,7 @@ pub mod measurement;
 pub mod metrics;
 pub mod motion;
 pub mod numdiff;
+pub mod posegraph;
 pub mod scanmatch;
 pub mod seif;
 
