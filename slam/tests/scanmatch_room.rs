@@ -11,7 +11,7 @@ mod grid_support;
 
 use fleetmap_slam::Pose2;
 use fleetmap_slam::grid::{OccupancyGrid, Scan};
-use fleetmap_slam::scanmatch::{Match, ScanMatchConfig, ScanMatchError, match_scan};
+use fleetmap_slam::scanmatch::{Match, ScanMatchConfig, ScanMatchError, match_scan, match_scan_with_prior};
 use fleetmap_slam::wrap_angle;
 use grid_support::{LIDAR, build_map, corridor, random_room_pose, raycast, room, room_mapping_poses};
 use rand::SeedableRng;
@@ -120,6 +120,63 @@ fn scanmatch_in_a_corridor_is_uncertain_along_it_only() {
     // while across it the pose is known to a small fraction of a cell.
     assert!(sx > 2.0 * HALF_CELL_M && sx <= config.linear_window_m, "σ_x = {sx}");
     assert!(sy < 0.2 * HALF_CELL_M, "σ_y = {sy}");
+}
+
+#[test]
+fn scanmatch_with_a_prior_stays_at_the_prior_along_a_corridor() {
+    // Along the corridor the walls say nothing, so the likelihood alone leaves the lattice
+    // optimum anywhere in the window; a prior keeps it where the prior is, while the walls
+    // still correct the lateral and angular offsets.
+    let world = corridor();
+    let lidar = grid_support::Lidar { range_max_m: 6.0, ..LIDAR };
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mapping: Vec<Pose2> = (-3..=3).map(|k| Pose2::new(2.0 * f64::from(k), 0.0, 0.0)).collect();
+    let map = build_map(&world, &mapping, &lidar, &mut rng);
+    let config = ScanMatchConfig::default();
+    let prior_covariance = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(
+        0.05f64.powi(2),
+        0.05f64.powi(2),
+        0.03f64.powi(2),
+    ));
+    let mut along_errors = Vec::new();
+    for seed in 0..6u64 {
+        let mut rng = ChaCha8Rng::seed_from_u64(200 + seed);
+        let truth = Pose2::new(0.5 * seed as f64 - 1.0, 0.1, 0.02);
+        let scan = raycast(&world, &truth, &lidar, &mut rng);
+        let prior = offset(&truth, 0.04, 0.08, 1.5f64.to_radians());
+        let m = match_scan_with_prior(&map, &scan, &prior, &prior_covariance, &config).unwrap();
+        let p = m.world_from_sensor;
+        assert!((p.y - truth.y).abs() <= HALF_CELL_M, "seed {seed}: y error {}", p.y - truth.y);
+        assert!(
+            wrap_angle(p.theta - truth.theta).abs() <= ROTATION_BOUND_RAD,
+            "seed {seed}: θ error {}",
+            p.theta - truth.theta
+        );
+        // Along the corridor: the prior's x, up to the lattice's cell and the refinement's
+        // freedom of one lattice step either way.
+        assert!((p.x - prior.x).abs() <= 0.05 + HALF_CELL_M, "seed {seed}: x {} vs prior {}", p.x, prior.x);
+        along_errors.push((p.x - prior.x).abs());
+    }
+    // The test has teeth: without the prior the optimum wanders along the corridor.
+    let unconstrained: Vec<f64> = (0..6u64)
+        .map(|seed| {
+            let mut rng = ChaCha8Rng::seed_from_u64(200 + seed);
+            let truth = Pose2::new(0.5 * seed as f64 - 1.0, 0.1, 0.02);
+            let scan = raycast(&world, &truth, &lidar, &mut rng);
+            let prior = offset(&truth, 0.04, 0.08, 1.5f64.to_radians());
+            (match_scan(&map, &scan, &prior, &config).unwrap().world_from_sensor.x - prior.x).abs()
+        })
+        .collect();
+    let worst = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
+    assert!(worst(&unconstrained) > worst(&along_errors), "{unconstrained:?} vs {along_errors:?}");
+
+    // A prior covariance that is not positive definite is refused, naming it.
+    let scan = raycast(&world, &Pose2::new(0.0, 0.1, 0.0), &lidar, &mut rng);
+    let singular = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(0.01, 0.0, 0.01));
+    assert!(matches!(
+        match_scan_with_prior(&map, &scan, &Pose2::new(0.0, 0.1, 0.0), &singular, &config),
+        Err(ScanMatchError::InvalidParameter { name: "prior_covariance", .. })
+    ));
 }
 
 #[test]

@@ -61,7 +61,13 @@ pub struct GridSlamConfig {
     pub sensor_model: InverseSensorModel,
     /// Odometry noise of the motion prior.
     pub motion: OdometryMotionModel,
-    /// Scan matching of the improved proposal.
+    /// Scan matching of the improved proposal. Default: [`ScanMatchConfig::default`] with
+    /// `min_score` 0.3 instead of 0.5. Entering new space, a scan overlaps the particle's map
+    /// only in part (a third of consecutive Intel scans' end points have no counterpart), so
+    /// 0.5 turns many good matches into motion-prior fallbacks; with the motion prior in the
+    /// search ([`Self::match_with_motion_prior`]) a weaker fit no longer risks a jump across
+    /// the window. On the Intel log (30 particles, seeds 1–4) 0.3 gave 0.11–0.47 m ATE
+    /// against 0.38–0.79 m for 0.5 (`docs/BENCHMARKS.md`).
     pub scan_match: ScanMatchConfig,
     /// The likelihood-field model `p(z | m, x)` of the weights.
     pub likelihood: LikelihoodFieldModel,
@@ -99,6 +105,13 @@ pub struct GridSlamConfig {
     /// lattice scoring and the weights (GMapping's `lskip`; AMCL weights with 30–60 beams).
     /// Every beam is still integrated into the maps. Default 1 (every hit).
     pub match_beam_stride: usize,
+    /// Search the scan match's window for the mode of `p(z | m, x) · p(x | x_{t−1}, u)` (the
+    /// odometry prediction's Gaussian as a prior, [`crate::scanmatch::match_scan_with_prior`])
+    /// instead of `p(z | m, x)` alone. Default true: along a wall or corridor the likelihood
+    /// alone is nearly flat, and its lattice optimum lands wherever whole-cell shifts happen to
+    /// line the end points up with the map's cells, up to the window's edge; the improved
+    /// proposal wants the mode of the product (Grisetti et al. 2007, §IV).
+    pub match_with_motion_prior: bool,
 }
 
 impl Default for GridSlamConfig {
@@ -108,7 +121,7 @@ impl Default for GridSlamConfig {
             grid: GridConfig::default(),
             sensor_model: InverseSensorModel::default(),
             motion: OdometryMotionModel::default(),
-            scan_match: ScanMatchConfig::default(),
+            scan_match: ScanMatchConfig { min_score: 0.3, ..ScanMatchConfig::default() },
             likelihood: LikelihoodFieldModel::default(),
             likelihood_max_distance_m: 0.3,
             resample_threshold: 0.5,
@@ -119,6 +132,7 @@ impl Default for GridSlamConfig {
             min_match_window_m: 0.1,
             min_match_window_rad: 2f64.to_radians(),
             match_beam_stride: 1,
+            match_with_motion_prior: true,
         }
     }
 }
@@ -388,6 +402,7 @@ impl<R: Rng> GridSlam<R> {
             window: config
                 .match_window_sigmas
                 .map(|k| (k, config.min_match_window_m, config.min_match_window_rad)),
+            match_prior: config.match_with_motion_prior,
         };
         let control = odometry::control_of_delta(&pending);
         let points: Vec<_> =

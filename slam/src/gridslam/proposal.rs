@@ -3,7 +3,13 @@
 //! steps 3–6, with the motion-prior fallback of step 7.
 //!
 //! With `x' = g(u, x_{t−1})` the odometry prediction and `m` the particle's own map:
-//! 1. `x̂ = argmax_x p(z | m, x)` by [`match_scan`] in its window around `x'`.
+//! 1. `x̂ = argmax_x p(z | m, x) · p(x | x_{t−1}, u)` by [`match_scan_with_prior`] in its
+//!    window around `x'`, with the motion model's Gaussian at `x'` as the prior
+//!    (`GridSlamConfig::match_with_motion_prior`; without it, `argmax_x p(z | m, x)`).
+//!    Grisetti's proposal is concentrated at the mode of the product; the likelihood alone is
+//!    nearly flat along walls and corridors, where the lattice optimum of the likelihood alone
+//!    lands wherever whole-cell shifts happen to line the end points up with the map's cells
+//!    (on the Intel log, up to the window's edge half a metre away).
 //! 2. If the match succeeds, the K poses `x_j` of the lattice `x̂ + (i·r, j·r, k·δθ)`,
 //!    `i, j, k ∈ {−1, 0, 1}` (K = 27; `r` the cell side and `δθ` the matcher's rotation step,
 //!    so the lattice is the matcher's own, one step either side of its optimum: Grisetti's
@@ -13,12 +19,17 @@
 //!    `τ_j = p(z | m, x_j) · p(x_j | x_{t−1}, u)` (likelihood field × linearized motion
 //!    density), and the proposal is the Gaussian fitted to them (eqs. 13–14):
 //!    `μ = (1/η) Σ x_j τ_j`, `Σ = (1/η) Σ τ_j (x_j − μ)(x_j − μ)ᵀ`, `η = Σ τ_j`. The new pose
-//!    is drawn from `N(μ, Σ + Σ_q)` and the weight is multiplied by `η · ΔV` (eq. 18, with the
+//!    is drawn from `N(μ, Σ + Σ_c)` and the weight is multiplied by `η · ΔV` (eq. 18, with the
 //!    lattice cell volume `ΔV = r² δθ` turning the sum into the quadrature of
 //!    `∫ p(z | m, x) p(x | x_{t−1}, u) dx`, so that it is comparable with the fallback's
-//!    weight below). `Σ_q = diag(r², r², δθ²) / 12` is the variance of a uniform distribution
-//!    over one lattice cell: hundreds of independent beams often put all of τ on one lattice
-//!    pose, and the lattice cannot resolve anything finer than its cell.
+//!    weight below). `Σ_c` is the matcher's within-cell covariance at its refined pose
+//!    (`scanmatch` module docs, step 4: the least-squares covariance of the sub-cell
+//!    refinement): hundreds of independent beams often put all of τ on one lattice pose, and
+//!    the lattice cannot resolve anything finer than its cell, while the refinement can.
+//!    (A uniform distribution over one lattice cell, `diag(r², r², δθ²) / 12`, was used
+//!    before: 1.4 cm of fresh noise per axis and update at 5 cm, written into the map at
+//!    every step — a random walk that dominated the Intel log's error; see
+//!    `docs/BENCHMARKS.md`.)
 //! 3. If the match fails (the scan does not overlap the map well enough, e.g. while entering
 //!    unexplored space), the pose is drawn from the motion model and the weight multiplied by
 //!    `p(z | m, x)` (eq. 8, the standard SIR update); `p(z | m, x)` is an unbiased one-sample
@@ -33,7 +44,9 @@ use crate::grid::{
     OccupancyGrid, Scan,
 };
 use crate::motion::{OdometryControl, OdometryMotionModel};
-use crate::scanmatch::{ScanMatchConfig, ScanMatchError, floor_coord, match_points};
+#[cfg(doc)]
+use crate::scanmatch::match_scan_with_prior;
+use crate::scanmatch::{ScanMatchConfig, ScanMatchError, floor_coord, match_points, prior_information};
 use nalgebra::{Matrix3, Vector2, Vector3};
 use rand::Rng;
 
@@ -46,6 +59,37 @@ pub(crate) struct ProposalModels<'a> {
     pub improved: bool,
     /// `(k, min linear [m], min angular [rad])` of `GridSlamConfig::match_window_sigmas`.
     pub window: Option<(f64, f64, f64)>,
+    /// `GridSlamConfig::match_with_motion_prior`.
+    pub match_prior: bool,
+}
+
+/// The robot pose's covariance from the sensor pose's: the inverse of [`sensor_covariance`]'s
+/// map, `J⁻¹ Σ J⁻ᵀ` (`J` is unit upper triangular, so always invertible).
+fn robot_covariance(
+    world_from_robot: &Pose2,
+    robot_from_sensor: &Pose2,
+    sensor_covariance: &Matrix3<f64>,
+) -> Matrix3<f64> {
+    let (s, c) = world_from_robot.theta.sin_cos();
+    let (tx, ty) = (robot_from_sensor.x, robot_from_sensor.y);
+    let inverse = Matrix3::new(1.0, 0.0, s * tx + c * ty, 0.0, 1.0, -(c * tx - s * ty), 0.0, 0.0, 1.0);
+    let covariance = inverse * sensor_covariance * inverse.transpose();
+    (covariance + covariance.transpose()) * 0.5
+}
+
+/// The covariance of the sensor pose `robot ⊕ robot_from_sensor` given the robot pose's
+/// covariance: `J Σ Jᵀ` with `J = ∂(robot ⊕ t)/∂robot`, whose only off-identity entries are the
+/// lever arm's `∂(x_s, y_s)/∂θ = (−sin θ t_x − cos θ t_y, cos θ t_x − sin θ t_y)`.
+pub(crate) fn sensor_covariance(
+    world_from_robot: &Pose2,
+    robot_from_sensor: &Pose2,
+    robot_covariance: &Matrix3<f64>,
+) -> Matrix3<f64> {
+    let (s, c) = world_from_robot.theta.sin_cos();
+    let (tx, ty) = (robot_from_sensor.x, robot_from_sensor.y);
+    let jacobian = Matrix3::new(1.0, 0.0, -s * tx - c * ty, 0.0, 1.0, c * tx - s * ty, 0.0, 0.0, 1.0);
+    let covariance = jacobian * robot_covariance * jacobian.transpose();
+    (covariance + covariance.transpose()) * 0.5
 }
 
 /// The matcher's configuration for one particle: the window scaled to the motion noise
@@ -150,7 +194,7 @@ pub(crate) fn draw(
     match plan {
         Plan::Gaussian { mean, covariance, log_weight_increment } => {
             let pose =
-                sample_pose_gaussian(mean, covariance, rng).expect("Σ + Σ_q is positive definite: Σ_q is");
+                sample_pose_gaussian(mean, covariance, rng).expect("Σ + Σ_c is positive definite: Σ_c is");
             Ok(Proposal {
                 world_from_robot: pose,
                 log_weight_increment: *log_weight_increment,
@@ -200,10 +244,16 @@ pub(crate) fn plan(
         let motion_covariance = models.motion.process_covariance(previous, control);
         let r = map.resolution_m();
         let scan_match = scaled_window(models, &motion_covariance, r);
+        let sensor_prior_information = if models.match_prior {
+            Some(prior_information(&sensor_covariance(&predicted, robot_from_sensor, &motion_covariance))?)
+        } else {
+            None
+        };
         match match_points(
             map,
             points,
             &predicted.compose(robot_from_sensor),
+            sensor_prior_information.as_ref(),
             &scan_match,
             models.likelihood_max_distance_m,
             false,
@@ -313,7 +363,7 @@ pub(crate) fn plan(
                             d * d.transpose() * *w
                         })
                         .sum();
-                    covariance += Matrix3::from_diagonal(&steps.component_mul(&steps)) / 12.0;
+                    covariance += robot_covariance(&matched, robot_from_sensor, &m.covariance);
                     let mean = Pose2::new(
                         matched.x + mean_offset[0],
                         matched.y + mean_offset[1],

@@ -14,6 +14,13 @@
 //! four children each; a node whose bound does not exceed the best leaf found so far (initially
 //! the acceptance threshold) is pruned together with every later node of its sorted list.
 //! The result is the lattice optimum itself, not an approximation.
+//!
+//! # Prior
+//! With a [`LatticePrior`] a pose's score is the sum of lookups minus the prior's penalty
+//! `½ vᵀ Λ v`, `v` the pose's offset from the prior in metres and radians. A node's bound is
+//! its pooled sum minus the penalty's minimum over the node's translations at its rotation
+//! (exact: [`LatticePrior::min_penalty_over_block`]), so the search still returns the
+//! lattice optimum of the penalized score.
 
 use super::lookup::LookupPyramid;
 
@@ -42,6 +49,74 @@ impl Rotations {
     }
 }
 
+/// A Gaussian prior on the lattice: `penalty(v) = ½ vᵀ Λ v` with `v = (dx·r, dy·r, (k − k₀)·δθ)`
+/// the offset of lattice pose `(dx, dy, k)` from the prior at `(0, 0, k₀)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct LatticePrior {
+    /// `Λ`, the prior's information [1/m², 1/(m·rad), 1/rad²].
+    pub information: nalgebra::Matrix3<f64>,
+    /// Rotation index of the prior (`K` for the lattice `θ_prior + (k − K)·δθ`).
+    pub centre_angle: usize,
+    /// Cell side `r` [m].
+    pub resolution_m: f64,
+    /// Rotation step `δθ` [rad].
+    pub angular_step_rad: f64,
+}
+
+impl LatticePrior {
+    fn angle_offset(&self, angle: usize) -> f64 {
+        (angle as f64 - self.centre_angle as f64) * self.angular_step_rad
+    }
+
+    /// The penalty at lattice pose `(dx, dy)` of rotation `angle`.
+    pub fn penalty(&self, angle: usize, dx: i32, dy: i32) -> f64 {
+        let v = nalgebra::Vector3::new(
+            f64::from(dx) * self.resolution_m,
+            f64::from(dy) * self.resolution_m,
+            self.angle_offset(angle),
+        );
+        0.5 * v.dot(&(self.information * v))
+    }
+
+    /// The smallest penalty over the translations `[dx, dx + side) × [dy, dy + side)` cells of
+    /// rotation `angle` (as real numbers, so a lower bound of the lattice poses' penalties).
+    ///
+    /// At a fixed rotation the penalty is a convex quadratic in `(x, y)`; its minimum over a box
+    /// is the unconstrained minimizer when that lies inside, else on the boundary, where each
+    /// edge is a one-dimensional quadratic minimized by clamping.
+    pub fn min_penalty_over_block(&self, angle: usize, dx: i32, dy: i32, side: i32) -> f64 {
+        let r = self.resolution_m;
+        let (x_lo, y_lo) = (f64::from(dx) * r, f64::from(dy) * r);
+        let (x_hi, y_hi) = (f64::from(dx + side - 1) * r, f64::from(dy + side - 1) * r);
+        let t = self.angle_offset(angle);
+        let l = &self.information;
+        let q = |x: f64, y: f64| {
+            let v = nalgebra::Vector3::new(x, y, t);
+            0.5 * v.dot(&(l * v))
+        };
+        // ∂q/∂x = 0 at x = −(Λxy y + Λxθ t) / Λxx, and likewise for y.
+        let best_x =
+            |y: f64| if l[(0, 0)] > 0.0 { -(l[(0, 1)] * y + l[(0, 2)] * t) / l[(0, 0)] } else { 0.0 };
+        let best_y =
+            |x: f64| if l[(1, 1)] > 0.0 { -(l[(1, 0)] * x + l[(1, 2)] * t) / l[(1, 1)] } else { 0.0 };
+        let xy = nalgebra::Matrix2::new(l[(0, 0)], l[(0, 1)], l[(1, 0)], l[(1, 1)]);
+        if let Some(inverse) = xy.try_inverse() {
+            let centre = -inverse * nalgebra::Vector2::new(l[(0, 2)] * t, l[(1, 2)] * t);
+            if (x_lo..=x_hi).contains(&centre.x) && (y_lo..=y_hi).contains(&centre.y) {
+                return q(centre.x, centre.y);
+            }
+        }
+        [
+            q(best_x(y_lo).clamp(x_lo, x_hi), y_lo),
+            q(best_x(y_hi).clamp(x_lo, x_hi), y_hi),
+            q(x_lo, best_y(x_lo).clamp(y_lo, y_hi)),
+            q(x_hi, best_y(x_hi).clamp(y_lo, y_hi)),
+        ]
+        .into_iter()
+        .fold(f64::INFINITY, f64::min)
+    }
+}
+
 /// A lattice pose (height 0) or a block of them (height > 0) with its (bound on the) score.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct Candidate {
@@ -51,7 +126,8 @@ pub(crate) struct Candidate {
     pub dx: i32,
     /// Translation [cells].
     pub dy: i32,
-    /// Sum of lookups over the points.
+    /// Sum of lookups over the points, minus the prior's penalty (its minimum over the block
+    /// for a node above height 0).
     pub score: f32,
 }
 
@@ -59,6 +135,7 @@ pub(crate) struct Candidate {
 pub(crate) fn branch_and_bound(
     pyramid: &LookupPyramid,
     rotations: &Rotations,
+    prior: Option<&LatticePrior>,
     window_cells: i32,
     depth: u32,
     min_total: f32,
@@ -68,11 +145,11 @@ pub(crate) fn branch_and_bound(
     for angle in 0..rotations.len() {
         for dy in (-window_cells..=window_cells).step_by(block as usize) {
             for dx in (-window_cells..=window_cells).step_by(block as usize) {
-                top.push(scored(pyramid, rotations, depth, angle, dx, dy));
+                top.push(scored(pyramid, rotations, prior, depth, angle, dx, dy));
             }
         }
     }
-    let mut search = Search { pyramid, rotations, window_cells, scored: top.len() };
+    let mut search = Search { pyramid, rotations, prior, window_cells, scored: top.len() };
     sort_best_first(&mut top);
     let best = search.descend(&top, depth, min_total);
     (best, search.scored)
@@ -178,12 +255,17 @@ pub(crate) fn lattice_covariance(
 
 /// Every lattice pose scored on level 0: the reference `branch_and_bound` must agree with.
 #[cfg(test)]
-pub(crate) fn exhaustive(pyramid: &LookupPyramid, rotations: &Rotations, window_cells: i32) -> Candidate {
+pub(crate) fn exhaustive(
+    pyramid: &LookupPyramid,
+    rotations: &Rotations,
+    prior: Option<&LatticePrior>,
+    window_cells: i32,
+) -> Candidate {
     let mut best: Option<Candidate> = None;
     for angle in 0..rotations.len() {
         for dy in -window_cells..=window_cells {
             for dx in -window_cells..=window_cells {
-                let c = scored(pyramid, rotations, 0, angle, dx, dy);
+                let c = scored(pyramid, rotations, prior, 0, angle, dx, dy);
                 if best.is_none_or(|b| c.score > b.score) {
                     best = Some(c);
                 }
@@ -196,6 +278,7 @@ pub(crate) fn exhaustive(pyramid: &LookupPyramid, rotations: &Rotations, window_
 struct Search<'a> {
     pyramid: &'a LookupPyramid,
     rotations: &'a Rotations,
+    prior: Option<&'a LatticePrior>,
     window_cells: i32,
     scored: usize,
 }
@@ -218,7 +301,15 @@ impl Search<'_> {
             for (ox, oy) in [(0, 0), (half, 0), (0, half), (half, half)] {
                 let (dx, dy) = (parent.dx + ox, parent.dy + oy);
                 if dx <= self.window_cells && dy <= self.window_cells {
-                    children.push(scored(self.pyramid, self.rotations, height - 1, parent.angle, dx, dy));
+                    children.push(scored(
+                        self.pyramid,
+                        self.rotations,
+                        self.prior,
+                        height - 1,
+                        parent.angle,
+                        dx,
+                        dy,
+                    ));
                 }
             }
             self.scored += children.len();
@@ -235,12 +326,19 @@ impl Search<'_> {
 fn scored(
     pyramid: &LookupPyramid,
     rotations: &Rotations,
+    prior: Option<&LatticePrior>,
     height: u32,
     angle: usize,
     dx: i32,
     dy: i32,
 ) -> Candidate {
-    Candidate { angle, dx, dy, score: rotations.sum(pyramid.level(height).values(), angle, dx, dy) }
+    let sum = rotations.sum(pyramid.level(height).values(), angle, dx, dy);
+    let penalty = match prior {
+        None => 0.0,
+        Some(prior) if height == 0 => prior.penalty(angle, dx, dy),
+        Some(prior) => prior.min_penalty_over_block(angle, dx, dy, 1 << height),
+    };
+    Candidate { angle, dx, dy, score: sum - penalty as f32 }
 }
 
 /// Descending by score; stable, so ties keep the generation order (deterministic).
@@ -251,6 +349,42 @@ fn sort_best_first(candidates: &mut [Candidate]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn block_minimum_of_the_prior_matches_a_dense_search() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for _ in 0..200 {
+            let a = nalgebra::Matrix3::from_fn(|_, _| rng.random_range(-1.0..1.0));
+            let prior = LatticePrior {
+                information: a * a.transpose() * 400.0 + nalgebra::Matrix3::identity(),
+                centre_angle: 3,
+                resolution_m: 0.05,
+                angular_step_rad: 0.02,
+            };
+            let (angle, dx, dy, side) =
+                (rng.random_range(0..7), rng.random_range(-20..20), rng.random_range(-20..20), 8);
+            let bound = prior.min_penalty_over_block(angle, dx, dy, side);
+            // Dense sampling of the box (finer than the lattice) never goes below the bound, and
+            // comes within rounding of it.
+            let mut dense = f64::INFINITY;
+            for i in 0..=70 {
+                for j in 0..=70 {
+                    let (x, y) = (dx as f64 + i as f64 * 0.1, dy as f64 + j as f64 * 0.1);
+                    let v = nalgebra::Vector3::new(x * 0.05, y * 0.05, (angle as f64 - 3.0) * 0.02);
+                    dense = dense.min(0.5 * v.dot(&(prior.information * v)));
+                }
+            }
+            assert!(bound <= dense + 1e-12, "bound {bound} above a sampled value {dense}");
+            // The grid's spacing is 5 mm: its nearest point to the minimizer is within 3.6 mm.
+            let tolerance = 0.5 * prior.information.trace() * 0.0036f64.powi(2);
+            assert!(dense - bound <= tolerance, "bound {bound} far below the minimum {dense}");
+            for i in 0..side {
+                for j in 0..side {
+                    assert!(bound <= prior.penalty(angle, dx + i, dy + j) + 1e-12);
+                }
+            }
+        }
+    }
     use crate::grid::{CellIndex, CellRect, GridConfig, OccupancyGrid};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
@@ -279,12 +413,27 @@ mod tests {
                 .collect();
             let rotations = Rotations { width, cells };
             let window = rng.random_range(0..12);
-            let reference = exhaustive(&pyramid, &rotations, window);
+            let reference = exhaustive(&pyramid, &rotations, None, window);
             let found =
-                branch_and_bound(&pyramid, &rotations, window, depth, 0.0).0.expect("scores exceed 0");
+                branch_and_bound(&pyramid, &rotations, None, window, depth, 0.0).0.expect("scores exceed 0");
             assert_eq!(found.score, reference.score, "seed {seed}: {found:?} vs {reference:?}");
             // A threshold above the optimum finds nothing.
-            assert_eq!(branch_and_bound(&pyramid, &rotations, window, depth, reference.score).0, None);
+            assert_eq!(branch_and_bound(&pyramid, &rotations, None, window, depth, reference.score).0, None);
+
+            // With a correlated Gaussian prior, the penalized optimum.
+            let a = nalgebra::Matrix3::from_fn(|_, _| rng.random_range(-1.0..1.0));
+            let scale = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(30.0, 30.0, 100.0));
+            let prior = LatticePrior {
+                information: scale * (a * a.transpose() + nalgebra::Matrix3::identity() * 0.1) * scale,
+                centre_angle: rotations.len() / 2,
+                resolution_m: 0.05,
+                angular_step_rad: 0.01,
+            };
+            let reference = exhaustive(&pyramid, &rotations, Some(&prior), window);
+            let found = branch_and_bound(&pyramid, &rotations, Some(&prior), window, depth, f32::MIN)
+                .0
+                .expect("some pose beats f32::MIN");
+            assert_eq!(found.score, reference.score, "seed {seed} with prior: {found:?} vs {reference:?}");
         }
     }
 }

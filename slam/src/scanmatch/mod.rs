@@ -227,7 +227,45 @@ pub fn match_scan(
     config.validate()?;
     scan.validate()?;
     let points = scan.hit_points_in_sensor();
-    Ok(match_points(map, &points, world_from_sensor_prior, config, 0.0, true)?.0)
+    Ok(match_points(map, &points, world_from_sensor_prior, None, config, 0.0, true)?.0)
+}
+
+/// [`match_scan`] with a Gaussian prior `N(world_from_sensor_prior, prior_covariance)` on the
+/// pose (e.g. the odometry prediction and its covariance): the correlative search maximizes
+/// the score minus `½ vᵀ Σ⁻¹ v`, `v` the offset from the prior, instead of the score alone.
+///
+/// Near a fit a point's table value is `S = exp(−d²/2σ²) ≈ 1 − d²/2σ² = 1 + ln S`, so the sum
+/// of table values is, up to the constant `n`, the matched points' log-likelihood, and the
+/// penalized score their log-posterior (Olson 2009 searches `p(z | x, m) p(x | u)`); far from
+/// a fit a point costs at most 1, the correlative score's robustness to clutter. Along a
+/// direction the scan does not constrain (a wall, a corridor), the prior keeps the optimum
+/// at the prediction instead of wherever the lattice happens to line the end points up with
+/// the map's cells. The refinement and the reported covariance are the match's own.
+pub fn match_scan_with_prior(
+    map: &OccupancyGrid,
+    scan: &Scan,
+    world_from_sensor_prior: &Pose2,
+    prior_covariance: &Matrix3<f64>,
+    config: &ScanMatchConfig,
+) -> Result<Match, ScanMatchError> {
+    config.validate()?;
+    scan.validate()?;
+    let information = prior_information(prior_covariance)?;
+    let points = scan.hit_points_in_sensor();
+    Ok(match_points(map, &points, world_from_sensor_prior, Some(&information), config, 0.0, true)?.0)
+}
+
+/// `Σ⁻¹` of a prior covariance, or an error naming it when it is not symmetric positive
+/// definite and finite.
+pub(crate) fn prior_information(covariance: &Matrix3<f64>) -> Result<Matrix3<f64>, ScanMatchError> {
+    let symmetric = (covariance - covariance.transpose()).abs().max() <= 1e-12 * covariance.abs().max();
+    match covariance.cholesky() {
+        Some(cholesky) if symmetric && covariance.iter().all(|v| v.is_finite()) => Ok(cholesky.inverse()),
+        _ => Err(ScanMatchError::InvalidParameter {
+            name: "prior_covariance",
+            reason: format!("{covariance:?} must be finite, symmetric and positive definite"),
+        }),
+    }
 }
 
 /// `⌊v⌋` as an integer cell coordinate, or `None` beyond [`crate::grid::MAX_CELL_COORD`] (and
@@ -245,12 +283,14 @@ pub(crate) fn floor_coord(v: f64) -> Option<i32> {
 /// [`match_scan`] on end points already in the sensor frame (`config` and the scan already
 /// validated), also returning the lookup table, whose squared distances are exact up to
 /// `distance_cap_m` as well as the kernel's cap (see `LookupPyramid::build_with`). Without
-/// `with_covariance` the match's covariance is left zero (and `lattice_poses` 0), for callers
-/// that only use the pose.
+/// `with_covariance` the match's covariance is only its within-cell part (module docs, step
+/// 4; `lattice_poses` 0), for callers that account for the lattice's spread themselves. `prior_information` is the inverse covariance of a Gaussian prior
+/// at `world_from_sensor_prior` ([`match_scan_with_prior`]).
 pub(crate) fn match_points(
     map: &OccupancyGrid,
     points: &[Vector2<f64>],
     world_from_sensor_prior: &Pose2,
+    prior_information: Option<&Matrix3<f64>>,
     config: &ScanMatchConfig,
     distance_cap_m: f64,
     with_covariance: bool,
@@ -330,9 +370,27 @@ pub(crate) fn match_points(
 
     let n = points.len() as f64;
     let min_total = (config.min_score * n) as f32;
-    let (best, nodes_scored) =
-        correlative::branch_and_bound(&pyramid, &rotations, window_cells, config.branch_depth, min_total);
-    let best = best.ok_or(ScanMatchError::NoMatch {
+    let lattice_prior = prior_information.map(|information| correlative::LatticePrior {
+        information: *information,
+        centre_angle: angular_steps as usize,
+        resolution_m: resolution,
+        angular_step_rad: angular_step,
+    });
+    // Without a prior the threshold prunes from the start; with one it applies to the table
+    // sum of the penalized optimum (the penalty is not part of "how well the scan fits").
+    let initial_bound = if lattice_prior.is_some() { f32::MIN } else { min_total };
+    let (best, nodes_scored) = correlative::branch_and_bound(
+        &pyramid,
+        &rotations,
+        lattice_prior.as_ref(),
+        window_cells,
+        config.branch_depth,
+        initial_bound,
+    );
+    let fit_total = |c: &correlative::Candidate| {
+        f64::from(c.score) + lattice_prior.map_or(0.0, |p| p.penalty(c.angle, c.dx, c.dy))
+    };
+    let best = best.filter(|c| fit_total(c) > f64::from(min_total)).ok_or(ScanMatchError::NoMatch {
         min_score: config.min_score,
         linear_window_m: config.linear_window_m,
         angular_window_rad: config.angular_window_rad,
@@ -347,6 +405,7 @@ pub(crate) fn match_points(
     let half_box = Vector3::new(resolution, resolution, angular_step);
     let refined =
         refine::gauss_newton(table, resolution, points, correlative, half_box, config.max_refine_iterations);
+    let within_cell = refinement_covariance(&refined.at_pose, points.len(), config, &half_box);
     let (covariance, lattice_poses) = if with_covariance {
         let (lattice_covariance, lattice_poses) = correlative::lattice_covariance(
             &pyramid,
@@ -356,12 +415,9 @@ pub(crate) fn match_points(
             resolution,
             angular_step,
         );
-        (
-            lattice_covariance + refinement_covariance(&refined.at_pose, points.len(), config, &half_box),
-            lattice_poses,
-        )
+        (lattice_covariance + within_cell, lattice_poses)
     } else {
-        (Matrix3::zeros(), 0)
+        (within_cell, 0)
     };
 
     let matched = Match {
@@ -369,7 +425,7 @@ pub(crate) fn match_points(
         covariance,
         score: refined.at_pose.total_value / n,
         correlative_pose: Pose2::from_vector(&correlative),
-        correlative_score: f64::from(best.score) / n,
+        correlative_score: fit_total(&best) / n,
         points: points.len(),
         angular_step_rad: angular_step,
         nodes_scored,
