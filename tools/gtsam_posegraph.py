@@ -2,7 +2,7 @@
 """Reference optimum of a 2D g2o pose graph, solved with GTSAM.
 
 Solver: GTSAM (Dellaert et al., https://gtsam.org). Used to check that fleetmap's
-`slam::posegraph` reaches the same optimum (docs/posegraph-results.md); it is a
+`slam::posegraph` reaches the same optimum (docs/BENCHMARKS.md, "Pose-graph optimization"); it is a
 reference only, not a product dependency.
 
 * Graph and initial values from `gtsam.readG2o(path, False)`: BetweenFactorPose2

@@ -26,14 +26,19 @@
 //!
 //! # Best-particle switches and tile versions
 //! Grid revisions only compare along one particle's lineage ([`GridSlam::best_epoch`]). When
-//! the best epoch changes, every tile of the new best map is queued again, and every tile the
-//! server may hold but the new map lacks is sent as all-unknown cells (a retraction, kept in
-//! the round-robin cycle like any tile).
+//! the best epoch changes, every tile of the new best map whose cells differ from the ones
+//! last published for it is queued again, and every tile the server may hold but the new map
+//! lacks is sent as all-unknown cells (a retraction, kept in the round-robin cycle like any
+//! tile). Particles descend from common ancestors and share their tiles copy-on-write, so most
+//! of a new best map is what was already published: on the Intel log, where the best lineage
+//! changes on most updates, comparing the contents cut the tiles sent several-fold
+//! (`docs/BENCHMARKS.md`).
 //!
 //! The version sent for a tile is **the publisher's own per-tile counter**, not the grid's:
 //! for each tile the core remembers the version it last published and the content that
-//! version stood for (`(best_epoch, tile.version)`). A re-send of the same content keeps the
-//! version; new content gets `max(last_published + 1, tile.version)`. Within one lineage
+//! version stood for (`(best_epoch, tile.version)`, and the cells). A re-send of the same
+//! content (the same source, or other sources with equal cells) keeps the version; new content
+//! gets `max(last_published + 1, tile.version)`. Within one lineage
 //! this equals the grid revision (readable in logs, and the grid's versions grow anyway);
 //! across a switch to a lineage whose tile versions are *lower* it still grows by one per
 //! change. Hence the published version of every tile is strictly increasing with its content,
@@ -131,10 +136,12 @@ enum TileSource {
 }
 
 /// What the server may hold for a tile.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 struct Published {
     version: u32,
     source: TileSource,
+    /// The cells that version carried (compared on a lineage switch).
+    cells: Box<proto::TileCells>,
 }
 
 /// One robot's grid RBPF and its outbound tile policy. See the [module docs](self).
@@ -298,9 +305,24 @@ impl GridCore {
             self.tracked_epoch = epoch;
             self.dirty_queue.clear();
             self.dirty_set.clear();
-            let mut all: Vec<(u32, TileIndex)> = map.tiles().map(|(i, t)| (t.version(), i)).collect();
-            let missing: Vec<TileIndex> =
-                self.published.keys().copied().filter(|i| map.tile(*i).is_none()).collect();
+            // Tiles the new lineage shares with what was published (the common ancestry's, which
+            // copy-on-write keeps identical) are not queued: only their source is re-labelled, so
+            // they keep their version. The round-robin still re-sends them as anti-entropy.
+            let mut all: Vec<(u32, TileIndex)> = Vec::new();
+            for (index, tile) in map.tiles() {
+                match self.published.get_mut(&index) {
+                    Some(p) if *p.cells == quantized_cells(tile.log_odds()) => {
+                        p.source = TileSource::Map { epoch, version: tile.version() };
+                    }
+                    _ => all.push((tile.version(), index)),
+                }
+            }
+            let missing: Vec<TileIndex> = self
+                .published
+                .iter()
+                .filter(|(i, p)| map.tile(**i).is_none() && p.source != TileSource::Retracted)
+                .map(|(i, _)| *i)
+                .collect();
             all.sort_unstable();
             for (_, index) in all {
                 self.retracted.remove(&index);
@@ -450,11 +472,11 @@ impl GridCore {
             TileSource::Retracted => 0,
         };
         let version = match self.published.get(&index) {
-            Some(p) if p.source == source => p.version,
+            Some(p) if p.source == source || *p.cells == cells => p.version,
             Some(p) => p.version.saturating_add(1).max(grid_version),
             None => grid_version.max(1),
         };
-        self.published.insert(index, Published { version, source });
+        self.published.insert(index, Published { version, source, cells: Box::new(cells) });
         proto::TileEntry::from_cells(index.x, index.y, version, &cells)
     }
 }

@@ -219,7 +219,7 @@ fn overlapping_robots_align_and_never_wrongly() {
     // The brief's target was ≥ 95 %; it is NOT met (92 % on these seeds, 87 % on seeds 90000+
     // used to choose the thresholds): with σ up to 0.3 m, overlaps of 8–12 shared landmarks
     // are refused as not significant or ambiguous, which is the price of zero wrong merges.
-    // This floor guards the measured rate against regressions; see docs/alignment-results.md.
+    // This floor guards the measured rate against regressions; see docs/BENCHMARKS.md, "Inter-robot alignment".
     assert!(rate >= 0.9, "only {:.0} % aligned: {tally:?}", 100.0 * rate);
     // Mean of 50 χ²₃ draws: 3 ± 0.35; 4.5 is beyond 4σ, so this fails only if the covariance
     // is really too small.

@@ -51,7 +51,7 @@
 //!      hypotheses): on 200 runs of unrelated 40–60-landmark maps the smallest `log₁₀ NFA` of
 //!      the best hypothesis was +0.65. The default `10⁻¹` keeps 1.6 orders of magnitude below
 //!      that; `10⁻³` costs about a fifth of the true overlaps with 10–12 shared landmarks
-//!      (`docs/alignment-results.md`).
+//!      (`docs/BENCHMARKS.md, "Inter-robot alignment"`).
 //!    - *no competitor*: the second-best distinct hypothesis (the *rival*) must have at
 //!      least [`min_inlier_margin`] fewer inliers, and must not be meaningful itself
 //!      (`log₁₀ NFA >` [`rival_max_log10_nfa`]). In a repetitive layout (a grid of landmarks, a symmetric pattern) a
