@@ -10,6 +10,7 @@
 //! | `GET /api/v1/grid.pgm`    | the same as a binary PGM for ROS `map_server`, with `ETag` |
 //! | `GET /api/v1/grid.yaml`   | `map_server`'s YAML for that PGM (origin, resolution, thresholds), with `ETag` |
 //! | `GET /api/v1/grid/meta`   | resolution, tile size, bounds, version, tile counts (see [`crate::grid_render::GridMeta`]) |
+//! | `GET /api/v1/events`      | Server-Sent Events: new map versions, robots joining and leaving (see [`crate::events`]) |
 //!
 //! The three grid images take `?robot=ID` (that robot's own layer instead of the merged
 //! grid) and `?x0=&y0=&x1=&y1=` (a region in metres, all four or none); see
@@ -112,12 +113,15 @@ pub struct AppState {
     pub clock: ServerClock,
     /// Receive-path counters.
     pub ingest: Arc<IngestCounters>,
+    /// Wakes the event streams when a new version is stored (see [`crate::events`]).
+    pub events: crate::events::VersionSignal,
 }
 
 impl AppState {
     /// State over `map` with a fresh clock and counters.
     pub fn new(map: MapStore) -> Self {
-        Self { map, clock: ServerClock::start(), ingest: Arc::default() }
+        let events = crate::events::VersionSignal::new(map.load().version);
+        Self { map, clock: ServerClock::start(), ingest: Arc::default(), events }
     }
 }
 
@@ -132,6 +136,7 @@ pub fn app(state: AppState) -> Router {
         .route("/api/v1/grid.pgm", get(grid_pgm))
         .route("/api/v1/grid.yaml", get(grid_yaml))
         .route("/api/v1/grid/meta", get(grid_meta))
+        .route("/api/v1/events", get(crate::events::events))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .with_state(state)

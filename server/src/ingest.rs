@@ -18,7 +18,7 @@ use tokio::time::Instant;
 use zenoh::sample::Sample;
 
 use crate::core::ServerCore;
-use crate::http::{AppState, IngestCounters, MapStore, ServerClock};
+use crate::http::{AppState, IngestCounters};
 
 /// Tuning of the receive path.
 #[derive(Debug, Clone, PartialEq)]
@@ -82,8 +82,7 @@ impl Ingest {
             })
             .await
             .map_err(|e| IngestError::Subscribe { key: key_expr.to_owned(), message: e.to_string() })?;
-        let task =
-            tokio::spawn(fusion_loop(rx, core, state.map.clone(), state.clock, counters, config.clone()));
+        let task = tokio::spawn(fusion_loop(rx, core, state.clone(), counters, config.clone()));
         Ok(Self { subscriber, task })
     }
 
@@ -101,8 +100,7 @@ impl Ingest {
 async fn fusion_loop(
     mut rx: mpsc::Receiver<Sample>,
     mut core: ServerCore,
-    map: MapStore,
-    clock: ServerClock,
+    state: AppState,
     counters: Arc<IngestCounters>,
     config: IngestConfig,
 ) -> ServerCore {
@@ -116,7 +114,7 @@ async fn fusion_loop(
             match tokio::time::timeout_at(deadline, rx.recv_many(&mut batch, config.batch)).await {
                 Ok(n) => n,
                 Err(_elapsed) => {
-                    publish(&mut core, &map, clock, &counters);
+                    publish(&mut core, &state, &counters);
                     last_publish = Instant::now();
                     continue;
                 }
@@ -127,7 +125,7 @@ async fn fusion_loop(
         if received == 0 {
             break; // the subscriber (the only sender) is gone
         }
-        let now_s = clock.now_s();
+        let now_s = state.clock.now_s();
         let handled = batch.len() as u64;
         for sample in batch.drain(..) {
             let payload = sample.payload().to_bytes();
@@ -144,7 +142,7 @@ async fn fusion_loop(
         }
         counters.handled.fetch_add(handled, Ordering::Relaxed);
         if last_publish.elapsed() >= config.publish_interval {
-            publish(&mut core, &map, clock, &counters);
+            publish(&mut core, &state, &counters);
             last_publish = Instant::now();
             let dropped = counters.dropped.load(Ordering::Relaxed);
             if dropped > drops_reported
@@ -160,13 +158,15 @@ async fn fusion_loop(
             }
         }
     }
-    publish(&mut core, &map, clock, &counters);
+    publish(&mut core, &state, &counters);
     core
 }
 
-fn publish(core: &mut ServerCore, map: &MapStore, clock: ServerClock, counters: &IngestCounters) {
-    if let Some(version) = core.snapshot(clock.now_s()) {
-        map.store(Arc::new(version));
+fn publish(core: &mut ServerCore, state: &AppState, counters: &IngestCounters) {
+    if let Some(version) = core.snapshot(state.clock.now_s()) {
+        let number = version.version;
+        state.map.store(Arc::new(version));
+        state.events.published(number);
         counters.published.fetch_add(1, Ordering::Relaxed);
     }
 }

@@ -9,6 +9,7 @@
 //! - [`map`]: the immutable [`MapVersion`]s it publishes (JSON serialized once per version).
 //! - [`ingest`]: zenoh subscriber → bounded queue → fusion task → new version.
 //! - [`http`]: the axum API ([`app`]), reading only the latest version.
+//! - [`events`]: `GET /api/v1/events`, Server-Sent Events of map versions and robots.
 //! - [`http_client`]: a minimal keep-alive HTTP/1.1 GET client (benchmark, tests).
 //! - [`server`]: [`Server`], zenoh router + ingest + HTTP assembled.
 //! - [`demo`]: server plus simulated robots in one process (`fleetmap-server demo`).
@@ -17,6 +18,7 @@
 pub mod bench;
 pub mod core;
 pub mod demo;
+pub mod events;
 pub mod grid;
 pub mod grid_render;
 pub mod http;

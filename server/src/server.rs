@@ -210,6 +210,8 @@ impl Server {
     /// Stops HTTP (letting requests in flight finish), the receive path (applying what is
     /// queued), then zenoh; returns the core with the final state.
     pub async fn shutdown(self) -> Result<ServerCore, ServerError> {
+        // Event streams never end by themselves: end them, or HTTP would wait for them.
+        self.state.events.close();
         let _ = self.http_shutdown.send(());
         if tokio::time::timeout(Duration::from_secs(5), self.http_task).await.is_err() {
             tracing::warn!("HTTP did not shut down within 5 s");
