@@ -11,6 +11,7 @@
 //! | `GET /api/v1/grid.yaml`   | `map_server`'s YAML for that PGM (origin, resolution, thresholds), with `ETag` |
 //! | `GET /api/v1/grid/meta`   | resolution, tile size, bounds, version, tile counts (see [`crate::grid_render::GridMeta`]) |
 //! | `GET /api/v1/events`      | Server-Sent Events: new map versions, robots joining and leaving (see [`crate::events`]) |
+//! | `GET /`, `/viewer/{name}` | the web viewer, embedded files from a fixed table (see [`crate::assets`]) |
 //!
 //! The three grid images take `?robot=ID` (that robot's own layer instead of the merged
 //! grid) and `?x0=&y0=&x1=&y1=` (a region in metres, all four or none); see
@@ -137,6 +138,7 @@ pub fn app(state: AppState) -> Router {
         .route("/api/v1/grid.yaml", get(grid_yaml))
         .route("/api/v1/grid/meta", get(grid_meta))
         .route("/api/v1/events", get(crate::events::events))
+        .merge(crate::assets::routes())
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .with_state(state)
@@ -156,7 +158,7 @@ async fn health() -> Response {
 }
 
 /// Whether `If-None-Match` in `headers` matches `etag` (a quoted strong tag without commas).
-fn etag_matches(headers: &HeaderMap, etag: &str) -> bool {
+pub(crate) fn etag_matches(headers: &HeaderMap, etag: &str) -> bool {
     headers.get(header::IF_NONE_MATCH).and_then(|v| v.to_str().ok()).is_some_and(|tags| {
         tags.split(',').map(str::trim).any(|t| t == "*" || t == etag || t.strip_prefix("W/") == Some(etag))
     })

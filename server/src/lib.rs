@@ -10,11 +10,13 @@
 //! - [`ingest`]: zenoh subscriber → bounded queue → fusion task → new version.
 //! - [`http`]: the axum API ([`app`]), reading only the latest version.
 //! - [`events`]: `GET /api/v1/events`, Server-Sent Events of map versions and robots.
+//! - [`assets`]: the web viewer's embedded files, served at `/`.
 //! - [`http_client`]: a minimal keep-alive HTTP/1.1 GET client (benchmark, tests).
 //! - [`server`]: [`Server`], zenoh router + ingest + HTTP assembled.
 //! - [`demo`]: server plus simulated robots in one process (`fleetmap-server demo`).
 //! - [`bench`](mod@bench): the end-to-end ingest benchmark (`fleetmap-server bench-ingest`).
 
+pub mod assets;
 pub mod bench;
 pub mod core;
 pub mod demo;
