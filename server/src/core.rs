@@ -27,6 +27,17 @@
 //! landmarks whose `Λ` is numerically singular are not served). [`IdScope::Local`]
 //! landmarks are not fused across robots: each is served on its own as `"<robot>/<landmark>"`.
 //!
+//! # Unknown start poses
+//! With [`CoreConfig::start_pose`] = [`StartPoseMode::Estimate`] the rule above holds per
+//! robot frame: the core keeps every robot's entries exactly as above, and
+//! [`crate::alignment`] estimates each robot's `world_from_robot` and links matching landmarks
+//! across robots. The served map then holds the aligned robots' landmarks in the world frame —
+//! each fused landmark the sum of its members' rotated information
+//! ([`crate::alignment::information_to_world`]) — and every unaligned robot's landmarks in its
+//! own layer and frame. The alignment is polled in [`ServerCore::snapshot`] (rate-limited by
+//! `now_s`); [`ServerCore::has_changes`] stays true while an attempt waits for its rate limit.
+//! Only the anchor's grid tiles are merged in that mode.
+//!
 //! Fusion is incremental: applying a message only marks the landmarks it touched dirty;
 //! [`ServerCore::snapshot`] recomputes those from the stored per-robot entries (a sum over at
 //! most the number of robots, exact, no running sums to drift) and serializes a new version.
@@ -56,12 +67,19 @@
 use std::collections::{BTreeMap, HashMap};
 
 use fleetmap_proto::keys::TopicKind;
+use fleetmap_slam::geometry::Pose2;
 use fleetmap_proto::{
     self as proto, Body, Envelope, GridTiles, IdScope, LandmarkEntry, LandmarkInfo, PoseEstimate, TileCells,
 };
 
+use crate::alignment::{
+    AlignmentConfig, AlignmentStatus, Aligner, CandidateError, LandmarkKey, RobotLandmarks, StartPoseMode,
+    fuse_world,
+};
 use crate::grid::{GridStore, TileOutcome};
-use crate::map::{LandmarkView, MapVersion, MapView, RobotStatus, RobotView};
+use crate::map::{
+    AlignmentView, LandmarkView, LayerView, MapVersion, MapView, RobotAlignmentView, RobotStatus, RobotView,
+};
 
 /// Name under which rejections of messages with an unparsable key are counted.
 pub const UNKNOWN_ROBOT: &str = "unknown";
@@ -90,6 +108,14 @@ pub struct CoreConfig {
     /// Most grid tiles one robot may hold (1 KiB each); a message that would exceed it is
     /// rejected ([`RejectReason::TooManyGridTiles`]).
     pub max_grid_tiles_per_robot: usize,
+    /// Whether robots' map frames are the world frame ([`StartPoseMode::Known`], the default)
+    /// or are estimated ([`StartPoseMode::Estimate`], see [`crate::alignment`]).
+    pub start_pose: StartPoseMode,
+    /// In `Estimate` mode, the robot whose frame is the world frame; `None`: the first robot
+    /// to send a valid message.
+    pub anchor_robot: Option<String>,
+    /// Settings of the alignment in `Estimate` mode.
+    pub alignment: AlignmentConfig,
 }
 
 impl Default for CoreConfig {
@@ -102,6 +128,9 @@ impl Default for CoreConfig {
             max_rejecting_ids: 10_000,
             grid_resolution_mm: None,
             max_grid_tiles_per_robot: 1 << 16,
+            start_pose: StartPoseMode::Known,
+            anchor_robot: None,
+            alignment: AlignmentConfig::default(),
         }
     }
 }
@@ -270,6 +299,11 @@ impl Contribution {
             live: entry.information.iter().any(|&v| v != 0.0),
         }
     }
+
+    /// Whether `other` carries the same information (a re-send of unchanged state).
+    fn same_content(&self, other: &Self) -> bool {
+        self.information == other.information && self.information_vector == other.information_vector
+    }
 }
 
 /// A landmark's information, summed or single, and what it implies.
@@ -360,6 +394,9 @@ struct RobotState {
     /// Local-scope landmarks.
     local: BTreeMap<u32, LocalSlot>,
     local_dirty: bool,
+    /// Counts changes of the content of the robot's landmark entries (a re-send of unchanged
+    /// state does not count): the alignment re-runs only when it moved.
+    generation: u64,
 }
 
 /// Rejection counter of one key robot id.
@@ -388,6 +425,12 @@ pub struct ServerCore {
     version: u64,
     /// Something changed since the last snapshot.
     changed: bool,
+    /// Frame alignment (`Estimate` mode).
+    aligner: Aligner,
+    /// Each robot's landmark set as the aligner sees it, rebuilt when its generation moved.
+    landmark_sets: Vec<RobotLandmarks>,
+    /// The aligner has an attempt waiting for its rate limit.
+    alignment_pending: bool,
 }
 
 impl ServerCore {
@@ -395,7 +438,6 @@ impl ServerCore {
     pub fn new(config: CoreConfig) -> Self {
         Self {
             grid: GridStore::new(config.grid_resolution_mm),
-            config,
             robots: Vec::new(),
             robot_index: HashMap::new(),
             global: BTreeMap::new(),
@@ -404,6 +446,10 @@ impl ServerCore {
             stats: CoreStats::default(),
             version: 0,
             changed: false,
+            aligner: Aligner::new(config.alignment.clone()),
+            landmark_sets: Vec::new(),
+            alignment_pending: false,
+            config,
         }
     }
 
@@ -417,9 +463,10 @@ impl ServerCore {
         self.stats
     }
 
-    /// Whether something changed since the last [`Self::snapshot`].
+    /// Whether something changed since the last [`Self::snapshot`], or an alignment attempt
+    /// is waiting for its rate limit (so the shell should call [`Self::snapshot`] again).
     pub fn has_changes(&self) -> bool {
-        self.changed
+        self.changed || self.alignment_pending
     }
 
     /// Number of the last version built (0 before the first).
@@ -533,7 +580,7 @@ impl ServerCore {
                 let reason = RejectReason::TooManyRobots { max: self.config.max_robots };
                 return Err(self.reject(now_s, key_robot_id, reason));
             }
-            None => self.add_robot(key_robot_id, envelope),
+            None => self.add_robot(now_s, key_robot_id, envelope),
         };
         self.stats.received += 1;
         self.stats.accepted += 1;
@@ -569,8 +616,17 @@ impl ServerCore {
         Some(self.grid.robot_tile_count(robot) + new)
     }
 
-    fn add_robot(&mut self, id: &str, envelope: &Envelope) -> u32 {
+    fn add_robot(&mut self, now_s: f64, id: &str, envelope: &Envelope) -> u32 {
         let index = u32::try_from(self.robots.len()).expect("max_robots fits in u32");
+        let anchor = match &self.config.anchor_robot {
+            Some(anchor) => anchor == id,
+            None => self.aligner.anchor().is_none(),
+        };
+        self.aligner.add_robot(index, anchor, now_s);
+        if self.config.start_pose == StartPoseMode::Estimate && !anchor {
+            // Grid alignment is not implemented: only the anchor's tiles are merged.
+            self.grid.exclude_from_merge(index);
+        }
         self.robots.push(RobotState {
             id: id.to_owned(),
             epoch: envelope.epoch,
@@ -590,6 +646,7 @@ impl ServerCore {
             live: 0,
             local: BTreeMap::new(),
             local_dirty: false,
+            generation: 0,
         });
         self.robot_index.insert(id.to_owned(), index);
         index
@@ -643,6 +700,7 @@ impl ServerCore {
         let new_epoch = envelope.epoch > current_epoch;
         if new_epoch {
             self.discard_robot_entries(robot);
+            self.aligner.reset_robot(robot, now_s);
             self.grid.discard_robot(robot);
             let state = &mut self.robots[robot as usize];
             state.epoch = envelope.epoch;
@@ -722,6 +780,7 @@ impl ServerCore {
         let state = &mut self.robots[robot as usize];
         let globals = std::mem::take(&mut state.global);
         state.live = 0;
+        state.generation += 1;
         if !state.local.is_empty() {
             state.local.clear();
             state.local_dirty = true;
@@ -752,12 +811,14 @@ impl ServerCore {
                     return false;
                 }
                 state.live = state.live + usize::from(new.live) - usize::from(old.live);
+                state.generation += u64::from(!old.same_content(&new));
                 *old = new;
             }
             Err(i) => {
                 slot.contributions.insert(i, new);
                 state.global.push(landmark);
                 state.live += usize::from(new.live);
+                state.generation += 1;
             }
         }
         if !slot.dirty {
@@ -776,12 +837,14 @@ impl ServerCore {
                     return false;
                 }
                 state.live = state.live + usize::from(new.live) - usize::from(slot.contribution.live);
+                state.generation += u64::from(!slot.contribution.same_content(&new));
                 slot.contribution = new;
                 slot.dirty = true;
             }
             None => {
                 state.live += usize::from(new.live);
                 state.local.insert(landmark, LocalSlot { contribution: new, estimate: None, dirty: true });
+                state.generation += 1;
             }
         }
         state.local_dirty = true;
@@ -891,9 +954,88 @@ impl ServerCore {
         }
     }
 
+    /// Rebuilds the landmark set (as the aligner sees it) of every robot whose entries changed.
+    fn refresh_landmark_sets(&mut self) {
+        self.refresh();
+        self.landmark_sets.resize_with(self.robots.len(), RobotLandmarks::default);
+        for ((state, set), index) in self.robots.iter().zip(&mut self.landmark_sets).zip(0u32..) {
+            if set.id == state.id && set.generation == state.generation {
+                continue;
+            }
+            let mut landmarks = Vec::with_capacity(state.live);
+            for &landmark in &state.global {
+                let Some(slot) = self.global.get(&landmark) else { continue };
+                if let Some(c) = slot.contributions.iter().find(|c| c.robot == index && c.live)
+                    && let Some(e) = FusedEstimate::solve(c.information, c.information_vector, 1)
+                {
+                    landmarks.push((LandmarkKey { global: true, id: landmark }, e));
+                }
+            }
+            for (&id, slot) in &state.local {
+                if let Some(e) = slot.estimate {
+                    landmarks.push((LandmarkKey { global: false, id }, e));
+                }
+            }
+            landmarks.sort_unstable_by_key(|&(key, _)| key);
+            *set = RobotLandmarks { id: state.id.clone(), generation: state.generation, landmarks };
+        }
+    }
+
+    /// In [`StartPoseMode::Estimate`]: runs the alignment attempts that are due and
+    /// re-decides every robot's `world_from_robot` (see [`crate::alignment`]); returns whether
+    /// an alignment changed. [`Self::snapshot`] and [`Self::build_version`] call it; a shell
+    /// need not. Does nothing in `Known` mode.
+    pub fn poll_alignment(&mut self, now_s: f64) -> bool {
+        if self.config.start_pose != StartPoseMode::Estimate {
+            return false;
+        }
+        self.refresh_landmark_sets();
+        let changed = self.aligner.poll(now_s, &self.landmark_sets);
+        self.changed |= changed;
+        self.alignment_pending = self.aligner.pending(&self.landmark_sets);
+        changed
+    }
+
+    /// The alignment of robot `robot_id`, `None` if unknown. In `Known` mode every robot is
+    /// aligned with the identity.
+    pub fn alignment_status(&self, robot_id: &str) -> Option<AlignmentStatus> {
+        let &index = self.robot_index.get(robot_id)?;
+        match self.config.start_pose {
+            StartPoseMode::Known => Some(AlignmentStatus::known()),
+            StartPoseMode::Estimate => self.aligner.status(index).cloned(),
+        }
+    }
+
+    /// Adds evidence `reference_from_robot` from another source than landmark alignment (a
+    /// robot-robot sighting, grid matching) to robot `robot_id`'s candidates
+    /// ([`crate::alignment::Aligner::add_candidate`]); it takes effect at the next poll. An
+    /// invalid candidate, unknown robots, or `Known` mode are refused and counted.
+    pub fn add_candidate(
+        &mut self,
+        now_s: f64,
+        robot_id: &str,
+        reference_id: &str,
+        candidate: &fleetmap_slam::alignment::RelativePoseCandidate,
+    ) -> Result<(), CandidateError> {
+        if self.config.start_pose != StartPoseMode::Estimate {
+            self.aligner.count_refused();
+            return Err(CandidateError::KnownMode);
+        }
+        let (Some(&robot), Some(&reference)) =
+            (self.robot_index.get(robot_id), self.robot_index.get(reference_id))
+        else {
+            self.aligner.count_refused();
+            return Err(CandidateError::UnknownRobot(format!("{robot_id} or {reference_id}")));
+        };
+        self.aligner.add_candidate(now_s, robot, reference, candidate)?;
+        self.changed = true;
+        Ok(())
+    }
+
     /// Builds the next [`MapVersion`] if anything changed since the last one (recomputing
-    /// the dirty landmarks and serializing the map once), else `None`.
+    /// the dirty landmarks, polling the alignment and serializing the map once), else `None`.
     pub fn snapshot(&mut self, now_s: f64) -> Option<MapVersion> {
+        self.poll_alignment(now_s);
         if !self.changed {
             return None;
         }
@@ -903,36 +1045,97 @@ impl ServerCore {
     /// Builds the next [`MapVersion`] even if nothing changed.
     pub fn build_version(&mut self, now_s: f64) -> MapVersion {
         self.refresh();
+        self.poll_alignment(now_s);
         self.changed = false;
         self.version += 1;
         self.stats.versions += 1;
+        let estimate = self.config.start_pose == StartPoseMode::Estimate;
 
         let mut order: Vec<&RobotState> = self.robots.iter().collect();
         order.sort_unstable_by(|a, b| a.id.cmp(&b.id));
+        let index_of = |s: &RobotState| self.robot_index[&s.id];
+        let world_from = |s: &RobotState| -> Option<Pose2> {
+            if !estimate {
+                return Some(Pose2::identity());
+            }
+            self.aligner.status(index_of(s)).filter(|a| a.aligned).map(|a| a.world_from_robot)
+        };
 
         let mut landmarks = Vec::with_capacity(self.global.len());
-        for (&id, slot) in &self.global {
-            if let Some(f) = &slot.fused {
-                landmarks.push(LandmarkView::global(id, f));
+        let mut layers = Vec::new();
+        if estimate {
+            let known_ids = self.config.alignment.known_ids;
+            let aligned: Vec<Option<Pose2>> = self.robots.iter().map(|s| world_from(s)).collect();
+            let links = self.aligner.correspondences();
+            for w in fuse_world(&self.landmark_sets, &aligned, &links, known_ids) {
+                let label = |&(r, key): &(u32, LandmarkKey)| {
+                    landmark_label(&self.robots[r as usize].id, key, known_ids)
+                };
+                let members: Vec<String> = w.members.iter().map(label).collect();
+                landmarks.push(LandmarkView::merged(members, &w.estimate));
             }
-        }
-        for state in &order {
-            for (&id, slot) in &state.local {
-                if let Some(e) = &slot.estimate {
-                    landmarks.push(LandmarkView::local(&state.id, id, e));
+            for state in order.iter().filter(|s| world_from(s).is_none()) {
+                let set = &self.landmark_sets[index_of(state) as usize];
+                let layer_landmarks = set
+                    .landmarks
+                    .iter()
+                    .map(|(key, e)| LandmarkView::labelled(landmark_label(&state.id, *key, known_ids), e))
+                    .collect();
+                layers.push(LayerView { robot: state.id.clone(), frame: state.id.clone(), landmarks: layer_landmarks });
+            }
+        } else {
+            for (&id, slot) in &self.global {
+                if let Some(f) = &slot.fused {
+                    landmarks.push(LandmarkView::global(id, f));
+                }
+            }
+            for state in &order {
+                for (&id, slot) in &state.local {
+                    if let Some(e) = &slot.estimate {
+                        landmarks.push(LandmarkView::local(&state.id, id, e));
+                    }
                 }
             }
         }
         let robots: Vec<RobotView> = order
             .iter()
-            .map(|s| RobotView {
-                id: s.id.clone(),
-                pose: s.pose.pose,
-                last_seq: s.newest.map_or(0, |(_, seq)| seq),
-                messages: s.messages,
+            .map(|s| {
+                let world = world_from(s);
+                let [x, y, theta] = s.pose.pose;
+                let pose = match world {
+                    Some(w) if estimate => {
+                        let p = w.compose(&Pose2::new(x, y, theta));
+                        [p.x, p.y, p.theta]
+                    }
+                    _ => s.pose.pose,
+                };
+                RobotView {
+                    id: s.id.clone(),
+                    pose,
+                    aligned: world.is_some(),
+                    last_seq: s.newest.map_or(0, |(_, seq)| seq),
+                    messages: s.messages,
+                }
             })
             .collect();
-        let view = MapView { version: self.version, frame: "world", landmarks, robots };
+        let alignment = AlignmentView {
+            version: self.version,
+            mode: self.config.start_pose,
+            anchor: if estimate {
+                self.aligner.anchor().map(|a| self.robots[a as usize].id.clone())
+            } else {
+                None
+            },
+            robots: order
+                .iter()
+                .map(|s| {
+                    let status = self.alignment_status(&s.id).expect("a known robot");
+                    let reference = status.reference.map(|r| self.robots[r as usize].id.clone());
+                    RobotAlignmentView::new(&s.id, &status, reference)
+                })
+                .collect(),
+        };
+        let view = MapView { version: self.version, frame: "world", landmarks, layers, robots };
 
         let mut statuses: HashMap<String, RobotStatus> =
             self.robots.iter().zip(0..).map(|(s, index)| (s.id.clone(), self.status_of(s, index))).collect();
@@ -940,7 +1143,18 @@ impl ServerCore {
             statuses.entry(id.clone()).or_insert_with(|| Self::rejected_status(id, counter));
         }
         let grid = self.grid.snapshot();
-        MapVersion::new(self.config.instance_id, view, statuses, self.stats, grid, now_s)
+        MapVersion::new(self.config.instance_id, view, statuses, self.stats, grid, alignment, now_s)
+    }
+}
+
+/// A landmark's id in the served map: `"<robot>/<id>"` for a local id, `"<robot>/g<id>"` for a
+/// global id that is robot-local (`Estimate` mode without `known_ids`), `"<id>"` for a shared
+/// global id.
+fn landmark_label(robot: &str, key: LandmarkKey, known_ids: bool) -> String {
+    match (key.global, known_ids) {
+        (true, true) => key.id.to_string(),
+        (true, false) => format!("{robot}/g{}", key.id),
+        (false, _) => format!("{robot}/{}", key.id),
     }
 }
 

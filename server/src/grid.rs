@@ -155,6 +155,9 @@ pub struct GridStore {
     dirty: Vec<TileKey>,
     changed: bool,
     snapshot: Arc<GridSnapshot>,
+    /// Robots whose tiles are kept in their own layer only, not merged (robots whose frame
+    /// is not the world frame; see [`Self::exclude_from_merge`]).
+    unmerged: std::collections::BTreeSet<u32>,
 }
 
 impl GridStore {
@@ -177,6 +180,12 @@ impl GridStore {
             self.resolution_mm = Some(resolution_mm);
             self.changed = true;
         }
+    }
+
+    /// Keeps robot `robot`'s tiles out of the merged grid (its own layer still has them). Call
+    /// it before the robot's first tile.
+    pub fn exclude_from_merge(&mut self, robot: u32) {
+        self.unmerged.insert(robot);
     }
 
     /// Tiles robot `robot` holds.
@@ -224,6 +233,11 @@ impl GridStore {
             }
             None => {
                 state.tiles.insert(key, RobotTile { version, seq, cells: Arc::new(cells) });
+                if self.unmerged.contains(&robot) {
+                    state.layer = None;
+                    self.changed = true;
+                    return TileOutcome::Applied;
+                }
                 let slot = self.merged.entry(key).or_insert_with(|| MergedSlot {
                     robots: Vec::new(),
                     cells: Arc::new([0; GRID_TILE_CELL_COUNT]),

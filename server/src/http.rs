@@ -6,6 +6,7 @@
 //! | `GET /api/v1/map`         | the map (see [`crate::map`]) with `ETag`; `If-None-Match` → 304 |
 //! | `GET /api/v1/robots/{id}` | [`RobotStatus`] + `last_message_age_s`, or 404            |
 //! | `GET /api/v1/stats`       | core and ingest counters                                  |
+//! | `GET /api/v1/alignment`   | every robot's `world_from_robot` and evidence (see [`crate::map`]), with `ETag`; `If-None-Match` → 304; `?robot=ID` → that robot's entry, or 404 |
 //! | `GET /api/v1/grid.png`    | the occupancy grid as a grayscale PNG, with `ETag`; `If-None-Match` → 304 |
 //! | `GET /api/v1/grid.pgm`    | the same as a binary PGM for ROS `map_server`, with `ETag` |
 //! | `GET /api/v1/grid.yaml`   | `map_server`'s YAML for that PGM (origin, resolution, thresholds), with `ETag` |
@@ -133,6 +134,7 @@ pub fn app(state: AppState) -> Router {
         .route("/api/v1/map", get(map))
         .route("/api/v1/robots/{id}", get(robot))
         .route("/api/v1/stats", get(stats))
+        .route("/api/v1/alignment", get(alignment))
         .route("/api/v1/grid.png", get(grid_png))
         .route("/api/v1/grid.pgm", get(grid_pgm))
         .route("/api/v1/grid.yaml", get(grid_yaml))
@@ -220,6 +222,49 @@ async fn stats(State(state): State<AppState>) -> Response {
         ingest: state.ingest.snapshot(),
     };
     (StatusCode::OK, axum::Json(body)).into_response()
+}
+
+async fn alignment(State(state): State<AppState>, headers: HeaderMap, params: GridParams) -> Response {
+    let pairs = match params {
+        Ok(Query(pairs)) => pairs,
+        Err(e) => return parameter_error(&QueryError { parameter: "query".into(), message: e.body_text() }),
+    };
+    let mut robot = None;
+    for (name, value) in pairs {
+        match name.as_str() {
+            "robot" if robot.is_none() => robot = Some(value),
+            "robot" => {
+                let message = "robot given twice".to_owned();
+                return parameter_error(&QueryError { parameter: name, message });
+            }
+            _ => {
+                let message = format!("unknown parameter {name:?}");
+                return parameter_error(&QueryError { parameter: name, message });
+            }
+        }
+    }
+    let version = state.map.load_full();
+    let body = match &robot {
+        None => version.alignment_json.clone(),
+        Some(id) => match version.alignment.robots.iter().find(|r| &r.id == id) {
+            Some(entry) => bytes::Bytes::from(serde_json::to_vec(entry).expect("alignment view serializes")),
+            None => return error_response(StatusCode::NOT_FOUND, format!("unknown robot {id:?}")),
+        },
+    };
+    // The alignment is part of the map version: the version names it, per robot if asked.
+    let etag = match &robot {
+        None => format!("\"{:x}-{}-alignment\"", version.instance_id, version.version),
+        Some(id) => format!("\"{:x}-{}-alignment-{id}\"", version.instance_id, version.version),
+    };
+    let etag_value = HeaderValue::from_str(&etag).expect("robot ids are ASCII");
+    if etag_matches(&headers, &etag) {
+        return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag_value)]).into_response();
+    }
+    let mut response = json_bytes(StatusCode::OK, body);
+    let h = response.headers_mut();
+    h.insert(header::ETAG, etag_value);
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
+    response
 }
 
 /// The query of a grid request, as `(name, value)` pairs.

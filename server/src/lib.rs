@@ -4,6 +4,8 @@
 //! A sans-IO core inside thin async shells (see `ARCHITECTURE.md`):
 //!
 //! - [`core`]: [`ServerCore`], all fusion logic; never awaits, never reads a clock.
+//! - [`alignment`]: `world_from_robot` per robot for unknown start poses (landmark alignment,
+//!   PCM) and the world-frame fusion of matched landmarks, sans-IO.
 //! - [`grid`]: the fused occupancy grid (per-robot tiles, merged sum), sans-IO.
 //! - [`grid_render`]: grid images (PNG, ROS `map_server` PGM + YAML) and metadata, sans-IO.
 //! - [`map`]: the immutable [`MapVersion`]s it publishes (JSON serialized once per version).
@@ -16,6 +18,7 @@
 //! - [`demo`]: server plus simulated robots in one process (`fleetmap-server demo`).
 //! - [`bench`](mod@bench): the end-to-end ingest benchmark (`fleetmap-server bench-ingest`).
 
+pub mod alignment;
 pub mod assets;
 pub mod bench;
 pub mod core;
