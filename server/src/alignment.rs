@@ -462,7 +462,11 @@ impl Aligner {
             return Err(CandidateError::Robots { robot, reference, reason: "unknown robot" });
         }
         if robot == reference {
-            return Err(CandidateError::Robots { robot, reference, reason: "a robot cannot reference itself" });
+            return Err(CandidateError::Robots {
+                robot,
+                reference,
+                reason: "a robot cannot reference itself",
+            });
         }
         if Some(robot) == self.anchor {
             return Err(CandidateError::Robots { robot, reference, reason: "the anchor is not aligned" });
@@ -535,7 +539,9 @@ impl Aligner {
         let refs: Vec<(u32, u64, u64)> = self
             .references(b)
             .into_iter()
-            .filter(|&r| robots.get(r as usize).is_some_and(|l| l.landmarks.len() >= self.config.min_landmarks))
+            .filter(|&r| {
+                robots.get(r as usize).is_some_and(|l| l.landmarks.len() >= self.config.min_landmarks)
+            })
             .map(|r| (r, robots[r as usize].generation, self.robots[r as usize].status_version))
             .collect();
         if refs.is_empty() {
@@ -584,10 +590,20 @@ impl Aligner {
     fn attempt(&mut self, now_s: f64, b: u32, refs: &[(u32, u64, u64)], robots: &[RobotLandmarks]) {
         let own = &robots[b as usize];
         let set_b = own.estimates();
-        for &(r, generation_r, _) in refs {
+        // References in id order: the candidates' serials (and so which is newest) must not
+        // depend on the order robots were first seen in.
+        let mut refs = refs.to_vec();
+        refs.sort_by(|x, y| robots[x.0 as usize].id.cmp(&robots[y.0 as usize].id));
+        for (r, generation_r, _) in refs {
             let reference = &robots[r as usize];
             let set_r = reference.estimates();
-            let seed = mix(&[self.config.seed, hash_str(&reference.id), hash_str(&own.id), generation_r, own.generation]);
+            let seed = mix(&[
+                self.config.seed,
+                hash_str(&reference.id),
+                hash_str(&own.id),
+                generation_r,
+                own.generation,
+            ]);
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
             self.robots[b as usize].status.attempts += 1;
             match align_landmarks(&set_r, &set_b, &self.config.landmarks, &mut rng) {
@@ -637,7 +653,12 @@ impl Aligner {
                 &c.covariance,
             );
             usable.push(i);
-            composed.push(RelativePoseCandidate { a_from_b: world_from_b, covariance: cov, kind: c.kind, tag: c.serial });
+            composed.push(RelativePoseCandidate {
+                a_from_b: world_from_b,
+                covariance: cov,
+                kind: c.kind,
+                tag: c.serial,
+            });
         }
         let mut next = AlignmentStatus::unaligned();
         if !composed.is_empty() {
@@ -841,7 +862,10 @@ mod tests {
             assert!((mean[0] - mu_w.x).abs() < 1e-9 && (mean[1] - mu_w.y).abs() < 1e-9);
         }
         // A retraction stays a retraction.
-        assert_eq!(information_to_world(&Pose2::new(1.0, 2.0, 0.3), [0.0; 4], [0.0; 2]), ([0.0; 4], [0.0; 2]));
+        assert_eq!(
+            information_to_world(&Pose2::new(1.0, 2.0, 0.3), [0.0; 4], [0.0; 2]),
+            ([0.0; 4], [0.0; 2])
+        );
     }
 
     fn landmarks(id: &str, points: &[(u32, f64, f64)], generation: u64) -> RobotLandmarks {
@@ -853,7 +877,10 @@ mod tests {
                 .iter()
                 .map(|&(k, x, y)| {
                     let l = [1.0 / sigma2, 0.0, 0.0, 1.0 / sigma2];
-                    (LandmarkKey { global: false, id: k }, FusedEstimate::solve(l, [x / sigma2, y / sigma2], 1).unwrap())
+                    (
+                        LandmarkKey { global: false, id: k },
+                        FusedEstimate::solve(l, [x / sigma2, y / sigma2], 1).unwrap(),
+                    )
                 })
                 .collect(),
         }

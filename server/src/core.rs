@@ -67,13 +67,13 @@
 use std::collections::{BTreeMap, HashMap};
 
 use fleetmap_proto::keys::TopicKind;
-use fleetmap_slam::geometry::Pose2;
 use fleetmap_proto::{
     self as proto, Body, Envelope, GridTiles, IdScope, LandmarkEntry, LandmarkInfo, PoseEstimate, TileCells,
 };
+use fleetmap_slam::geometry::Pose2;
 
 use crate::alignment::{
-    AlignmentConfig, AlignmentStatus, Aligner, CandidateError, LandmarkKey, RobotLandmarks, StartPoseMode,
+    Aligner, AlignmentConfig, AlignmentStatus, CandidateError, LandmarkKey, RobotLandmarks, StartPoseMode,
     fuse_world,
 };
 use crate::grid::{GridStore, TileOutcome};
@@ -1081,7 +1081,11 @@ impl ServerCore {
                     .iter()
                     .map(|(key, e)| LandmarkView::labelled(landmark_label(&state.id, *key, known_ids), e))
                     .collect();
-                layers.push(LayerView { robot: state.id.clone(), frame: state.id.clone(), landmarks: layer_landmarks });
+                layers.push(LayerView {
+                    robot: state.id.clone(),
+                    frame: state.id.clone(),
+                    landmarks: layer_landmarks,
+                });
             }
         } else {
             for (&id, slot) in &self.global {

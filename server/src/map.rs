@@ -364,8 +364,13 @@ impl MapVersion {
 
     /// Version 0: no landmarks, no robots, no grid tiles.
     pub fn empty(instance_id: u64) -> Self {
-        let view =
-            MapView { version: 0, frame: "world", landmarks: Vec::new(), layers: Vec::new(), robots: Vec::new() };
+        let view = MapView {
+            version: 0,
+            frame: "world",
+            landmarks: Vec::new(),
+            layers: Vec::new(),
+            robots: Vec::new(),
+        };
         let alignment = AlignmentView {
             version: 0,
             mode: crate::alignment::StartPoseMode::Known,

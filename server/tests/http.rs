@@ -78,8 +78,8 @@ async fn map_with_etag_and_304() {
     assert_eq!(
         map["robots"],
         serde_json::json!([
-            {"id": "r1", "pose": [0.0, 1.0, 0.1], "last_seq": 0, "messages": 1},
-            {"id": "r2", "pose": [3.0, 1.0, 0.1], "last_seq": 3, "messages": 1},
+            {"id": "r1", "pose": [0.0, 1.0, 0.1], "aligned": true, "last_seq": 0, "messages": 1},
+            {"id": "r2", "pose": [3.0, 1.0, 0.1], "aligned": true, "last_seq": 3, "messages": 1},
         ])
     );
 
