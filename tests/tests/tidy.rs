@@ -100,6 +100,7 @@ fn cores_do_not_await() {
         "agent/src/core.rs",
         "agent/src/grid_core.rs",
         "server/src/core.rs",
+        "server/src/alignment.rs",
         "server/src/grid.rs",
         "server/src/grid_render.rs",
     ] {
