@@ -298,6 +298,10 @@ pub enum CandidateError {
     KnownMode,
 }
 
+/// What an attempt saw: the robot's generation and `(reference, generation, transform
+/// version)` of each reference. An attempt is repeated only when this changed.
+type AttemptKey = (u64, Vec<(u32, u64, u64)>);
+
 #[derive(Debug, Clone)]
 struct RobotAlignment {
     candidates: Vec<StoredCandidate>,
@@ -305,7 +309,7 @@ struct RobotAlignment {
     last_attempt_s: f64,
     /// What the last attempt saw: own generation and `(reference, generation, transform
     /// version)` of each reference.
-    attempted: Option<(u64, Vec<(u32, u64, u64)>)>,
+    attempted: Option<AttemptKey>,
     /// Increases whenever `status`'s decision changes.
     status_version: u64,
 }
@@ -528,7 +532,7 @@ impl Aligner {
     }
 
     /// The attempt key if robot `b` should be attempted once its rate limit allows.
-    fn wants_attempt(&self, b: u32, robots: &[RobotLandmarks]) -> Option<(u64, Vec<(u32, u64, u64)>)> {
+    fn wants_attempt(&self, b: u32, robots: &[RobotLandmarks]) -> Option<AttemptKey> {
         if Some(b) == self.anchor || self.anchor.is_none() {
             return None;
         }

@@ -1065,7 +1065,7 @@ impl ServerCore {
         let mut layers = Vec::new();
         if estimate {
             let known_ids = self.config.alignment.known_ids;
-            let aligned: Vec<Option<Pose2>> = self.robots.iter().map(|s| world_from(s)).collect();
+            let aligned: Vec<Option<Pose2>> = self.robots.iter().map(&world_from).collect();
             let links = self.aligner.correspondences();
             for w in fuse_world(&self.landmark_sets, &aligned, &links, known_ids) {
                 let label = |&(r, key): &(u32, LandmarkKey)| {

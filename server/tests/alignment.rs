@@ -216,10 +216,13 @@ fn overlapping_pair(seed: u64) -> Vec<Robot> {
     scene(seed, &["a", "b"])
 }
 
+/// Per seed: the alignment error `(m, rad)` if aligned, and the merged pairs `(true, false)`.
+type SeedResult = (u64, Option<(f64, f64)>, (usize, usize));
+
 #[test]
 fn overlapping_robots_align_through_the_core_and_never_wrongly() {
     const SEEDS: std::ops::Range<u64> = 2000..2040;
-    let results: Vec<(u64, Option<(f64, f64)>, (usize, usize))> = std::thread::scope(|scope| {
+    let results: Vec<SeedResult> = std::thread::scope(|scope| {
         let handles: Vec<_> = [0u64, 1]
             .map(|half| {
                 scope.spawn(move || {
