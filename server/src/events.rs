@@ -253,8 +253,20 @@ mod tests {
                 (id.to_owned(), status)
             })
             .collect();
-        let view = MapView { version: n, frame: "world", landmarks: Vec::new(), robots: Vec::new() };
-        MapVersion::new(1, view, statuses, Default::default(), Arc::default(), 0.0)
+        let view = MapView {
+            version: n,
+            frame: "world",
+            landmarks: Vec::new(),
+            robots: Vec::new(),
+            layers: Vec::new(),
+        };
+        let alignment = crate::map::AlignmentView {
+            version: n,
+            mode: crate::alignment::StartPoseMode::Known,
+            anchor: None,
+            robots: Vec::new(),
+        };
+        MapVersion::new(1, view, statuses, Default::default(), Arc::default(), alignment, 0.0)
     }
 
     fn joined(id: &str) -> FleetEvent {

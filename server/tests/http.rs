@@ -147,7 +147,7 @@ async fn robot_status_and_404() {
 #[tokio::test]
 async fn unknown_routes_and_methods_are_json_errors() {
     let (state, _) = state();
-    for uri in ["/", "/api/v2/map", "/api/v1/robots", "/api/v1/map/extra"] {
+    for uri in ["/viewer", "/api/v2/map", "/api/v1/robots", "/api/v1/map/extra"] {
         let (status, _, body) = get(&state, uri, &[]).await;
         assert_eq!(status, StatusCode::NOT_FOUND, "{uri}");
         assert!(json(&body)["error"].as_str().unwrap().contains("no route"), "{uri}");
