@@ -93,13 +93,20 @@ fn scanmatch_far_outside_the_window_reports_no_match() {
     }
 }
 
-#[test]
-fn scanmatch_in_a_corridor_is_uncertain_along_it_only() {
+/// The corridor world, a 6 m lidar, the map from 7 scans along its axis, and the random
+/// number generator after mapping.
+fn corridor_map() -> (Vec<grid_support::Segment>, grid_support::Lidar, OccupancyGrid, ChaCha8Rng) {
     let world = corridor();
     let lidar = grid_support::Lidar { range_max_m: 6.0, ..LIDAR };
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let mapping: Vec<Pose2> = (-3..=3).map(|k| Pose2::new(2.0 * f64::from(k), 0.0, 0.0)).collect();
     let map = build_map(&world, &mapping, &lidar, &mut rng);
+    (world, lidar, map, rng)
+}
+
+#[test]
+fn scanmatch_in_a_corridor_is_uncertain_along_it_only() {
+    let (world, lidar, map, mut rng) = corridor_map();
     let config = ScanMatchConfig::default();
     let truth = Pose2::new(0.3, 0.1, 0.02);
     let scan = raycast(&world, &truth, &lidar, &mut rng);
@@ -127,11 +134,7 @@ fn scanmatch_with_a_prior_stays_at_the_prior_along_a_corridor() {
     // Along the corridor the walls say nothing, so the likelihood alone leaves the lattice
     // optimum anywhere in the window; a prior keeps it where the prior is, while the walls
     // still correct the lateral and angular offsets.
-    let world = corridor();
-    let lidar = grid_support::Lidar { range_max_m: 6.0, ..LIDAR };
-    let mut rng = ChaCha8Rng::seed_from_u64(5);
-    let mapping: Vec<Pose2> = (-3..=3).map(|k| Pose2::new(2.0 * f64::from(k), 0.0, 0.0)).collect();
-    let map = build_map(&world, &mapping, &lidar, &mut rng);
+    let (world, lidar, map, mut rng) = corridor_map();
     let config = ScanMatchConfig::default();
     let prior_covariance = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(
         0.05f64.powi(2),
