@@ -37,6 +37,7 @@
 
 use super::GridSlamError;
 use super::odometry::{PoseGaussian, sample_odometry_motion, sample_pose_gaussian};
+use crate::alignment::se2::compose_jacobians;
 use crate::geometry::{Pose2, wrap_angle};
 use crate::grid::distance::{distance_m, squared_distances_int};
 use crate::grid::{
@@ -63,31 +64,34 @@ pub(crate) struct ProposalModels<'a> {
     pub match_prior: bool,
 }
 
+/// `J = ∂(robot ⊕ robot_from_sensor)/∂robot` ([`compose_jacobians`]): the identity but for the
+/// lever arm's `∂(x_s, y_s)/∂θ`.
+fn sensor_jacobian(world_from_robot: &Pose2, robot_from_sensor: &Pose2) -> Matrix3<f64> {
+    compose_jacobians(world_from_robot, robot_from_sensor).0
+}
+
 /// The robot pose's covariance from the sensor pose's: the inverse of [`sensor_covariance`]'s
-/// map, `J⁻¹ Σ J⁻ᵀ` (`J` is unit upper triangular, so always invertible).
+/// map, `J⁻¹ Σ J⁻ᵀ`.
 fn robot_covariance(
     world_from_robot: &Pose2,
     robot_from_sensor: &Pose2,
     sensor_covariance: &Matrix3<f64>,
 ) -> Matrix3<f64> {
-    let (s, c) = world_from_robot.theta.sin_cos();
-    let (tx, ty) = (robot_from_sensor.x, robot_from_sensor.y);
-    let inverse = Matrix3::new(1.0, 0.0, s * tx + c * ty, 0.0, 1.0, -(c * tx - s * ty), 0.0, 0.0, 1.0);
+    let inverse = sensor_jacobian(world_from_robot, robot_from_sensor)
+        .try_inverse()
+        .expect("J is unit upper triangular, so invertible");
     let covariance = inverse * sensor_covariance * inverse.transpose();
     (covariance + covariance.transpose()) * 0.5
 }
 
 /// The covariance of the sensor pose `robot ⊕ robot_from_sensor` given the robot pose's
-/// covariance: `J Σ Jᵀ` with `J = ∂(robot ⊕ t)/∂robot`, whose only off-identity entries are the
-/// lever arm's `∂(x_s, y_s)/∂θ = (−sin θ t_x − cos θ t_y, cos θ t_x − sin θ t_y)`.
+/// covariance: `J Σ Jᵀ`.
 pub(crate) fn sensor_covariance(
     world_from_robot: &Pose2,
     robot_from_sensor: &Pose2,
     robot_covariance: &Matrix3<f64>,
 ) -> Matrix3<f64> {
-    let (s, c) = world_from_robot.theta.sin_cos();
-    let (tx, ty) = (robot_from_sensor.x, robot_from_sensor.y);
-    let jacobian = Matrix3::new(1.0, 0.0, -s * tx - c * ty, 0.0, 1.0, c * tx - s * ty, 0.0, 0.0, 1.0);
+    let jacobian = sensor_jacobian(world_from_robot, robot_from_sensor);
     let covariance = jacobian * robot_covariance * jacobian.transpose();
     (covariance + covariance.transpose()) * 0.5
 }
