@@ -215,3 +215,62 @@ fn gridslam_skips_scans_until_the_robot_has_moved() {
         Err(GridSlamError::InvalidParameter { name: "resample_threshold", .. })
     ));
 }
+
+#[test]
+fn gridslam_gives_the_same_particles_on_one_thread_as_on_four() {
+    // The plans, weights and map writes run on rayon's pool, the draws in particle order: the
+    // thread count must not change a single bit of the result.
+    let config = GridSlamConfig { motion: NOISY, particles: 12, ..Default::default() };
+    let on = |threads| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| run(Some(&NOISY), config, 11))
+    };
+    let (one, four) = (on(1), on(4));
+    assert_eq!(one.estimates, four.estimates);
+    assert_eq!(one.matched, four.matched);
+    for (k, (a, b)) in one.slam.particles().iter().zip(four.slam.particles()).enumerate() {
+        assert_eq!(a.world_from_robot, b.world_from_robot, "particle {k}");
+        assert_eq!(a.log_weight, b.log_weight, "particle {k}");
+        assert!(a.map.tiles().eq(b.map.tiles()), "particle {k}: maps differ");
+    }
+}
+
+#[test]
+fn a_scan_that_cannot_be_written_changes_no_particle() {
+    // Without the improved proposal every particle draws from the motion prior, so the scan is
+    // first rejected when its beams are marked, after every particle was drawn and weighed:
+    // nothing may have been written by then.
+    let world = loop_room();
+    let start = Pose2::new(1.5, 1.25, 0.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let config = GridSlamConfig { improved_proposal: false, particles: 8, ..Default::default() };
+    let mut slam = GridSlam::new(config, start, ChaCha8Rng::seed_from_u64(2)).unwrap();
+    let mount = Pose2::identity();
+    slam.update(&Pose2::identity(), &raycast(&world, &start, &LIDAR_180, &mut rng), &mount).unwrap();
+    let step = Pose2::new(0.2, 0.0, 0.0);
+    let moved = start.compose(&step);
+    slam.update(&step, &raycast(&world, &moved, &LIDAR_180, &mut rng), &mount).unwrap();
+    let before = slam.clone();
+
+    // One beam ends 6·10⁷ m away, beyond the grid's 2³⁰ cells.
+    let mut scan = raycast(&world, &moved.compose(&step), &LIDAR_180, &mut rng);
+    scan.range_max_m = 1e9;
+    scan.ranges_m[0] = 6e7;
+    let error = slam.update(&step, &scan, &mount).unwrap_err();
+    assert!(
+        matches!(
+            error,
+            GridSlamError::Grid(fleetmap_slam::grid::GridError::OutOfBounds { what: "beam end point", .. })
+        ),
+        "{error:?}"
+    );
+    for (k, (a, b)) in slam.particles().iter().zip(before.particles()).enumerate() {
+        assert_eq!(a.world_from_robot, b.world_from_robot, "particle {k}");
+        assert_eq!(a.log_weight, b.log_weight, "particle {k}");
+        assert!(a.map.shares_storage_with(&b.map), "particle {k}: its map was written");
+    }
+    assert_eq!(slam.pose(), before.pose());
+}

@@ -56,7 +56,7 @@ pub use likelihood::{LikelihoodFieldModel, scan_log_likelihood};
 pub use raster::{MAX_RASTER_CELLS, Raster};
 pub use raycast::{CellRay, SUBCELLS_PER_CELL, SubcellPoint};
 pub use scan::{Reading, Scan};
-pub use sensor_model::{InverseSensorModel, ScanIntegration};
+pub use sensor_model::{InverseSensorModel, ScanIntegration, ScanMarks};
 pub use tile::Tile;
 
 use nalgebra::Vector2;
@@ -191,6 +191,14 @@ impl OccupancyGrid {
         self.tiles.get(&index).map(|t| &**t)
     }
 
+    /// A handle on tile `index`'s current storage. What it points to never changes: the grid
+    /// copies a shared tile before writing to it ([`Arc::make_mut`]), and a handle shares it.
+    /// So two handles for which [`Arc::ptr_eq`] holds have the same contents, which a publisher
+    /// can check without comparing 1024 cells.
+    pub fn shared_tile(&self, index: TileIndex) -> Option<Arc<Tile>> {
+        self.tiles.get(&index).cloned()
+    }
+
     /// Every allocated tile, row by row.
     pub fn tiles(&self) -> impl Iterator<Item = (TileIndex, &Tile)> {
         self.tiles.iter().map(|(&i, t)| (i, &**t))
@@ -302,6 +310,12 @@ impl OccupancyGrid {
             }
         }
         Ok(raster)
+    }
+
+    /// Whether one more write can be made: `Err` once the revisions are exhausted, the only way
+    /// a write of valid input fails.
+    pub fn can_write(&self) -> Result<(), GridError> {
+        self.next_revision().map(|_| ())
     }
 
     /// The revision the next write will carry, or an error before anything is written.

@@ -102,15 +102,52 @@ pub struct ScanIntegration {
     pub tiles_changed: usize,
 }
 
+/// A scan's once-per-scan cell marks ([`OccupancyGrid::mark_scan`]), ready to be written into
+/// the grid they were computed for by [`OccupancyGrid::apply_scan_marks`].
+///
+/// Marking reads nothing but the grid's resolution, so every particle of a filter can mark its
+/// scan first (and in parallel) and write only once every particle's scan was accepted: a
+/// rejected scan then leaves every map as it was.
+#[derive(Debug, Clone)]
+pub struct ScanMarks {
+    marks: Raster<u8>,
+    resolution_m: f64,
+    delta_by_mark: [f32; 3],
+    hits: usize,
+    misses: usize,
+    skipped: usize,
+    cells_marked: usize,
+}
+
+impl ScanMarks {
+    /// The scan's footprint: every cell its beams reach, and the sensor's.
+    pub fn footprint(&self) -> CellRect {
+        self.marks.rect()
+    }
+}
+
 impl OccupancyGrid {
     /// Integrates one scan taken at `world_from_sensor` (Probabilistic Robotics Table 9.1 with
     /// the ray-cast form of Table 9.2 described in the module docs). One revision.
+    /// [`Self::mark_scan`] followed by [`Self::apply_scan_marks`].
     pub fn integrate_scan(
         &mut self,
         model: &InverseSensorModel,
         world_from_sensor: &Pose2,
         scan: &Scan,
     ) -> Result<ScanIntegration, GridError> {
+        let marks = self.mark_scan(model, world_from_sensor, scan)?;
+        self.apply_scan_marks(&marks)
+    }
+
+    /// The cells one scan taken at `world_from_sensor` marks free or occupied (module docs),
+    /// without writing them: every check of [`Self::integrate_scan`] but the revision's.
+    pub fn mark_scan(
+        &self,
+        model: &InverseSensorModel,
+        world_from_sensor: &Pose2,
+        scan: &Scan,
+    ) -> Result<ScanMarks, GridError> {
         model.validate()?;
         scan.validate()?;
         let resolution = self.config.resolution_m;
@@ -142,7 +179,6 @@ impl OccupancyGrid {
                 .ok_or_else(|| out_of_bounds("beam end point", end_m))?;
             beams.push((end, hit));
         }
-        let revision = self.next_revision()?;
 
         let footprint = beams
             .iter()
@@ -177,15 +213,39 @@ impl OccupancyGrid {
         let cells_marked = values.iter().filter(|&&m| m != UNMARKED).count();
         let hits = beams.iter().filter(|(_, hit)| *hit).count();
 
-        let delta_by_mark = [0.0, model.log_odds_free, model.log_odds_occupied];
-        let tiles_changed = self.apply_marks(&marks, &delta_by_mark, revision);
-        self.revision = revision;
-        Ok(ScanIntegration {
-            revision,
+        Ok(ScanMarks {
+            marks,
+            resolution_m: resolution,
+            delta_by_mark: [0.0, model.log_odds_free, model.log_odds_occupied],
             hits,
             misses: beams.len() - hits,
             skipped,
             cells_marked,
+        })
+    }
+
+    /// Writes a scan's marks ([`Self::mark_scan`]) into the grid: one revision. Fails, writing
+    /// nothing, only when the marks were made for another resolution or the revisions are
+    /// exhausted ([`Self::can_write`] says beforehand whether they are).
+    pub fn apply_scan_marks(&mut self, marks: &ScanMarks) -> Result<ScanIntegration, GridError> {
+        if marks.resolution_m != self.config.resolution_m {
+            return Err(GridError::InvalidParameter {
+                name: "scan marks",
+                reason: format!(
+                    "made for a {} m grid, applied to a {} m one",
+                    marks.resolution_m, self.config.resolution_m
+                ),
+            });
+        }
+        let revision = self.next_revision()?;
+        let tiles_changed = self.apply_marks(&marks.marks, &marks.delta_by_mark, revision);
+        self.revision = revision;
+        Ok(ScanIntegration {
+            revision,
+            hits: marks.hits,
+            misses: marks.misses,
+            skipped: marks.skipped,
+            cells_marked: marks.cells_marked,
             tiles_changed,
         })
     }

@@ -36,18 +36,28 @@
 //! [`OccupancyGrid::tiles_changed_since`] otherwise.
 //!
 //! An `Err` from `update` leaves the filter unchanged (except for the random number
-//! generator's state): particles are updated in a copy that replaces them only on success.
+//! generator's state): every particle's scan is marked ([`OccupancyGrid::mark_scan`]) before
+//! any map is written.
+//!
+//! # Threads
+//! The plans, the motion-prior weights, the scan marking and the map writes are independent
+//! per particle and run on rayon's pool; the random draws run in particle order on the
+//! caller's generator. The result is therefore the same whatever the number of threads
+//! (`RAYON_NUM_THREADS=1` makes the filter single-threaded).
 
 pub mod odometry;
 mod proposal;
 
 use crate::fastslam::resample::{effective_sample_size, normalize_log_weights, systematic_resample};
 use crate::geometry::Pose2;
-use crate::grid::{GridConfig, GridError, InverseSensorModel, LikelihoodFieldModel, OccupancyGrid, Scan};
+use crate::grid::{
+    GridConfig, GridError, InverseSensorModel, LikelihoodFieldModel, OccupancyGrid, Scan, ScanMarks,
+};
 use crate::motion::OdometryMotionModel;
 use crate::scanmatch::{ScanMatchConfig, ScanMatchError};
-use proposal::{Plan, ProposalModels, draw, plan as make_plan};
+use proposal::{Plan, ProposalModels, draw, motion_prior_log_likelihood, plan as make_plan};
 use rand::Rng;
+use rayon::prelude::*;
 use thiserror::Error;
 
 /// Configuration of [`GridSlam`].
@@ -407,61 +417,80 @@ impl<R: Rng> GridSlam<R> {
         let control = odometry::control_of_delta(&pending);
         let points: Vec<_> =
             scan.hit_points_in_sensor().into_iter().step_by(config.match_beam_stride).collect();
-        let mut next = self.particles.clone();
-        let mut matched = 0;
         // Particles copied from one another by resampling (same pose, same tile storage) have the
-        // same plan: compute it once per group, at the group's first particle, so that errors and
-        // the random draws come in the same order as one plan per particle would give.
-        let mut plans: Vec<(usize, Plan)> = Vec::new();
-        for (i, particle) in self.particles.iter().enumerate() {
-            // Compared as they were before this update (`next` changes as particles are drawn).
-            let shared = plans.iter().find(|(j, _)| {
-                let other = &self.particles[*j];
-                other.world_from_robot == particle.world_from_robot
-                    && other.map.shares_storage_with(&particle.map)
-            });
-            let plan = match shared {
-                Some((_, plan)) => *plan,
-                None => {
-                    let plan = make_plan(
-                        &models,
-                        &particle.map,
-                        scan,
-                        &points,
-                        robot_from_sensor,
-                        &particle.world_from_robot,
-                        &control,
-                    )?;
-                    plans.push((i, plan));
-                    plan
-                }
-            };
-            let particle = &mut next[i];
-            let proposal = draw(
-                &plan,
-                &models,
-                &particle.map,
-                scan,
-                &points,
-                robot_from_sensor,
-                &particle.world_from_robot,
-                &control,
-                &mut self.rng,
-            )?;
-            matched += usize::from(proposal.matched);
-            particle.world_from_robot = proposal.world_from_robot;
-            particle.log_weight += proposal.log_weight_increment;
-            particle.map.integrate_scan(
-                &config.sensor_model,
-                &particle.world_from_robot.compose(robot_from_sensor),
-                scan,
-            )?;
-        }
+        // same plan: compute it once per group, at the group's first particle.
+        let particles = &self.particles;
+        let mut group_leaders: Vec<usize> = Vec::new();
+        let group_of: Vec<usize> = (0..particles.len())
+            .map(|i| {
+                let p = &particles[i];
+                group_leaders
+                    .iter()
+                    .position(|&j| {
+                        particles[j].world_from_robot == p.world_from_robot
+                            && particles[j].map.shares_storage_with(&p.map)
+                    })
+                    .unwrap_or_else(|| {
+                        group_leaders.push(i);
+                        group_leaders.len() - 1
+                    })
+            })
+            .collect();
+        // The plans are deterministic and independent: compute them in parallel; the first error
+        // in particle order is the one reported, as a sequential loop would.
+        let plans: Vec<Plan> = group_leaders
+            .par_iter()
+            .map(|&i| {
+                let p = &particles[i];
+                make_plan(&models, &p.map, scan, &points, robot_from_sensor, &p.world_from_robot, &control)
+            })
+            .collect::<Vec<_>>()
+            .into_iter()
+            .collect::<Result<_, _>>()?;
+        // Random draws in particle order, so that the result does not depend on the thread count.
+        let drawn: Vec<(Pose2, Option<f64>)> = particles
+            .iter()
+            .zip(&group_of)
+            .map(|(p, &g)| draw(&plans[g], &models, &p.world_from_robot, &control, &mut self.rng))
+            .collect();
+        let log_weight_increments: Vec<f64> = particles
+            .par_iter()
+            .zip(&drawn)
+            .map(|(p, (pose, increment))| match increment {
+                Some(increment) => Ok(*increment),
+                None => motion_prior_log_likelihood(&models, &p.map, scan, &points, robot_from_sensor, pose),
+            })
+            .collect::<Vec<_>>()
+            .into_iter()
+            .collect::<Result<_, _>>()?;
+        // Mark every particle's scan before writing any, so that a rejected scan changes no map.
+        let marks: Vec<ScanMarks> = particles
+            .par_iter()
+            .zip(&drawn)
+            .map(|(p, (pose, _))| {
+                p.map.can_write()?;
+                p.map.mark_scan(&config.sensor_model, &pose.compose(robot_from_sensor), scan)
+            })
+            .collect::<Vec<_>>()
+            .into_iter()
+            .collect::<Result<_, GridError>>()?;
+        let matched = drawn.iter().filter(|(_, increment)| increment.is_some()).count();
+        self.particles.par_iter_mut().zip(drawn.par_iter().zip(&log_weight_increments).zip(&marks)).for_each(
+            |(particle, (((pose, _), increment), marks))| {
+                particle.world_from_robot = *pose;
+                particle.log_weight += increment;
+                particle
+                    .map
+                    .apply_scan_marks(marks)
+                    .expect("marked for this grid, whose revisions were checked (can_write)");
+            },
+        );
+        let next = &mut self.particles;
 
         let log_weights: Vec<f64> = next.iter().map(|p| p.log_weight).collect();
         normalize_log_weights(&log_weights, &mut self.weights).ok_or(GridSlamError::WeightsDegenerate)?;
         let max_log_weight = log_weights.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        for p in &mut next {
+        for p in next.iter_mut() {
             p.log_weight -= max_log_weight;
         }
         let n_eff = effective_sample_size(&self.weights);
@@ -475,9 +504,9 @@ impl<R: Rng> GridSlam<R> {
         }
         let mut best_epoch = self.best_epoch + u64::from(best != self.best);
 
-        let resampled = n_eff < config.resample_threshold * config.particles as f64;
+        let resampled = n_eff < self.config.resample_threshold * self.config.particles as f64;
         if resampled {
-            let u0 = self.rng.random_range(0.0..1.0 / config.particles as f64);
+            let u0 = self.rng.random_range(0.0..1.0 / self.config.particles as f64);
             systematic_resample(&self.weights, u0, &mut self.indices);
             let resampled_particles: Vec<GridParticle> =
                 self.indices.iter().map(|&i| GridParticle { log_weight: 0.0, ..next[i].clone() }).collect();
@@ -490,10 +519,9 @@ impl<R: Rng> GridSlam<R> {
                     best_epoch += 1;
                 }
             }
-            next = resampled_particles;
+            *next = resampled_particles;
         }
 
-        self.particles = next;
         self.best = best;
         self.best_epoch = best_epoch;
         self.pending = Pose2::identity();

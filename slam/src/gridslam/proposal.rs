@@ -118,13 +118,6 @@ fn scaled_window(
     config
 }
 
-/// The drawn pose and the log of the weight factor.
-pub(crate) struct Proposal {
-    pub world_from_robot: Pose2,
-    pub log_weight_increment: f64,
-    pub matched: bool,
-}
-
 /// `ln Σ exp(ℓ_j)` without overflow.
 pub(crate) fn log_sum_exp(values: &[f64]) -> f64 {
     let max = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
@@ -182,53 +175,50 @@ pub(crate) enum Plan {
     MotionPrior,
 }
 
-/// Draws the pose of a [`Plan`] and its weight factor. `points` are the hits the plan used.
-#[allow(clippy::too_many_arguments)]
+/// Draws the pose of a [`Plan`]: from its Gaussian, with the plan's weight factor, or from
+/// the motion model, whose weight factor [`motion_prior_log_likelihood`] computes at the drawn
+/// pose (`None` here). The random draw is separate from the weighting so that a filter can draw
+/// every particle in a fixed order and weigh them in parallel.
 pub(crate) fn draw(
     plan: &Plan,
+    models: &ProposalModels<'_>,
+    previous: &Pose2,
+    control: &OdometryControl,
+    rng: &mut impl Rng,
+) -> (Pose2, Option<f64>) {
+    match plan {
+        Plan::Gaussian { mean, covariance, log_weight_increment } => {
+            let pose =
+                sample_pose_gaussian(mean, covariance, rng).expect("Σ + Σ_c is positive definite: Σ_c is");
+            (pose, Some(*log_weight_increment))
+        }
+        Plan::MotionPrior => (sample_odometry_motion(models.motion, previous, control, rng), None),
+    }
+}
+
+/// The weight factor of a pose drawn from the motion prior: `p(z | m, x)` over `points`, the
+/// same hits the matched proposals' weights use (module docs, step 3).
+pub(crate) fn motion_prior_log_likelihood(
     models: &ProposalModels<'_>,
     map: &OccupancyGrid,
     scan: &Scan,
     points: &[Vector2<f64>],
     robot_from_sensor: &Pose2,
-    previous: &Pose2,
-    control: &OdometryControl,
-    rng: &mut impl Rng,
-) -> Result<Proposal, GridSlamError> {
-    match plan {
-        Plan::Gaussian { mean, covariance, log_weight_increment } => {
-            let pose =
-                sample_pose_gaussian(mean, covariance, rng).expect("Σ + Σ_c is positive definite: Σ_c is");
-            Ok(Proposal {
-                world_from_robot: pose,
-                log_weight_increment: *log_weight_increment,
-                matched: true,
-            })
-        }
-        Plan::MotionPrior => {
-            let occupied = models.scan_match.occupied_log_odds;
-            let pose = sample_odometry_motion(models.motion, previous, control, rng);
-            let search = NearestObstacleSearch::new(map, models.likelihood_max_distance_m, occupied)?;
-            // `scan_log_likelihood` over the same hits as the matched proposals' weights.
-            let sensor = pose.compose(robot_from_sensor);
-            if !sensor.is_finite() {
-                return Err(GridError::OutOfBounds {
-                    what: "world_from_sensor",
-                    x_m: sensor.x,
-                    y_m: sensor.y,
-                }
-                .into());
-            }
-            let log_likelihood = points
-                .iter()
-                .map(|p| {
-                    let distance = search.distance_to_obstacle_m(&sensor.transform_point(p));
-                    models.likelihood.beam_log_likelihood(distance, scan.range_max_m)
-                })
-                .sum();
-            Ok(Proposal { world_from_robot: pose, log_weight_increment: log_likelihood, matched: false })
-        }
+    pose: &Pose2,
+) -> Result<f64, GridSlamError> {
+    let occupied = models.scan_match.occupied_log_odds;
+    let search = NearestObstacleSearch::new(map, models.likelihood_max_distance_m, occupied)?;
+    let sensor = pose.compose(robot_from_sensor);
+    if !sensor.is_finite() {
+        return Err(GridError::OutOfBounds { what: "world_from_sensor", x_m: sensor.x, y_m: sensor.y }.into());
     }
+    Ok(points
+        .iter()
+        .map(|p| {
+            let distance = search.distance_to_obstacle_m(&sensor.transform_point(p));
+            models.likelihood.beam_log_likelihood(distance, scan.range_max_m)
+        })
+        .sum())
 }
 
 /// The [`Plan`] of a particle at `previous` with map `map`. `points` are the scan's hits in the
