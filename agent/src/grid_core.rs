@@ -61,6 +61,7 @@ use fleetmap_slam::grid::{OccupancyGrid, Scan, TILE_CELLS, Tile, TileIndex};
 use fleetmap_slam::gridslam::{GridSlam, GridSlamConfig, GridSlamError, UpdateOutcome};
 use rand_chacha::ChaCha8Rng;
 use std::collections::{BTreeMap, BTreeSet, HashSet, VecDeque};
+use std::sync::Arc;
 
 /// Why the grid core refused an input or a configuration.
 #[derive(Debug, thiserror::Error)]
@@ -142,6 +143,9 @@ struct Published {
     source: TileSource,
     /// The cells that version carried (compared on a lineage switch).
     cells: Box<proto::TileCells>,
+    /// The map tile they were quantized from: a new lineage that still shares it
+    /// ([`OccupancyGrid::shared_tile`]) has the same cells, known without quantizing them again.
+    origin: Option<Arc<Tile>>,
 }
 
 /// One robot's grid RBPF and its outbound tile policy. See the [module docs](self).
@@ -310,8 +314,11 @@ impl GridCore {
             // they keep their version. The round-robin still re-sends them as anti-entropy.
             let mut all: Vec<(u32, TileIndex)> = Vec::new();
             for (index, tile) in map.tiles() {
+                let same_storage = |p: &Published| {
+                    p.origin.as_ref().zip(map.shared_tile(index)).is_some_and(|(a, b)| Arc::ptr_eq(a, &b))
+                };
                 match self.published.get_mut(&index) {
-                    Some(p) if *p.cells == quantized_cells(tile.log_odds()) => {
+                    Some(p) if same_storage(p) || *p.cells == quantized_cells(tile.log_odds()) => {
                         p.source = TileSource::Map { epoch, version: tile.version() };
                     }
                     _ => all.push((tile.version(), index)),
@@ -459,8 +466,8 @@ impl GridCore {
     /// The entry of tile `index` as the best map has it now (all-unknown if it has none), with
     /// its published version (module docs).
     fn entry(&mut self, index: TileIndex) -> proto::TileEntry {
-        let tile: Option<&Tile> = self.slam.map().tile(index);
-        let (source, cells) = match tile {
+        let origin = self.slam.map().shared_tile(index);
+        let (source, cells) = match origin.as_deref() {
             Some(tile) => (
                 TileSource::Map { epoch: self.tracked_epoch, version: tile.version() },
                 quantized_cells(tile.log_odds()),
@@ -476,7 +483,7 @@ impl GridCore {
             Some(p) => p.version.saturating_add(1).max(grid_version),
             None => grid_version.max(1),
         };
-        self.published.insert(index, Published { version, source, cells: Box::new(cells) });
+        self.published.insert(index, Published { version, source, cells: Box::new(cells), origin });
         proto::TileEntry::from_cells(index.x, index.y, version, &cells)
     }
 }
