@@ -434,6 +434,7 @@ fn evaluate_mrclam(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalReport> 
         estimated_landmarks: estimates.iter().map(|e| xy(&align.transform_point(&e.mean))).collect(),
         true_landmarks: dataset.landmarks.iter().map(|l| [l.x_m, l.y_m]).collect(),
         ate_samples: std::mem::take(&mut replay.ate_samples),
+        tracks: Vec::new(),
     };
     Ok(DatasetEvalReport {
         dataset: DatasetKind::Mrclam.as_str(),
@@ -571,6 +572,7 @@ fn evaluate_victoria(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalReport
             .collect(),
         true_landmarks: Vec::new(),
         ate_samples,
+        tracks: Vec::new(),
     };
     Ok(DatasetEvalReport {
         dataset: DatasetKind::Victoria.as_str(),

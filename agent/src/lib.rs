@@ -7,6 +7,7 @@
 //! - [`datasets`]: loaders for real datasets (UTIAS MR.CLAM, Victoria Park, CARMEN).
 //! - [`eval`], [`eval_dataset`], [`eval_carmen`], [`report`]: offline evaluation of one robot
 //!   through the same cores, on a simulated scenario or a dataset, with plots.
+//! - [`progress`]: the progress bar of long offline runs (stderr, hidden for short runs).
 //! - [`shell`]: the thin tokio + zenoh shell that runs a core online.
 
 pub mod core;
@@ -16,7 +17,7 @@ pub mod eval_carmen;
 pub mod eval_dataset;
 pub mod filters;
 pub mod grid_core;
-mod progress;
+pub mod progress;
 pub mod report;
 pub mod shell;
 pub mod source;

@@ -5,7 +5,7 @@ use std::cell::Cell;
 use std::time::{Duration, Instant};
 
 /// Progress of a run of `total` units (steps, events).
-pub(crate) struct Progress {
+pub struct Progress {
     bar: Option<indicatif::ProgressBar>,
     started: Instant,
     visible: Cell<bool>,
@@ -13,7 +13,7 @@ pub(crate) struct Progress {
 
 impl Progress {
     /// A bar for `total` units named `unit`; `quiet` hides it for good.
-    pub(crate) fn new(total: u64, quiet: bool, unit: &str) -> Self {
+    pub fn new(total: u64, quiet: bool, unit: &str) -> Self {
         let bar = (!quiet).then(|| {
             let bar = indicatif::ProgressBar::with_draw_target(
                 Some(total),
@@ -29,7 +29,7 @@ impl Progress {
     }
 
     /// Reports `position` units done (cheap: redraws every 256 units at most).
-    pub(crate) fn tick(&self, position: u64) {
+    pub fn tick(&self, position: u64) {
         let Some(bar) = &self.bar else { return };
         if !position.is_multiple_of(256) {
             return;
@@ -42,7 +42,7 @@ impl Progress {
     }
 
     /// Removes the bar.
-    pub(crate) fn finish(&self) {
+    pub fn finish(&self) {
         if let Some(bar) = &self.bar {
             bar.finish_and_clear();
         }

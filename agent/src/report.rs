@@ -36,7 +36,29 @@ pub struct PlotData {
     pub true_landmarks: Vec<[f64; 2]>,
     /// Every ATE sample: where the estimate and the reference were at one time.
     pub ate_samples: Vec<AteSample>,
+    /// Further robots' paths (fleet evaluations), each in its own colour with its reference.
+    pub tracks: Vec<PlotTrack>,
 }
+
+/// One robot's estimated path and its reference, in a fleet plot.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PlotTrack {
+    /// Name in the key (ASCII).
+    pub label: String,
+    /// Estimated path [m].
+    pub estimate: Vec<[f64; 2]>,
+    /// Reference path (ground truth) [m], drawn thin in the track's colour.
+    pub reference: Vec<[f64; 2]>,
+}
+
+/// Colours of the fleet tracks, in order (a track past the last reuses them).
+const TRACK_COLOURS: [RGBColor; 5] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+    RGBColor(23, 190, 207),
+    RGBColor(140, 86, 75),
+];
 
 /// One sample of the trajectory error, in the reference frame (after the alignment, if any).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -186,6 +208,7 @@ fn draw(path: &Path, plot: &PlotData) -> DrawResult<()> {
         .chain(&plot.dead_reckoning)
         .chain(&plot.estimated_landmarks)
         .chain(&plot.true_landmarks)
+        .chain(plot.tracks.iter().flat_map(|t| t.estimate.iter().chain(&t.reference)))
         .filter(|p| p[0].is_finite() && p[1].is_finite());
     let (mut x0, mut x1, mut y0, mut y1) =
         (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
@@ -257,6 +280,14 @@ fn draw(path: &Path, plot: &PlotData) -> DrawResult<()> {
     if !plot.estimate.is_empty() {
         chart.draw_series(LineSeries::new(line(&plot.estimate), ESTIMATE.stroke_width(2)))?;
     }
+    for (track, colour) in plot.tracks.iter().zip(TRACK_COLOURS.iter().cycle()) {
+        if !track.reference.is_empty() {
+            chart.draw_series(LineSeries::new(line(&track.reference), colour.mix(0.35).stroke_width(1)))?;
+        }
+        if !track.estimate.is_empty() {
+            chart.draw_series(LineSeries::new(line(&track.estimate), colour.stroke_width(2)))?;
+        }
+    }
     chart.draw_series(
         plot.true_landmarks.iter().map(|p| Circle::new((p[0], p[1]), 7, TRUE_LANDMARK.stroke_width(3))),
     )?;
@@ -280,6 +311,9 @@ fn draw(path: &Path, plot: &PlotData) -> DrawResult<()> {
     }
     if !plot.dead_reckoning.is_empty() {
         entries.push(("dead reckoning", Swatch::Line(DEAD_RECKONING)));
+    }
+    for (track, colour) in plot.tracks.iter().zip(TRACK_COLOURS.iter().cycle()) {
+        entries.push((&track.label, Swatch::Line(*colour)));
     }
     if !plot.estimated_landmarks.is_empty() {
         entries.push(("landmark, estimated", Swatch::Cross(ESTIMATED_LANDMARK)));
