@@ -74,7 +74,7 @@ use fleetmap_slam::geometry::Pose2;
 
 use crate::alignment::{
     Aligner, AlignmentConfig, AlignmentStatus, CandidateError, LandmarkKey, RobotLandmarks, StartPoseMode,
-    fuse_world,
+    WorldLandmark, fuse_world,
 };
 use crate::grid::{GridStore, TileOutcome};
 use crate::map::{
@@ -1032,6 +1032,34 @@ impl ServerCore {
         Ok(())
     }
 
+    /// The world-frame clusters of the aligned robots' landmarks from the current alignment
+    /// (as [`fuse_world`] forms them); the landmark sets must be fresh.
+    fn merged_world(&self) -> Vec<WorldLandmark> {
+        let aligned: Vec<Option<Pose2>> = (0..self.robots.len() as u32)
+            .map(|i| self.aligner.status(i).filter(|a| a.aligned).map(|a| a.world_from_robot))
+            .collect();
+        let links = self.aligner.correspondences();
+        fuse_world(&self.landmark_sets, &aligned, &links, self.config.alignment.known_ids)
+    }
+
+    /// In [`StartPoseMode::Estimate`]: the merged world-frame landmarks, as the next version
+    /// would serve them, from the alignment of the last poll (this does not poll); each with
+    /// its members `(robot id, key)`. Empty in `Known` mode (see [`Self::fused_landmarks`]).
+    pub fn world_landmarks(&mut self) -> Vec<(Vec<(String, LandmarkKey)>, FusedEstimate)> {
+        if self.config.start_pose != StartPoseMode::Estimate {
+            return Vec::new();
+        }
+        self.refresh_landmark_sets();
+        self.merged_world()
+            .into_iter()
+            .map(|w| {
+                let members =
+                    w.members.iter().map(|&(r, key)| (self.robots[r as usize].id.clone(), key)).collect();
+                (members, w.estimate)
+            })
+            .collect()
+    }
+
     /// Builds the next [`MapVersion`] if anything changed since the last one (recomputing
     /// the dirty landmarks, polling the alignment and serializing the map once), else `None`.
     pub fn snapshot(&mut self, now_s: f64) -> Option<MapVersion> {
@@ -1065,9 +1093,7 @@ impl ServerCore {
         let mut layers = Vec::new();
         if estimate {
             let known_ids = self.config.alignment.known_ids;
-            let aligned: Vec<Option<Pose2>> = self.robots.iter().map(&world_from).collect();
-            let links = self.aligner.correspondences();
-            for w in fuse_world(&self.landmark_sets, &aligned, &links, known_ids) {
+            for w in self.merged_world() {
                 let label = |&(r, key): &(u32, LandmarkKey)| {
                     landmark_label(&self.robots[r as usize].id, key, known_ids)
                 };
