@@ -16,6 +16,8 @@
 //! - [`http_client`]: a minimal keep-alive HTTP/1.1 GET client (benchmark, tests).
 //! - [`server`]: [`Server`], zenoh router + ingest + HTTP assembled.
 //! - [`demo`]: server plus simulated robots in one process (`fleetmap-server demo`).
+//! - [`eval`]: a dataset's whole fleet through agent cores and the server core, scored
+//!   against ground truth (`fleetmap-server eval`).
 //! - [`bench`](mod@bench): the end-to-end ingest benchmark (`fleetmap-server bench-ingest`).
 
 pub mod alignment;
@@ -23,6 +25,7 @@ pub mod assets;
 pub mod bench;
 pub mod core;
 pub mod demo;
+pub mod eval;
 pub mod events;
 pub mod grid;
 pub mod grid_render;

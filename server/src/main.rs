@@ -1,5 +1,6 @@
 //! `fleetmap-server`: run the fleet server (`run`), a self-contained demo with simulated
-//! robots (`demo`), or the end-to-end ingest benchmark (`bench-ingest`).
+//! robots (`demo`), a dataset's fleet evaluation (`eval`), or the end-to-end ingest benchmark
+//! (`bench-ingest`).
 
 use std::path::PathBuf;
 
@@ -20,6 +21,9 @@ enum Command {
     Run(RunArgs),
     /// Run the server and N simulated robots (separate zenoh sessions) in one process.
     Demo(fleetmap_server::demo::DemoArgs),
+    /// Replay a dataset's whole fleet through agent cores and the server core (unknown start
+    /// poses) and score it against ground truth.
+    Eval(fleetmap_server::eval::FleetEvalArgs),
     /// Measure ingest throughput and publish-to-HTTP latency over real zenoh sessions.
     BenchIngest(fleetmap_server::bench::BenchArgs),
 }
@@ -68,32 +72,38 @@ impl RunArgs {
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     init_tracing();
-    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-    runtime.block_on(async {
-        match cli.command {
-            Command::Run(args) => {
-                let config = args.server_config()?;
-                let server = Server::start(&config).await?;
-                eprintln!("fleetmap server: map at http://{}/api/v1/map", server.http_addr());
-                tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
-                tracing::info!("Ctrl-C: shutting down");
-                let core = server.shutdown().await?;
-                tracing::info!(stats = ?core.stats(), "stopped");
-                Ok(())
-            }
-            Command::Demo(args) => {
-                if let Some(report) = fleetmap_server::demo::run(&args).await? {
-                    println!("{}", serde_json::to_string(&report)?);
-                }
-                Ok(())
-            }
-            Command::BenchIngest(args) => {
-                let report = fleetmap_server::bench::run(&args).await?;
-                println!("{}", serde_json::to_string(&report)?);
-                Ok(())
-            }
+    match cli.command {
+        // The evaluation drives sans-IO cores on one thread: no runtime.
+        Command::Eval(args) => fleetmap_server::eval::run(&args),
+        command => tokio::runtime::Builder::new_multi_thread().enable_all().build()?.block_on(serve(command)),
+    }
+}
+
+async fn serve(command: Command) -> anyhow::Result<()> {
+    match command {
+        Command::Run(args) => {
+            let config = args.server_config()?;
+            let server = Server::start(&config).await?;
+            eprintln!("fleetmap server: map at http://{}/api/v1/map", server.http_addr());
+            tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
+            tracing::info!("Ctrl-C: shutting down");
+            let core = server.shutdown().await?;
+            tracing::info!(stats = ?core.stats(), "stopped");
+            Ok(())
         }
-    })
+        Command::Demo(args) => {
+            if let Some(report) = fleetmap_server::demo::run(&args).await? {
+                println!("{}", serde_json::to_string(&report)?);
+            }
+            Ok(())
+        }
+        Command::BenchIngest(args) => {
+            let report = fleetmap_server::bench::run(&args).await?;
+            println!("{}", serde_json::to_string(&report)?);
+            Ok(())
+        }
+        Command::Eval(args) => fleetmap_server::eval::run(&args),
+    }
 }
 
 fn init_tracing() {

@@ -1,0 +1,708 @@
+//! `fleetmap-server eval`: a whole fleet replayed from a real dataset through agent cores and
+//! one server core, in process, and scored against the dataset's ground truth.
+//!
+//! # What runs
+//! One [`AgentCore`] per robot (the same sans-IO core and local filter as online) and one
+//! [`ServerCore`] in [`StartPoseMode::Estimate`]. Every message an agent produces is encoded
+//! with [`proto::encode`] and handed to [`ServerCore::handle_keyed_message`] as bytes on the
+//! robot's landmark key, so the server decodes and validates exactly what it would receive over
+//! zenoh; only the network is left out (no loss, no latency). The robots' event streams are
+//! merged by time, so the server sees the fleet's messages interleaved as they were produced;
+//! every core gets the fleet clock `now_s` = dataset time − the earliest robot's start.
+//! The server's alignment is polled after every delivered message (it rate-limits itself,
+//! [`AlignmentConfig::interval_s`]).
+//!
+//! # Unknown start poses, really unknown
+//! MR.CLAM's odometry and measurements are robot-relative, but its ground truth and landmark
+//! survey share one world frame. Nothing of that frame reaches the cores: each robot's filter
+//! starts at the identity, so its map frame is its own start pose, and no agent or the server
+//! ever sees ground truth. Landmark ids are hidden as well: without `--known-ids` each agent
+//! numbers the landmarks itself, `1, 2, …` in the order *it* first saw them, and sends them as
+//! [`proto::IdScope::Local`] ids, so two robots' numbers for one barcode agree only by
+//! chance and mean nothing to the server, which has to find correspondences by alignment.
+//! With `--known-ids` the agents send the landmark's subject id as an `IdScope::Global` id and
+//! the server links equal ids ([`AlignmentConfig::known_ids`]); the frames still have to be
+//! aligned from the maps.
+//!
+//! # Scores
+//! The evaluation keeps, per robot, which of its ids is which surveyed landmark; only the
+//! scoring uses it.
+//! - *Fused map*: the server's merged world-frame landmarks ([`ServerCore::world_landmarks`]).
+//!   Each is labelled with the surveyed landmark most of its members are; members that are a
+//!   different one count as `wrong_members`, a surveyed landmark held by two merged ones counts
+//!   in `duplicate_landmarks`. The world frame is the anchor's start frame, so the map is
+//!   compared after one rigid fit onto the survey ([`rigid_alignment_2d`], fitted on the
+//!   merged landmarks' means; `landmark_rmse_m`), the way the batch reference of
+//!   `tools/gtsam_mrclam.py --joint` is, and, without any fit, through the anchor's true
+//!   start pose (`landmark_rmse_anchor_start_m`).
+//! - *ATE* per aligned robot: its filter's pose after every odometry row, mapped by its final
+//!   `world_from_robot` and the same map fit, against the Vicon pose at that time (dropouts
+//!   over [`MAX_GROUND_TRUTH_GAP_S`] skipped).
+//! - *Time until aligned*: the fleet time of the first poll after which the server held the
+//!   robot aligned (the anchor: its first message).
+//! - *Bytes*: the encoded size of every message the robot's agent sent.
+//! - With `--batch FILE` (the JSON that `tools/gtsam_mrclam.py --joint` prints) the report
+//!   adds the batch optimum's landmark RMSE and the ratio to it.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use fleetmap_agent::datasets::mrclam::{MrclamDataset, ROBOT_COUNT};
+use fleetmap_agent::datasets::{PoseTrack, ReplayEvent, TimedPose};
+use fleetmap_agent::eval_dataset::{MAX_GROUND_TRUTH_GAP_S, mrclam_models, rigid_alignment_2d};
+use fleetmap_agent::filters::{FilterKind, FilterParams, build_estimator};
+use fleetmap_agent::progress::Progress;
+use fleetmap_agent::report::{PlotData, PlotTrack, plot_trajectory};
+use fleetmap_agent::{AgentConfig, AgentCore};
+use fleetmap_proto::{self as proto, keys::TopicKind};
+use fleetmap_slam::metrics::Rmse;
+use fleetmap_slam::{
+    LandmarkId, Observation, Pose2, RangeBearingModel, VelocityControl, VelocityMotionModel,
+};
+use nalgebra::Vector2;
+
+use crate::alignment::{AlignmentConfig, LandmarkKey, StartPoseMode};
+use crate::core::{CoreConfig, ServerCore};
+
+/// Dataset formats the fleet evaluation reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FleetDataset {
+    /// UTIAS MR.CLAM: a `MRCLAM_DatasetN/` directory, all five robots.
+    Mrclam,
+}
+
+/// Arguments of `fleetmap-server eval`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct FleetEvalArgs {
+    /// Dataset format.
+    #[arg(long, value_enum)]
+    pub dataset: FleetDataset,
+    /// Dataset directory (`.../MRCLAM_Dataset6`).
+    #[arg(long)]
+    pub path: PathBuf,
+    /// Every robot's local filter.
+    #[arg(long, value_enum, default_value = "ekf")]
+    pub filter: FilterKind,
+    /// Particles, for particle filters.
+    #[arg(long, default_value_t = 100)]
+    pub particles: usize,
+    /// SEIF: most active landmarks after sparsification.
+    #[arg(long, default_value_t = 8)]
+    pub active_landmarks: usize,
+    /// Landmark ids are shared across robots (the barcodes' subject ids); default: every robot
+    /// numbers its landmarks itself.
+    #[arg(long)]
+    pub known_ids: bool,
+    /// Print one JSON object on stdout instead of a table (and hide the progress bar).
+    #[arg(long)]
+    pub json: bool,
+    /// Also write `DIR/metrics.json` and `DIR/fleet.png` (fused map and trajectories vs truth).
+    #[arg(long, value_name = "DIR")]
+    pub report: Option<PathBuf>,
+    /// The JSON output of `tools/gtsam_mrclam.py --joint` on the same dataset: adds the batch
+    /// optimum's landmark RMSE and the ratio.
+    #[arg(long, value_name = "FILE")]
+    pub batch: Option<PathBuf>,
+    /// Replay at most this many seconds of data (fleet time).
+    #[arg(long, value_name = "S")]
+    pub max_seconds: Option<f64>,
+    /// Seed of the particle filters' random number generators (robot k uses seed + k).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// One robot's input to [`run_fleet`].
+#[derive(Debug, Clone)]
+pub struct FleetRobot {
+    /// Robot id on the wire (`r1`…).
+    pub id: String,
+    /// Its replay stream in its own clock (controls, scans with the ids its agent uses).
+    pub events: Vec<ReplayEvent>,
+    /// Its ground truth, in the truth frame, if the dataset has it.
+    pub truth: Option<PoseTrack>,
+    /// Which surveyed landmark each of its landmark ids is (scoring only).
+    pub subject_of_id: BTreeMap<LandmarkId, u32>,
+}
+
+/// The filter and server settings of one fleet run.
+#[derive(Debug, Clone)]
+pub struct FleetSettings {
+    /// Every robot's local filter.
+    pub filter: FilterKind,
+    /// Particles, for particle filters.
+    pub particles: usize,
+    /// SEIF: most active landmarks.
+    pub active_landmarks: usize,
+    /// Base seed of the particle filters.
+    pub seed: u64,
+    /// Motion model of every robot's filter.
+    pub motion: VelocityMotionModel,
+    /// Landmark sensor model of every robot's filter.
+    pub sensor: RangeBearingModel,
+    /// Whether ids are shared across robots (`IdScope::Global` + server `known_ids`).
+    pub known_ids: bool,
+    /// Replay at most this long [s of fleet time].
+    pub max_seconds: Option<f64>,
+    /// Hide the progress bar.
+    pub quiet: bool,
+}
+
+/// One robot's results.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RobotResult {
+    /// Robot id.
+    pub id: String,
+    /// Whether it is the anchor (its start frame is the world frame).
+    pub anchor: bool,
+    /// Whether the server held it aligned at the end.
+    pub aligned: bool,
+    /// Fleet time of the first poll that held it aligned [s].
+    pub aligned_after_s: Option<f64>,
+    /// Times its alignment was lost after it was first aligned.
+    pub unaligned_again: u32,
+    /// Its robot id's reference robot at the end.
+    pub reference: Option<String>,
+    /// Its final `world_from_robot` `[x_m, y_m, θ_rad]`.
+    pub world_from_robot: [f64; 3],
+    /// Alignment attempts and how many were refused.
+    pub alignment_attempts: u64,
+    /// Refused alignment attempts.
+    pub alignment_refusals: u64,
+    /// Position RMSE in the truth frame (final alignment, then the map fit) [m]; aligned robots.
+    pub ate_rmse_m: Option<f64>,
+    /// Pairs in the ATE.
+    pub ate_samples: u64,
+    /// Landmarks in its local map at the end.
+    pub landmarks_local: usize,
+    /// Messages its agent sent.
+    pub messages: u64,
+    /// Bytes its agent sent (encoded messages).
+    pub bytes_sent: u64,
+    /// Largest message [bytes].
+    pub max_message_bytes: usize,
+}
+
+/// The batch optimum the fused map is compared with.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct BatchComparison {
+    /// Where it was read from.
+    pub file: String,
+    /// Its landmark RMSE [m].
+    pub landmark_rmse_m: f64,
+    /// Fused landmark RMSE / batch landmark RMSE.
+    pub ratio: Option<f64>,
+}
+
+/// The result of one fleet evaluation.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct FleetEvalReport {
+    /// Dataset format.
+    pub dataset: &'static str,
+    /// Dataset name (`MRCLAM_Dataset6`).
+    pub name: String,
+    /// Local filter.
+    pub filter: &'static str,
+    /// Whether ids were shared across robots.
+    pub known_ids: bool,
+    /// Fleet time replayed [s].
+    pub duration_s: f64,
+    /// Per robot, by id.
+    pub robots: Vec<RobotResult>,
+    /// Whether every robot was aligned at the end.
+    pub all_aligned: bool,
+    /// Landmarks in the merged world map.
+    pub landmarks_fused: usize,
+    /// Surveyed landmarks.
+    pub landmarks_true: usize,
+    /// Surveyed landmarks that some merged landmark stands for.
+    pub landmarks_covered: usize,
+    /// Merged-landmark members that are another surveyed landmark than their cluster's label.
+    pub wrong_members: usize,
+    /// Surveyed landmarks held by more than one merged landmark.
+    pub duplicate_landmarks: usize,
+    /// Merged-landmark RMSE after one rigid fit onto the survey [m].
+    pub landmark_rmse_m: Option<f64>,
+    /// The fit `truth_from_world` `[x_m, y_m, θ_rad]`.
+    pub map_fit: Option<[f64; 3]>,
+    /// Merged-landmark RMSE with the world frame placed by the anchor's true start pose, no
+    /// fit [m].
+    pub landmark_rmse_anchor_start_m: Option<f64>,
+    /// The batch optimum, with `--batch`.
+    pub batch: Option<BatchComparison>,
+    /// Messages of all robots.
+    pub messages: u64,
+    /// Bytes of all robots.
+    pub bytes_sent: u64,
+    /// Messages the server accepted.
+    pub server_accepted: u64,
+    /// Messages the server rejected.
+    pub server_rejected: u64,
+    /// Scans before their robot's first odometry row (not replayed).
+    pub scans_before_start: u64,
+    /// Wall-clock time of the replay [s].
+    pub wall_s: f64,
+    /// For `fleet.png` (not serialized).
+    #[serde(skip)]
+    pub plot: PlotData,
+}
+
+/// Runs `fleetmap-server eval`: prints a table (or one JSON object) and writes `--report`.
+pub fn run(args: &FleetEvalArgs) -> anyhow::Result<()> {
+    let mut report = match args.dataset {
+        FleetDataset::Mrclam => evaluate_mrclam(args)?,
+    };
+    if let Some(path) = &args.batch {
+        report.batch = Some(read_batch(path, report.landmark_rmse_m)?);
+    }
+    if let Some(dir) = &args.report {
+        write_report(dir, &report)?;
+    }
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print_table(&report);
+    }
+    Ok(())
+}
+
+/// Loads all five robots of an MR.CLAM dataset and runs them as a fleet.
+pub fn evaluate_mrclam(args: &FleetEvalArgs) -> anyhow::Result<FleetEvalReport> {
+    if args.filter.is_grid() {
+        anyhow::bail!("MR.CLAM has landmark observations only; grid-rbpf cannot run on it");
+    }
+    let dataset = MrclamDataset::load(&args.path)?;
+    let mut robots = Vec::with_capacity(usize::from(ROBOT_COUNT));
+    for k in 1..=ROBOT_COUNT {
+        let robot = dataset.load_robot(k)?;
+        let (events, subject_of_id) = hide_ids(robot.events(), args.known_ids);
+        robots.push(FleetRobot { id: format!("r{k}"), events, truth: robot.ground_truth, subject_of_id });
+    }
+    let truth: Vec<(u32, [f64; 2])> = dataset.landmarks.iter().map(|l| (l.subject, [l.x_m, l.y_m])).collect();
+    let (motion, sensor) = mrclam_models();
+    let settings = FleetSettings {
+        filter: args.filter,
+        particles: args.particles,
+        active_landmarks: args.active_landmarks,
+        seed: args.seed,
+        motion,
+        sensor,
+        known_ids: args.known_ids,
+        max_seconds: args.max_seconds,
+        quiet: args.json,
+    };
+    let mut report = run_fleet(&robots, &truth, &settings)?;
+    report.dataset = "mrclam";
+    report.name = dataset.name();
+    Ok(report)
+}
+
+/// The robot's replay with its landmark ids as its agent sends them, and which surveyed
+/// landmark each id is. With `known_ids` the ids stay the subject ids; otherwise the robot
+/// numbers the landmarks `1, 2, …` in the order it first saw them (see the module docs).
+pub fn hide_ids(events: Vec<ReplayEvent>, known_ids: bool) -> (Vec<ReplayEvent>, BTreeMap<LandmarkId, u32>) {
+    let mut own_id_of: BTreeMap<LandmarkId, LandmarkId> = BTreeMap::new();
+    let mut subject_of_id = BTreeMap::new();
+    let events = events
+        .into_iter()
+        .map(|event| match event {
+            ReplayEvent::Scan { t_s, observations } => {
+                let observations = observations
+                    .into_iter()
+                    .map(|o| {
+                        let id = o.id.map(|subject| {
+                            let next = own_id_of.len() as LandmarkId + 1;
+                            let own =
+                                if known_ids { subject } else { *own_id_of.entry(subject).or_insert(next) };
+                            subject_of_id.insert(own, subject);
+                            own
+                        });
+                        Observation { z: o.z, id }
+                    })
+                    .collect();
+                ReplayEvent::Scan { t_s, observations }
+            }
+            control => control,
+        })
+        .collect();
+    (events, subject_of_id)
+}
+
+/// Per-robot replay state.
+struct RobotRun {
+    agent: AgentCore,
+    key: String,
+    /// Time of the robot's first control: its replay starts there [s, its clock].
+    start_s: f64,
+    last_s: f64,
+    control: VelocityControl,
+    started: bool,
+    /// Filter pose after every control, in the robot's own frame.
+    track: Vec<TimedPose>,
+    messages: u64,
+    bytes: u64,
+    max_message_bytes: usize,
+    aligned_after_s: Option<f64>,
+    aligned_now: bool,
+    unaligned_again: u32,
+}
+
+/// Replays `robots` as one fleet through agent cores and a server core (see the module docs)
+/// and scores the merged map against `landmarks_true` (`(subject, [x_m, y_m])`).
+pub fn run_fleet(
+    robots: &[FleetRobot],
+    landmarks_true: &[(u32, [f64; 2])],
+    settings: &FleetSettings,
+) -> anyhow::Result<FleetEvalReport> {
+    let started = Instant::now();
+    let mut server = ServerCore::new(CoreConfig {
+        start_pose: StartPoseMode::Estimate,
+        alignment: AlignmentConfig { known_ids: settings.known_ids, ..AlignmentConfig::default() },
+        ..CoreConfig::default()
+    });
+    let fleet = server.config().fleet.clone();
+    let mut runs = Vec::with_capacity(robots.len());
+    for (k, robot) in robots.iter().enumerate() {
+        let start_s = robot
+            .events
+            .iter()
+            .find(|e| matches!(e, ReplayEvent::Control { .. }))
+            .map(ReplayEvent::t_s)
+            .with_context(|| format!("robot {} has no odometry", robot.id))?;
+        let params = FilterParams {
+            seif_active_landmarks: settings.active_landmarks,
+            particles: settings.particles,
+            seed: settings.seed.wrapping_add(k as u64),
+            // The robot's map frame is its own start pose: nothing of the truth frame.
+            ..FilterParams::new(settings.motion, settings.sensor, Pose2::identity())
+        };
+        let scope = if settings.known_ids { proto::IdScope::Global } else { proto::IdScope::Local };
+        let config = AgentConfig { robot_id: robot.id.clone(), scope, ..AgentConfig::default() };
+        runs.push(RobotRun {
+            agent: AgentCore::new(config, build_estimator(settings.filter, &params)?)?,
+            key: proto::keys::robot_topic(&fleet, &robot.id, TopicKind::Landmarks),
+            start_s,
+            last_s: start_s,
+            control: VelocityControl::default(),
+            started: false,
+            track: Vec::new(),
+            messages: 0,
+            bytes: 0,
+            max_message_bytes: 0,
+            aligned_after_s: None,
+            aligned_now: false,
+            unaligned_again: 0,
+        });
+    }
+    let fleet_start_s = runs.iter().map(|r| r.start_s).fold(f64::INFINITY, f64::min);
+    let end_s = settings.max_seconds.map_or(f64::INFINITY, |s| fleet_start_s + s);
+
+    // All events of all robots by time; at equal times in robot order (a stable sort).
+    let mut order: Vec<(f64, usize, usize)> = robots
+        .iter()
+        .enumerate()
+        .flat_map(|(r, robot)| robot.events.iter().enumerate().map(move |(i, e)| (e.t_s(), r, i)))
+        .collect();
+    order.sort_by(|a, b| a.0.total_cmp(&b.0));
+
+    let progress = Progress::new(order.len() as u64, settings.quiet, "events");
+    let (mut scans_before_start, mut fleet_s) = (0u64, 0.0f64);
+    for (step, &(event_s, r, i)) in order.iter().enumerate() {
+        if event_s > end_s {
+            break;
+        }
+        let run = &mut runs[r];
+        let event = &robots[r].events[i];
+        if event_s < run.start_s {
+            scans_before_start += 1;
+            continue;
+        }
+        let now_s = event_s - fleet_start_s;
+        fleet_s = now_s;
+        let dt_s = event_s - run.last_s;
+        if run.started && dt_s > 0.0 {
+            run.agent
+                .handle_control(now_s, &run.control, dt_s)
+                .with_context(|| format!("{}: motion update to t = {event_s} s", robots[r].id))?;
+        }
+        run.started = true;
+        run.last_s = event_s;
+        match event {
+            ReplayEvent::Control { control, .. } => {
+                run.control = *control;
+                run.track.push(TimedPose { t_s: event_s, pose: run.agent.estimator().pose() });
+            }
+            ReplayEvent::Scan { observations, .. } => {
+                run.agent
+                    .handle_observations(now_s, observations)
+                    .with_context(|| format!("{}: measurement update at t = {event_s} s", robots[r].id))?;
+            }
+        }
+        if let Some(envelope) = run.agent.poll_outbound(now_s) {
+            let bytes = proto::encode(&envelope).context("encoding an agent message")?;
+            run.messages += 1;
+            run.bytes += bytes.len() as u64;
+            run.max_message_bytes = run.max_message_bytes.max(bytes.len());
+            // A rejection is counted by the core; the report shows the count.
+            let _ = server.handle_keyed_message(now_s, &run.key, &bytes);
+            server.poll_alignment(now_s);
+            note_alignment(&server, &mut runs, robots, now_s);
+        }
+        progress.tick(step as u64 + 1);
+    }
+    progress.finish();
+
+    score(robots, runs, &mut server, landmarks_true, settings, fleet_s, scans_before_start, started)
+}
+
+/// Records, after a poll, which robots are aligned now.
+fn note_alignment(server: &ServerCore, runs: &mut [RobotRun], robots: &[FleetRobot], now_s: f64) {
+    for (run, robot) in runs.iter_mut().zip(robots) {
+        let aligned = server.alignment_status(&robot.id).is_some_and(|s| s.aligned);
+        if aligned && !run.aligned_now && run.aligned_after_s.is_none() {
+            run.aligned_after_s = Some(now_s);
+            tracing::info!(robot = %robot.id, fleet_s = now_s, "aligned");
+        } else if !aligned && run.aligned_now {
+            run.unaligned_again += 1;
+            tracing::warn!(robot = %robot.id, fleet_s = now_s, "alignment lost");
+        }
+        run.aligned_now = aligned;
+    }
+}
+
+/// Which surveyed landmark a merged landmark is: the one most of its members are (ties: the
+/// smallest subject), with the number of members that are another one.
+fn label_cluster(
+    members: &[(String, LandmarkKey)],
+    subject_of: &BTreeMap<&str, &BTreeMap<LandmarkId, u32>>,
+) -> Option<(u32, usize)> {
+    let mut votes: BTreeMap<u32, usize> = BTreeMap::new();
+    for (robot, key) in members {
+        if let Some(&subject) = subject_of.get(robot.as_str()).and_then(|m| m.get(&key.id)) {
+            *votes.entry(subject).or_default() += 1;
+        }
+    }
+    let total: usize = votes.values().sum();
+    let (&subject, &count) = votes.iter().max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(a.0)))?;
+    Some((subject, total - count + (members.len() - total)))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn score(
+    robots: &[FleetRobot],
+    runs: Vec<RobotRun>,
+    server: &mut ServerCore,
+    landmarks_true: &[(u32, [f64; 2])],
+    settings: &FleetSettings,
+    duration_s: f64,
+    scans_before_start: u64,
+    started: Instant,
+) -> anyhow::Result<FleetEvalReport> {
+    let truth_of: BTreeMap<u32, Vector2<f64>> =
+        landmarks_true.iter().map(|&(s, [x, y])| (s, Vector2::new(x, y))).collect();
+    let subject_of: BTreeMap<&str, &BTreeMap<LandmarkId, u32>> =
+        robots.iter().map(|r| (r.id.as_str(), &r.subject_of_id)).collect();
+
+    // The final alignment as `GET /api/v1/alignment` serves it (references by robot id), and
+    // the merged map of that alignment.
+    let view = server.build_version(duration_s).alignment;
+    let merged = server.world_landmarks();
+    let mut labelled: Vec<(u32, Vector2<f64>)> = Vec::new();
+    let (mut wrong_members, mut clusters_per_subject) = (0usize, BTreeMap::<u32, usize>::new());
+    for (members, estimate) in &merged {
+        let Some((subject, wrong)) = label_cluster(members, &subject_of) else { continue };
+        wrong_members += wrong;
+        *clusters_per_subject.entry(subject).or_default() += 1;
+        if truth_of.contains_key(&subject) {
+            labelled.push((subject, Vector2::new(estimate.mean_m[0], estimate.mean_m[1])));
+        }
+    }
+    let (from, to): (Vec<Vector2<f64>>, Vec<Vector2<f64>>) =
+        labelled.iter().map(|(s, p)| (*p, truth_of[s])).unzip();
+    let map_fit = (from.len() >= 2).then(|| rigid_alignment_2d(&from, &to)).flatten();
+    let rmse_through = |truth_from_world: &Pose2| {
+        let mut rmse = Rmse::default();
+        for (f, t) in from.iter().zip(&to) {
+            rmse.add((truth_from_world.transform_point(f) - t).norm());
+        }
+        rmse.value()
+    };
+    let landmark_rmse_m = map_fit.as_ref().and_then(rmse_through);
+
+    let statuses: Vec<_> = robots.iter().map(|r| view.robots.iter().find(|v| v.id == r.id)).collect();
+    // The anchor's true start pose places the world frame without a fit.
+    let anchor = statuses.iter().position(|s| s.is_some_and(|s| s.anchor));
+    let anchor_start =
+        anchor.and_then(|a| robots[a].truth.as_ref()?.interpolate(runs[a].start_s, MAX_GROUND_TRUTH_GAP_S));
+    let landmark_rmse_anchor_start_m = anchor_start.as_ref().and_then(rmse_through);
+
+    let truth_from_world = map_fit.unwrap_or_default();
+    let mut results = Vec::with_capacity(robots.len());
+    let mut tracks = Vec::with_capacity(robots.len());
+    for ((robot, run), status) in robots.iter().zip(&runs).zip(&statuses) {
+        let aligned = status.is_some_and(|s| s.aligned);
+        let world_from_robot = status.map_or_else(Pose2::identity, |s| {
+            let p = &s.world_from_robot;
+            Pose2::new(p.x_m, p.y_m, p.theta_rad)
+        });
+        let truth_from_robot = truth_from_world.compose(&world_from_robot);
+        let mut ate = Rmse::default();
+        let mut track = PlotTrack { label: robot.id.clone(), ..PlotTrack::default() };
+        for p in &run.track {
+            let estimate = truth_from_robot.compose(&p.pose).translation();
+            let truth = robot.truth.as_ref().and_then(|t| t.interpolate(p.t_s, MAX_GROUND_TRUTH_GAP_S));
+            if aligned {
+                track.estimate.push([estimate.x, estimate.y]);
+                if let Some(truth) = truth {
+                    ate.add((estimate - truth.translation()).norm());
+                }
+            }
+            if let Some(truth) = truth {
+                track.reference.push([truth.x, truth.y]);
+            }
+        }
+        tracks.push(track);
+        results.push(RobotResult {
+            id: robot.id.clone(),
+            anchor: status.is_some_and(|s| s.anchor),
+            aligned,
+            aligned_after_s: run.aligned_after_s,
+            unaligned_again: run.unaligned_again,
+            reference: status.and_then(|s| s.reference.clone()),
+            world_from_robot: [world_from_robot.x, world_from_robot.y, world_from_robot.theta],
+            alignment_attempts: status.map_or(0, |s| s.attempts),
+            alignment_refusals: status.map_or(0, |s| s.refusals),
+            ate_rmse_m: if aligned { ate.value() } else { None },
+            ate_samples: if aligned { ate.count() } else { 0 },
+            landmarks_local: run.agent.estimator().landmark_count(),
+            messages: run.messages,
+            bytes_sent: run.bytes,
+            max_message_bytes: run.max_message_bytes,
+        });
+    }
+    let stats = server.stats();
+    let plot = PlotData {
+        title: format!(
+            "fleet of {}, {}, ids {}: merged landmark RMSE {} m (rigid fit)",
+            robots.len(),
+            settings.filter.as_str(),
+            if settings.known_ids { "shared" } else { "hidden" },
+            landmark_rmse_m.map_or("n/a".into(), |v| format!("{v:.3}")),
+        ),
+        reference_label: "ground truth (Vicon)".into(),
+        estimated_landmarks: from
+            .iter()
+            .map(|p| {
+                let q = truth_from_world.transform_point(p);
+                [q.x, q.y]
+            })
+            .collect(),
+        true_landmarks: landmarks_true.iter().map(|&(_, p)| p).collect(),
+        tracks,
+        ..PlotData::default()
+    };
+    Ok(FleetEvalReport {
+        dataset: "synthetic",
+        name: String::new(),
+        filter: settings.filter.as_str(),
+        known_ids: settings.known_ids,
+        duration_s,
+        all_aligned: results.iter().all(|r| r.aligned),
+        robots: results,
+        landmarks_fused: merged.len(),
+        landmarks_true: landmarks_true.len(),
+        landmarks_covered: clusters_per_subject.len(),
+        wrong_members,
+        duplicate_landmarks: clusters_per_subject.values().filter(|&&n| n > 1).count(),
+        landmark_rmse_m,
+        map_fit: map_fit.map(|p| [p.x, p.y, p.theta]),
+        landmark_rmse_anchor_start_m,
+        batch: None,
+        messages: runs.iter().map(|r| r.messages).sum(),
+        bytes_sent: runs.iter().map(|r| r.bytes).sum(),
+        server_accepted: stats.accepted,
+        server_rejected: stats.rejected,
+        scans_before_start,
+        wall_s: started.elapsed().as_secs_f64(),
+        plot,
+    })
+}
+
+/// Reads the batch optimum's JSON (`tools/gtsam_mrclam.py --joint --json`) and compares.
+fn read_batch(path: &Path, fused_rmse_m: Option<f64>) -> anyhow::Result<BatchComparison> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let value: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
+    let batch_rmse_m = value
+        .get("landmark_rmse_m")
+        .and_then(serde_json::Value::as_f64)
+        .filter(|v| v.is_finite() && *v > 0.0)
+        .with_context(|| format!("{}: no positive landmark_rmse_m", path.display()))?;
+    Ok(BatchComparison {
+        file: path.display().to_string(),
+        landmark_rmse_m: batch_rmse_m,
+        ratio: fused_rmse_m.map(|f| f / batch_rmse_m),
+    })
+}
+
+/// Writes `dir/metrics.json` and `dir/fleet.png`.
+fn write_report(dir: &Path, report: &FleetEvalReport) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let metrics = dir.join("metrics.json");
+    std::fs::write(&metrics, serde_json::to_string_pretty(report)? + "\n")
+        .with_context(|| format!("writing {}", metrics.display()))?;
+    plot_trajectory(&dir.join("fleet.png"), &report.plot)
+}
+
+fn fmt_opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or_else(|| "n/a".to_string(), |v| format!("{v:.digits$}"))
+}
+
+fn print_table(r: &FleetEvalReport) {
+    println!(
+        "dataset {} ({}), filter {}, ids {}, {:.1} s of data, wall {:.1} s",
+        r.name,
+        r.dataset,
+        r.filter,
+        if r.known_ids { "shared (--known-ids)" } else { "hidden (robot-local)" },
+        r.duration_s,
+        r.wall_s
+    );
+    println!("robot  anchor  aligned  aligned after [s]  ATE [m]  ref   messages  bytes sent  landmarks");
+    for x in &r.robots {
+        println!(
+            "{:<6} {:<7} {:<8} {:>17}  {:>7}  {:<5} {:>8}  {:>10}  {:>9}",
+            x.id,
+            if x.anchor { "yes" } else { "" },
+            if x.aligned { "yes" } else { "NO" },
+            fmt_opt(x.aligned_after_s, 1),
+            fmt_opt(x.ate_rmse_m, 3),
+            x.reference.as_deref().unwrap_or("-"),
+            x.messages,
+            x.bytes_sent,
+            x.landmarks_local
+        );
+    }
+    println!(
+        "merged map: {} landmarks ({} of {} surveyed covered, {} duplicated, {} wrong members)",
+        r.landmarks_fused, r.landmarks_covered, r.landmarks_true, r.duplicate_landmarks, r.wrong_members
+    );
+    println!(
+        "landmark RMSE {} m (rigid fit), {} m (anchor's true start, no fit)",
+        fmt_opt(r.landmark_rmse_m, 4),
+        fmt_opt(r.landmark_rmse_anchor_start_m, 4)
+    );
+    if let Some(b) = &r.batch {
+        println!("batch optimum {:.4} m ({}): ratio {}", b.landmark_rmse_m, b.file, fmt_opt(b.ratio, 3));
+    }
+    println!(
+        "all aligned: {}; {} messages, {} bytes; server accepted {}, rejected {}",
+        if r.all_aligned { "yes" } else { "NO" },
+        r.messages,
+        r.bytes_sent,
+        r.server_accepted,
+        r.server_rejected
+    );
+}

@@ -1,0 +1,171 @@
+//! The fleet evaluation (`fleetmap-server eval`) end to end on synthetic data: three robots
+//! that start at different, unknown poses drive loops through one field of 15 landmarks (the
+//! size of MR.CLAM's), their streams go through `run_fleet` — agent cores, encoded messages,
+//! the server core in `Estimate` mode — and the scores are checked against what the data
+//! allows: every robot aligned, no landmark of one robot merged with a different landmark of
+//! another, map and trajectories close to the truth, bytes counted per robot.
+
+use fleetmap_agent::FilterKind;
+use fleetmap_agent::datasets::{PoseTrack, ReplayEvent, TimedPose};
+use fleetmap_server::eval::{FleetRobot, FleetSettings, hide_ids, run_fleet};
+use fleetmap_slam::{
+    LandmarkId, Observation, Pose2, RangeBearing, RangeBearingModel, VelocityControl, VelocityMotionModel,
+    wrap_angle,
+};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const STEP_S: f64 = 0.1;
+const DURATION_S: f64 = 240.0;
+const RANGE_STD_M: f64 = 0.05;
+const BEARING_STD_RAD: f64 = 0.01;
+const CONTROL_STD: f64 = 0.01;
+
+fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
+    // Box–Muller.
+    let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-300), rng.random());
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+/// 15 landmarks (subjects 6–20, as in MR.CLAM) in a 15 m × 8 m area, at least 1.5 m apart.
+fn field(rng: &mut ChaCha8Rng) -> Vec<(u32, [f64; 2])> {
+    let mut points: Vec<[f64; 2]> = Vec::new();
+    while points.len() < 15 {
+        let p = [rng.random_range(0.0..15.0), rng.random_range(0.0..8.0)];
+        if points.iter().all(|q| (p[0] - q[0]).hypot(p[1] - q[1]) > 1.5) {
+            points.push(p);
+        }
+    }
+    points.into_iter().zip(6u32..).map(|(p, s)| (s, p)).collect()
+}
+
+/// One robot circling at 0.3 m/s with a slowly varying turn rate from `start` (truth frame),
+/// seeing landmarks within 8 m and ±0.6 rad every 0.2 s; noisy controls and measurements.
+fn robot(rng: &mut ChaCha8Rng, k: usize, start: Pose2, landmarks: &[(u32, [f64; 2])]) -> FleetRobot {
+    let exact = VelocityMotionModel::default();
+    let mut pose = start;
+    let (mut events, mut truth) = (Vec::new(), Vec::new());
+    let steps = (DURATION_S / STEP_S) as usize;
+    for step in 0..steps {
+        let t_s = 1000.0 + step as f64 * STEP_S;
+        truth.push(TimedPose { t_s, pose });
+        if step % 2 == 0 {
+            let observations: Vec<Observation> = landmarks
+                .iter()
+                .filter_map(|&(subject, [x, y])| {
+                    let (dx, dy) = (x - pose.x, y - pose.y);
+                    let bearing_rad = wrap_angle(dy.atan2(dx) - pose.theta);
+                    let range_m = dx.hypot(dy);
+                    (range_m < 8.0 && bearing_rad.abs() < 0.6).then(|| Observation {
+                        z: RangeBearing {
+                            range_m: range_m + RANGE_STD_M * gaussian(rng),
+                            bearing_rad: bearing_rad + BEARING_STD_RAD * gaussian(rng),
+                        },
+                        id: Some(subject as LandmarkId),
+                    })
+                })
+                .collect();
+            if !observations.is_empty() {
+                events.push(ReplayEvent::Scan { t_s, observations });
+            }
+        }
+        let t = step as f64 * STEP_S;
+        let control = VelocityControl { v_mps: 0.3, omega_radps: 0.12 + 0.05 * (t / 20.0 + k as f64).sin() };
+        let measured = VelocityControl {
+            v_mps: control.v_mps + CONTROL_STD * gaussian(rng),
+            omega_radps: control.omega_radps + CONTROL_STD * gaussian(rng),
+        };
+        events.push(ReplayEvent::Control { t_s, control: measured });
+        pose = exact.predict(&pose, &control, STEP_S);
+    }
+    // Controls before scans at one time, as the dataset loaders merge them.
+    events.sort_by(|a, b| {
+        a.t_s()
+            .total_cmp(&b.t_s())
+            .then(matches!(b, ReplayEvent::Control { .. }).cmp(&matches!(a, ReplayEvent::Control { .. })))
+    });
+    let (events, subject_of_id) = hide_ids(events, false);
+    FleetRobot { id: format!("r{}", k + 1), events, truth: Some(PoseTrack::new(truth)), subject_of_id }
+}
+
+fn settings() -> FleetSettings {
+    FleetSettings {
+        filter: FilterKind::Ekf,
+        particles: 1,
+        active_landmarks: 8,
+        seed: 0,
+        motion: VelocityMotionModel {
+            alpha: [0.0; 4],
+            min_control_std: [0.0; 2],
+            pose_std_per_sqrt_s: [0.01, 0.01, 0.01],
+        },
+        sensor: RangeBearingModel { range_std_m: RANGE_STD_M, bearing_std_rad: BEARING_STD_RAD },
+        known_ids: false,
+        max_seconds: None,
+        quiet: true,
+    }
+}
+
+#[test]
+fn hidden_ids_are_numbered_per_robot_in_order_of_first_sighting() {
+    let scan = |t_s, ids: &[u32]| ReplayEvent::Scan {
+        t_s,
+        observations: ids
+            .iter()
+            .map(|&id| Observation { z: RangeBearing { range_m: 1.0, bearing_rad: 0.0 }, id: Some(id) })
+            .collect(),
+    };
+    let (events, subject_of) = hide_ids(vec![scan(0.0, &[17, 9]), scan(1.0, &[9, 12])], false);
+    let ids: Vec<Vec<Option<u32>>> = events
+        .iter()
+        .map(|e| match e {
+            ReplayEvent::Scan { observations, .. } => observations.iter().map(|o| o.id).collect(),
+            ReplayEvent::Control { .. } => Vec::new(),
+        })
+        .collect();
+    assert_eq!(ids, vec![vec![Some(1), Some(2)], vec![Some(2), Some(3)]]);
+    assert_eq!(subject_of.into_iter().collect::<Vec<_>>(), vec![(1, 17), (2, 9), (3, 12)]);
+    let (events, subject_of) = hide_ids(vec![scan(0.0, &[17, 9])], true);
+    assert_eq!(events, vec![scan(0.0, &[17, 9])]);
+    assert_eq!(subject_of.into_iter().collect::<Vec<_>>(), vec![(9, 9), (17, 17)]);
+}
+
+#[test]
+fn a_synthetic_fleet_with_unknown_starts_is_aligned_and_merged_correctly() {
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let landmarks = field(&mut rng);
+    let starts = [Pose2::new(4.0, 2.0, 0.3), Pose2::new(11.0, 6.0, 2.8), Pose2::new(7.5, 1.0, -1.2)];
+    let robots: Vec<FleetRobot> =
+        starts.iter().enumerate().map(|(k, &start)| robot(&mut rng, k, start, &landmarks)).collect();
+    // The robots' own numbering differs: ids alone cannot merge the maps.
+    assert_ne!(robots[0].subject_of_id, robots[1].subject_of_id);
+
+    let report = run_fleet(&robots, &landmarks, &settings()).unwrap();
+    assert_eq!(report.robots.len(), 3);
+    assert!(report.all_aligned, "{:#?}", report.robots);
+    assert_eq!(report.robots.iter().filter(|r| r.anchor).count(), 1);
+    assert_eq!(report.wrong_members, 0, "a landmark merged with another one");
+    assert_eq!(report.duplicate_landmarks, 0);
+    assert_eq!(report.landmarks_covered, 15);
+    assert_eq!(report.server_rejected, 0);
+    let rmse = report.landmark_rmse_m.unwrap();
+    assert!(rmse < 0.15, "merged landmark RMSE {rmse} m");
+    // Without a fit, through the anchor's true start, the map is close too (the fit absorbs
+    // only the anchor's small drift, not the unknown start).
+    assert!(report.landmark_rmse_anchor_start_m.unwrap() < 0.5, "{:?}", report.landmark_rmse_anchor_start_m);
+    for r in &report.robots {
+        let ate = r.ate_rmse_m.unwrap();
+        assert!(ate < 0.3, "{}: ATE {ate} m", r.id);
+        assert!(r.aligned_after_s.unwrap() < 60.0, "{}: aligned only after {:?} s", r.id, r.aligned_after_s);
+        assert!(
+            r.messages > 100 && r.bytes_sent > 100 * 50,
+            "{}: {} messages, {} bytes",
+            r.id,
+            r.messages,
+            r.bytes_sent
+        );
+        assert!(r.max_message_bytes <= fleetmap_proto::MAX_ENVELOPE_BYTES_WORST_CASE);
+    }
+    assert_eq!(report.bytes_sent, report.robots.iter().map(|r| r.bytes_sent).sum::<u64>());
+    assert_eq!(report.server_accepted, report.messages);
+}
