@@ -40,7 +40,7 @@ fn field(rng: &mut ChaCha8Rng) -> Vec<(u32, [f64; 2])> {
 }
 
 /// One robot circling at 0.3 m/s with a slowly varying turn rate from `start` (truth frame),
-/// seeing landmarks within 8 m and ±0.6 rad every 0.2 s; noisy controls and measurements.
+/// seeing landmarks 0.5–8 m away within ±0.6 rad every 0.2 s (MR.CLAM's field of view); noisy controls and measurements.
 fn robot(rng: &mut ChaCha8Rng, k: usize, start: Pose2, landmarks: &[(u32, [f64; 2])]) -> FleetRobot {
     let exact = VelocityMotionModel::default();
     let mut pose = start;
@@ -56,7 +56,7 @@ fn robot(rng: &mut ChaCha8Rng, k: usize, start: Pose2, landmarks: &[(u32, [f64; 
                     let (dx, dy) = (x - pose.x, y - pose.y);
                     let bearing_rad = wrap_angle(dy.atan2(dx) - pose.theta);
                     let range_m = dx.hypot(dy);
-                    (range_m < 8.0 && bearing_rad.abs() < 0.6).then(|| Observation {
+                    (range_m > 0.5 && range_m < 8.0 && bearing_rad.abs() < 0.6).then(|| Observation {
                         z: RangeBearing {
                             range_m: range_m + RANGE_STD_M * gaussian(rng),
                             bearing_rad: bearing_rad + BEARING_STD_RAD * gaussian(rng),
@@ -141,6 +141,16 @@ fn a_synthetic_fleet_with_unknown_starts_is_aligned_and_merged_correctly() {
     assert_ne!(robots[0].subject_of_id, robots[1].subject_of_id);
 
     let report = run_fleet(&robots, &landmarks, &settings()).unwrap();
+    for r in &report.robots {
+        eprintln!(
+            "{}: aligned after {:?} s, ATE {:?} m, {} bytes",
+            r.id, r.aligned_after_s, r.ate_rmse_m, r.bytes_sent
+        );
+    }
+    eprintln!(
+        "merged {} landmarks, RMSE {:?} m (fit), {:?} m (anchor start)",
+        report.landmarks_fused, report.landmark_rmse_m, report.landmark_rmse_anchor_start_m
+    );
     assert_eq!(report.robots.len(), 3);
     assert!(report.all_aligned, "{:#?}", report.robots);
     assert_eq!(report.robots.iter().filter(|r| r.anchor).count(), 1);
@@ -148,14 +158,16 @@ fn a_synthetic_fleet_with_unknown_starts_is_aligned_and_merged_correctly() {
     assert_eq!(report.duplicate_landmarks, 0);
     assert_eq!(report.landmarks_covered, 15);
     assert_eq!(report.server_rejected, 0);
+    // Bounds: a single sighting places a landmark within ~0.1 m (σ_r 0.05 m, σ_φ·r ≤ 0.08 m);
+    // hundreds of sightings per landmark and three robots must do better than one.
     let rmse = report.landmark_rmse_m.unwrap();
-    assert!(rmse < 0.15, "merged landmark RMSE {rmse} m");
+    assert!(rmse < 0.05, "merged landmark RMSE {rmse} m");
     // Without a fit, through the anchor's true start, the map is close too (the fit absorbs
     // only the anchor's small drift, not the unknown start).
-    assert!(report.landmark_rmse_anchor_start_m.unwrap() < 0.5, "{:?}", report.landmark_rmse_anchor_start_m);
+    assert!(report.landmark_rmse_anchor_start_m.unwrap() < 0.1, "{:?}", report.landmark_rmse_anchor_start_m);
     for r in &report.robots {
         let ate = r.ate_rmse_m.unwrap();
-        assert!(ate < 0.3, "{}: ATE {ate} m", r.id);
+        assert!(ate < 0.1, "{}: ATE {ate} m", r.id);
         assert!(r.aligned_after_s.unwrap() < 60.0, "{}: aligned only after {:?} s", r.id, r.aligned_after_s);
         assert!(
             r.messages > 100 && r.bytes_sent > 100 * 50,

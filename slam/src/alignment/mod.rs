@@ -14,6 +14,8 @@
 //!   nearest neighbours in a Mahalanobis gate, refinement) and the accept/refuse decision
 //!   (minimum inliers, significance against chance agreement, ambiguity against the
 //!   second-best distinct hypothesis).
+//! - [`sighting`]: the relative pose of two map frames from a mutual robot-robot sighting and
+//!   both robots' pose estimates, with its covariance (a [`CandidateKind::Sighting`] candidate).
 //! - [`pcm`] and [`clique`]: pairwise consistency maximization over candidate relative poses
 //!   of any origin ([`CandidateKind`]): the largest mutually consistent set (exact maximum
 //!   clique), fused into one estimate.
@@ -32,6 +34,7 @@ pub mod landmarks;
 pub mod pcm;
 pub mod procrustes;
 pub mod se2;
+pub mod sighting;
 
 use crate::estimator::LandmarkEstimate;
 use crate::geometry::Pose2;
