@@ -82,8 +82,8 @@ use std::collections::BTreeMap;
 
 use fleetmap_slam::alignment::se2::compose_with_covariance;
 use fleetmap_slam::alignment::{
-    AlignmentOutcome, CandidateKind, KindTally, LandmarkAlignmentConfig, PcmConfig, RelativePoseCandidate,
-    align_landmarks, select_consistent,
+    AlignmentOutcome, CandidateKind, KindTally, LandmarkAlignmentConfig, PcmConfig, RefusalReason,
+    RelativePoseCandidate, align_landmarks, select_consistent,
 };
 use fleetmap_slam::estimator::LandmarkEstimate;
 use fleetmap_slam::geometry::Pose2;
@@ -242,6 +242,33 @@ pub struct AlignmentStatus {
     pub attempts: u64,
     /// Refused attempts.
     pub refusals: u64,
+    /// Refused attempts by reason, in [`RefusalCounts`]' order.
+    pub refusals_by_reason: RefusalCounts,
+}
+
+/// Refused landmark alignments by [`RefusalReason`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct RefusalCounts {
+    /// No hypothesis could be formed.
+    pub no_hypothesis: u64,
+    /// The best hypothesis had too few inliers.
+    pub too_few_inliers: u64,
+    /// The best hypothesis could be chance agreement.
+    pub not_significant: u64,
+    /// A distinct rival explained the data nearly as well.
+    pub ambiguous: u64,
+}
+
+impl RefusalCounts {
+    fn count(&mut self, reason: &RefusalReason) {
+        let counter = match reason {
+            RefusalReason::NoHypothesis => &mut self.no_hypothesis,
+            RefusalReason::TooFewInliers { .. } => &mut self.too_few_inliers,
+            RefusalReason::NotSignificant { .. } => &mut self.not_significant,
+            RefusalReason::Ambiguous { .. } => &mut self.ambiguous,
+        };
+        *counter += 1;
+    }
 }
 
 impl AlignmentStatus {
@@ -263,6 +290,7 @@ impl AlignmentStatus {
             candidates: 0,
             attempts: 0,
             refusals: 0,
+            refusals_by_reason: RefusalCounts::default(),
         }
     }
 
@@ -630,7 +658,11 @@ impl Aligner {
                         },
                     );
                 }
-                Ok(AlignmentOutcome::Refused(_)) => self.robots[b as usize].status.refusals += 1,
+                Ok(AlignmentOutcome::Refused(refusal)) => {
+                    let status = &mut self.robots[b as usize].status;
+                    status.refusals += 1;
+                    status.refusals_by_reason.count(&refusal.reason);
+                }
                 Err(_) => self.errors += 1,
             }
         }
@@ -687,6 +719,7 @@ impl Aligner {
         next.candidates = state.candidates.len();
         next.attempts = state.status.attempts;
         next.refusals = state.status.refusals;
+        next.refusals_by_reason = state.status.refusals_by_reason;
         let changed = next.decision() != state.status.decision();
         next.last_changed_s = if changed { Some(now_s) } else { state.status.last_changed_s };
         if changed {

@@ -63,7 +63,7 @@ use fleetmap_slam::{
 };
 use nalgebra::Vector2;
 
-use crate::alignment::{AlignmentConfig, LandmarkKey, StartPoseMode};
+use crate::alignment::{AlignmentConfig, LandmarkKey, RefusalCounts, StartPoseMode};
 use crate::core::{CoreConfig, ServerCore};
 
 /// Dataset formats the fleet evaluation reads.
@@ -171,6 +171,8 @@ pub struct RobotResult {
     pub alignment_attempts: u64,
     /// Refused alignment attempts.
     pub alignment_refusals: u64,
+    /// Refused alignment attempts by reason.
+    pub refusals_by_reason: RefusalCounts,
     /// Position RMSE in the truth frame (final alignment, then the map fit) [m]; aligned robots.
     pub ate_rmse_m: Option<f64>,
     /// Pairs in the ATE.
@@ -574,6 +576,10 @@ fn score(
             world_from_robot: [world_from_robot.x, world_from_robot.y, world_from_robot.theta],
             alignment_attempts: status.map_or(0, |s| s.attempts),
             alignment_refusals: status.map_or(0, |s| s.refusals),
+            refusals_by_reason: server
+                .alignment_status(&robot.id)
+                .map(|s| s.refusals_by_reason)
+                .unwrap_or_default(),
             ate_rmse_m: if aligned { ate.value() } else { None },
             ate_samples: if aligned { ate.count() } else { 0 },
             landmarks_local: run.agent.estimator().landmark_count(),
@@ -683,6 +689,19 @@ fn print_table(r: &FleetEvalReport) {
             x.messages,
             x.bytes_sent,
             x.landmarks_local
+        );
+    }
+    for x in r.robots.iter().filter(|x| x.alignment_refusals > 0) {
+        let c = &x.refusals_by_reason;
+        println!(
+            "{}: {} of {} alignments refused: {} ambiguous, {} not significant, {} too few inliers, {} no hypothesis",
+            x.id,
+            x.alignment_refusals,
+            x.alignment_attempts,
+            c.ambiguous,
+            c.not_significant,
+            c.too_few_inliers,
+            c.no_hypothesis
         );
     }
     println!(
