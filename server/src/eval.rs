@@ -41,6 +41,10 @@
 //! - *Time until aligned*: the fleet time of the first poll after which the server held the
 //!   robot aligned (the anchor: its first message).
 //! - *Bytes*: the encoded size of every message the robot's agent sent.
+//! - *Refusals*: the server's refused landmark alignments of each robot, by reason
+//!   ([`RefusalCounts`]), to tell a map that never overlaps from one that is ambiguous.
+//! - Not yet used: MR.CLAM's robot-robot sightings (no agent publishes them; the constraint
+//!   itself is `fleetmap_slam::alignment::sighting`).
 //! - With `--batch FILE` (the JSON that `tools/gtsam_mrclam.py --joint` prints) the report
 //!   adds the batch optimum's landmark RMSE and the ratio to it.
 

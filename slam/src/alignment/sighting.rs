@@ -105,13 +105,15 @@ pub fn mutual_sighting_candidate(
     noise: &SightingNoise,
     tag: u64,
 ) -> Option<RelativePoseCandidate> {
-    let finite = [a_sees_b.range_m, a_sees_b.bearing_rad, b_sees_a.range_m, b_sees_a.bearing_rad]
-        .iter()
-        .all(|v| v.is_finite());
-    if !(finite && a_sees_b.range_m > 0.0 && b_sees_a.range_m > 0.0)
-        || !(noise.range_std_m > 0.0 && noise.bearing_std_rad > 0.0)
-        || !(a.pose.is_finite() && b.pose.is_finite())
-    {
+    let measured = [a_sees_b.range_m, a_sees_b.bearing_rad, b_sees_a.range_m, b_sees_a.bearing_rad];
+    let usable = measured.iter().all(|v| v.is_finite())
+        && a_sees_b.range_m > 0.0
+        && b_sees_a.range_m > 0.0
+        && noise.range_std_m > 0.0
+        && noise.bearing_std_rad > 0.0
+        && a.pose.is_finite()
+        && b.pose.is_finite();
+    if !usable {
         return None;
     }
     let (body, cov_body) = body_relative_pose(a_sees_b, b_sees_a, noise);
