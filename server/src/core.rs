@@ -76,10 +76,12 @@ use crate::alignment::{
     Aligner, AlignmentConfig, AlignmentStatus, CandidateError, LandmarkKey, RobotLandmarks, StartPoseMode,
     WorldLandmark, fuse_world,
 };
+use crate::delta::ChangeLog;
 use crate::grid::{GridStore, TileOutcome};
 use crate::map::{
     AlignmentView, LandmarkView, LayerView, MapVersion, MapView, RobotAlignmentView, RobotStatus, RobotView,
 };
+use crate::trajectory::TrajectoryLog;
 
 /// Name under which rejections of messages with an unparsable key are counted.
 pub const UNKNOWN_ROBOT: &str = "unknown";
@@ -397,6 +399,8 @@ struct RobotState {
     /// Counts changes of the content of the robot's landmark entries (a re-send of unchanged
     /// state does not count): the alignment re-runs only when it moved.
     generation: u64,
+    /// The poses it took in its current epoch (`GET /api/v1/robots/{id}/trajectory`).
+    trajectory: TrajectoryLog,
 }
 
 /// Rejection counter of one key robot id.
@@ -431,6 +435,8 @@ pub struct ServerCore {
     landmark_sets: Vec<RobotLandmarks>,
     /// The aligner has an attempt waiting for its rate limit.
     alignment_pending: bool,
+    /// Per-entity change versions for `GET /api/v1/map?since=`.
+    change_log: ChangeLog,
 }
 
 impl ServerCore {
@@ -449,6 +455,7 @@ impl ServerCore {
             aligner: Aligner::new(config.alignment.clone()),
             landmark_sets: Vec::new(),
             alignment_pending: false,
+            change_log: ChangeLog::default(),
             config,
         }
     }
@@ -647,6 +654,7 @@ impl ServerCore {
             local: BTreeMap::new(),
             local_dirty: false,
             generation: 0,
+            trajectory: TrajectoryLog::default(),
         });
         self.robot_index.insert(id.to_owned(), index);
         index
@@ -707,6 +715,7 @@ impl ServerCore {
             state.newest = None;
             (state.landmarks_total, state.landmarks_stamp) = (0, None);
             (state.tiles_total, state.tiles_stamp) = (0, None);
+            state.trajectory.clear();
         }
 
         let changed_entries = match &envelope.body {
@@ -720,6 +729,7 @@ impl ServerCore {
             state.newest = Some(stamp);
             state.pose = *body_pose(&envelope.body);
             state.stamp_s = envelope.stamp_s;
+            state.trajectory.record(envelope.stamp_s, state.pose.pose);
         }
         if changed_entries > 0 || pose || new_epoch {
             Outcome::Applied { entries: changed_entries, pose, new_epoch }
@@ -1173,7 +1183,12 @@ impl ServerCore {
             statuses.entry(id.clone()).or_insert_with(|| Self::rejected_status(id, counter));
         }
         let grid = self.grid.snapshot();
-        MapVersion::new(self.config.instance_id, view, statuses, self.stats, grid, alignment, now_s)
+        let mut version =
+            MapVersion::new(self.config.instance_id, view, statuses, self.stats, grid, alignment, now_s);
+        version.trajectories =
+            self.robots.iter_mut().map(|s| (s.id.clone(), s.trajectory.snapshot())).collect();
+        version.changes = self.change_log.record(&version);
+        version
     }
 }
 

@@ -37,9 +37,16 @@ use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use serde::Serialize;
+use tower_http::compression::CompressionLayer;
+use tower_http::compression::predicate::{NotForContentType, Predicate, SizeAbove};
 
+use crate::delta::MapDelta;
+use crate::export;
 use crate::grid_render::{self, Format, GridQuery, Plan, QueryError, RenderError};
 use crate::map::{MapVersion, RobotStatus};
+use crate::metrics::Metrics;
+use crate::query::Params;
+use crate::trajectory::TrajectoryView;
 
 /// The server's monotonic clock: seconds since the server started.
 #[derive(Debug, Clone, Copy)]
@@ -117,13 +124,15 @@ pub struct AppState {
     pub ingest: Arc<IngestCounters>,
     /// Wakes the event streams when a new version is stored (see [`crate::events`]).
     pub events: crate::events::VersionSignal,
+    /// Histograms for `GET /metrics` (see [`crate::metrics`]).
+    pub metrics: Arc<Metrics>,
 }
 
 impl AppState {
     /// State over `map` with a fresh clock and counters.
     pub fn new(map: MapStore) -> Self {
         let events = crate::events::VersionSignal::new(map.load().version);
-        Self { map, clock: ServerClock::start(), ingest: Arc::default(), events }
+        Self { map, clock: ServerClock::start(), ingest: Arc::default(), events, metrics: Arc::default() }
     }
 }
 
@@ -139,11 +148,190 @@ pub fn app(state: AppState) -> Router {
         .route("/api/v1/grid.pgm", get(grid_pgm))
         .route("/api/v1/grid.yaml", get(grid_yaml))
         .route("/api/v1/grid/meta", get(grid_meta))
+        .route("/api/v1/robots/{id}/trajectory", get(trajectory))
+        .route("/api/v1/landmarks", get(landmarks))
+        .route("/api/v1/export/landmarks.geojson", get(export_geojson))
+        .route("/api/v1/export/graph.g2o", get(export_g2o))
         .route("/api/v1/events", get(crate::events::events))
+        .route("/metrics", get(metrics))
         .merge(crate::assets::routes())
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
+        .layer(axum::middleware::from_fn(content_etag))
+        .layer(axum::middleware::from_fn_with_state(state.clone(), time_request))
+        .layer(CompressionLayer::new().gzip(true).compress_when(compressible()))
         .with_state(state)
+}
+
+/// Which responses are gzipped (for clients that accept it): everything but PNG (already
+/// DEFLATE-compressed), event streams (gzip would buffer them), and bodies too small to gain.
+/// PGM is compressed although it is an `image/`: raw occupancy rasters shrink many times.
+fn compressible() -> impl Predicate {
+    SizeAbove::new(MIN_COMPRESSED_BYTES)
+        .and(NotForContentType::const_new("image/png"))
+        .and(NotForContentType::SSE)
+}
+
+/// Smallest body worth gzipping \[bytes\]: below it the gzip header and trailer eat the gain.
+pub const MIN_COMPRESSED_BYTES: u16 = 256;
+
+/// Largest body [`content_etag`] hashes \[bytes\]; larger ones go out without an ETag.
+const MAX_HASHED_BODY_BYTES: usize = 64 << 20;
+
+/// Gives every successful `GET` response that has no `ETag` yet one from its bytes
+/// (`"c-<FNV-1a>"`) and answers a matching `If-None-Match` with 304, so conditional requests
+/// work on every endpoint; endpoints that know their version set their own ETag earlier and
+/// skip the rendering. Event streams are never buffered.
+async fn content_etag(request: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    let is_get = request.method() == axum::http::Method::GET;
+    let mut conditional = HeaderMap::new();
+    if let Some(tags) = request.headers().get(header::IF_NONE_MATCH) {
+        conditional.insert(header::IF_NONE_MATCH, tags.clone());
+    }
+    let response = next.run(request).await;
+    let is_stream = response
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .is_some_and(|t| t.as_bytes().starts_with(b"text/event-stream"));
+    if !is_get
+        || response.status() != StatusCode::OK
+        || response.headers().contains_key(header::ETAG)
+        || is_stream
+    {
+        return response;
+    }
+    let (mut parts, body) = response.into_parts();
+    let Ok(bytes) = axum::body::to_bytes(body, MAX_HASHED_BODY_BYTES).await else {
+        return error_response(StatusCode::INTERNAL_SERVER_ERROR, "response body too large to hash");
+    };
+    let etag = format!("\"c-{:016x}\"", crate::assets::fnv1a(&bytes));
+    let etag_value = HeaderValue::from_str(&etag).expect("an ETag is ASCII");
+    if etag_matches(&conditional, &etag) {
+        return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag_value)]).into_response();
+    }
+    parts.headers.insert(header::ETAG, etag_value);
+    parts.headers.entry(header::CACHE_CONTROL).or_insert(HeaderValue::from_static("no-cache"));
+    Response::from_parts(parts, axum::body::Body::from(bytes))
+}
+
+/// Observes each request's duration under its matched route (layered inside the
+/// compression, so it measures the handler and ETag work, not the gzip of the body).
+async fn time_request(
+    State(state): State<AppState>,
+    request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let route = request
+        .extensions()
+        .get::<axum::extract::MatchedPath>()
+        .map_or(crate::metrics::UNMATCHED_ROUTE.to_owned(), |p| p.as_str().to_owned());
+    let method = request.method().clone();
+    let start = Instant::now();
+    let response = next.run(request).await;
+    state.metrics.observe_http(&route, method.as_str(), start.elapsed());
+    response
+}
+
+async fn metrics(State(state): State<AppState>, pairs: QueryPairs) -> Response {
+    if let Err(response) = checked_params(pairs, &[]) {
+        return response;
+    }
+    let text = state.metrics.encode(&state.map.load(), state.ingest.snapshot());
+    (StatusCode::OK, [(header::CONTENT_TYPE, HeaderValue::from_static(crate::metrics::CONTENT_TYPE))], text)
+        .into_response()
+}
+
+/// The pairs of a query string; a malformed one is a 400 naming `query`.
+type QueryPairs = Result<Query<Vec<(String, String)>>, QueryRejection>;
+
+/// The checked parameters of `pairs` (see [`Params::new`]), or the 400 to answer.
+fn checked_params(pairs: QueryPairs, known: &[&str]) -> Result<Params, Response> {
+    let Query(pairs) = pairs
+        .map_err(|e| parameter_error(&QueryError { parameter: "query".into(), message: e.body_text() }))?;
+    Params::new(pairs, known).map_err(|e| parameter_error(&e))
+}
+
+async fn trajectory(State(state): State<AppState>, Path(id): Path<String>, pairs: QueryPairs) -> Response {
+    let since_s = match checked_params(pairs, &["since"]).map(|p| p.f64("since")) {
+        Ok(Ok(since_s)) => since_s,
+        Ok(Err(e)) => return parameter_error(&e),
+        Err(response) => return response,
+    };
+    let version = state.map.load_full();
+    // A robot seen only through rejected messages is known, with no poses.
+    let snapshot = match version.trajectories.get(&id) {
+        Some(snapshot) => snapshot.clone(),
+        None if version.robots.contains_key(&id) => Arc::default(),
+        None => return unknown_robot(&id),
+    };
+    let world_from_robot =
+        version.alignment.robots.iter().find(|r| r.id == id).filter(|r| r.aligned).map(|r| {
+            let p = r.world_from_robot;
+            fleetmap_slam::geometry::Pose2::new(p.x_m, p.y_m, p.theta_rad)
+        });
+    let view = TrajectoryView::new(&id, version.version, &snapshot, since_s, world_from_robot);
+    (StatusCode::OK, axum::Json(view)).into_response()
+}
+
+/// The 400 for a path id that is not a robot id, or the 404 for an unknown robot.
+fn unknown_robot(id: &str) -> Response {
+    if !fleetmap_proto::keys::valid_robot_id(id) {
+        let message = format!("{id:?} is not a robot id (1..=64 bytes of [A-Za-z0-9_-])");
+        return parameter_error(&QueryError { parameter: "id".into(), message });
+    }
+    error_response(StatusCode::NOT_FOUND, format!("unknown robot {id:?}"))
+}
+
+async fn landmarks(State(state): State<AppState>, pairs: QueryPairs) -> Response {
+    let bbox = match checked_params(pairs, &["bbox"]).map(|p| p.bbox("bbox")) {
+        Ok(Ok(bbox)) => bbox,
+        Ok(Err(e)) => return parameter_error(&e),
+        Err(response) => return response,
+    };
+    let version = state.map.load_full();
+    (StatusCode::OK, axum::Json(export::landmarks_in_box(&version, bbox))).into_response()
+}
+
+/// A body that depends only on the map version: answers 304 to a matching `If-None-Match`
+/// before rendering, else renders it with its content type and the version's ETag.
+fn per_version(
+    headers: &HeaderMap,
+    version: &MapVersion,
+    name: &str,
+    content_type: &'static str,
+    render: impl FnOnce() -> Vec<u8>,
+) -> Response {
+    let etag = format!("\"{:x}-{}-{name}\"", version.instance_id, version.version);
+    let etag_value = HeaderValue::from_str(&etag).expect("an ETag is ASCII");
+    if etag_matches(headers, &etag) {
+        return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag_value)]).into_response();
+    }
+    let headers = [
+        (header::CONTENT_TYPE, HeaderValue::from_static(content_type)),
+        (header::ETAG, etag_value),
+        (header::CACHE_CONTROL, HeaderValue::from_static("no-cache")),
+    ];
+    (StatusCode::OK, headers, render()).into_response()
+}
+
+async fn export_geojson(State(state): State<AppState>, headers: HeaderMap, pairs: QueryPairs) -> Response {
+    if let Err(response) = checked_params(pairs, &[]) {
+        return response;
+    }
+    let version = state.map.load_full();
+    per_version(&headers, &version, "landmarks.geojson", "application/geo+json", || {
+        export::landmarks_geojson(&version)
+    })
+}
+
+async fn export_g2o(State(state): State<AppState>, headers: HeaderMap, pairs: QueryPairs) -> Response {
+    if let Err(response) = checked_params(pairs, &[]) {
+        return response;
+    }
+    let version = state.map.load_full();
+    per_version(&headers, &version, "graph.g2o", "text/plain; charset=utf-8", || {
+        export::alignment_g2o(&version.alignment).into_bytes()
+    })
 }
 
 /// `{"error": message}` with `status`.
@@ -166,8 +354,23 @@ pub(crate) fn etag_matches(headers: &HeaderMap, etag: &str) -> bool {
     })
 }
 
-async fn map(State(state): State<AppState>, headers: HeaderMap) -> Response {
+async fn map(State(state): State<AppState>, headers: HeaderMap, pairs: QueryPairs) -> Response {
+    let params = match checked_params(pairs, &["since", "instance"]) {
+        Ok(params) => params,
+        Err(response) => return response,
+    };
+    let (since, instance) = match (params.u64("since"), params.hex_u64("instance")) {
+        (Ok(since), Ok(instance)) => (since, instance),
+        (Err(e), _) | (_, Err(e)) => return parameter_error(&e),
+    };
     let version = state.map.load_full();
+    if let Some(since) = since {
+        return map_delta(&headers, &version, since, instance);
+    }
+    if instance.is_some() {
+        let message = "instance only goes with since".to_owned();
+        return parameter_error(&QueryError { parameter: "instance".into(), message });
+    }
     let etag = HeaderValue::from_str(&version.etag).expect("an ETag is ASCII");
     if etag_matches(&headers, &version.etag) {
         return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response();
@@ -175,6 +378,23 @@ async fn map(State(state): State<AppState>, headers: HeaderMap) -> Response {
     let mut response = json_bytes(StatusCode::OK, version.json.clone());
     let h = response.headers_mut();
     h.insert(header::ETAG, etag);
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
+    response
+}
+
+/// `GET /api/v1/map?since=`: the delta (see [`crate::delta`]), 304 if nothing changed.
+fn map_delta(headers: &HeaderMap, version: &MapVersion, since: u64, instance: Option<u64>) -> Response {
+    let instance_tag = instance.map_or(String::new(), |i| format!("-i{i:x}"));
+    let etag = format!("\"{:x}-{}-since-{since}{instance_tag}\"", version.instance_id, version.version);
+    let etag_value = HeaderValue::from_str(&etag).expect("an ETag is ASCII");
+    let delta = MapDelta::new(version, since, instance);
+    if delta.is_empty() || etag_matches(headers, &etag) {
+        return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag_value)]).into_response();
+    }
+    let body = serde_json::to_vec(&delta).expect("a delta serializes");
+    let mut response = json_bytes(StatusCode::OK, body.into());
+    let h = response.headers_mut();
+    h.insert(header::ETAG, etag_value);
     h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
     response
 }
@@ -200,7 +420,7 @@ async fn robot(State(state): State<AppState>, Path(id): Path<String>) -> Respons
             };
             (StatusCode::OK, axum::Json(body)).into_response()
         }
-        None => error_response(StatusCode::NOT_FOUND, format!("unknown robot {id:?}")),
+        None => unknown_robot(&id),
     }
 }
 

@@ -69,14 +69,14 @@ impl Ingest {
         state: &AppState,
         config: &IngestConfig,
     ) -> Result<Self, IngestError> {
-        let (tx, rx) = mpsc::channel::<Sample>(config.queue_capacity.max(1));
+        let (tx, rx) = mpsc::channel::<(Instant, Sample)>(config.queue_capacity.max(1));
         let counters = state.ingest.clone();
         let callback_counters = counters.clone();
         let subscriber = session
             .declare_subscriber(key_expr.to_owned())
             .callback(move |sample: Sample| {
                 callback_counters.received.fetch_add(1, Ordering::Relaxed);
-                if tx.try_send(sample).is_err() {
+                if tx.try_send((Instant::now(), sample)).is_err() {
                     callback_counters.dropped.fetch_add(1, Ordering::Relaxed);
                 }
             })
@@ -98,13 +98,16 @@ impl Ingest {
 
 /// Owns the core: applies samples in batches, publishes versions.
 async fn fusion_loop(
-    mut rx: mpsc::Receiver<Sample>,
+    mut rx: mpsc::Receiver<(Instant, Sample)>,
     mut core: ServerCore,
     state: AppState,
     counters: Arc<IngestCounters>,
     config: IngestConfig,
 ) -> ServerCore {
     let mut batch = Vec::with_capacity(config.batch);
+    // When each sample applied since the last publication arrived: observed as its latency
+    // when the version that includes it is published.
+    let mut unpublished: Vec<Instant> = Vec::new();
     let mut last_publish = Instant::now() - config.publish_interval;
     let mut drops_reported = 0u64;
     let mut last_drop_warning: Option<Instant> = None;
@@ -114,7 +117,7 @@ async fn fusion_loop(
             match tokio::time::timeout_at(deadline, rx.recv_many(&mut batch, config.batch)).await {
                 Ok(n) => n,
                 Err(_elapsed) => {
-                    publish(&mut core, &state, &counters);
+                    publish(&mut core, &state, &counters, &mut unpublished);
                     last_publish = Instant::now();
                     continue;
                 }
@@ -127,7 +130,8 @@ async fn fusion_loop(
         }
         let now_s = state.clock.now_s();
         let handled = batch.len() as u64;
-        for sample in batch.drain(..) {
+        for (received_at, sample) in batch.drain(..) {
+            unpublished.push(received_at);
             let payload = sample.payload().to_bytes();
             if let Err(rejection) = core.handle_keyed_message(now_s, sample.key_expr().as_str(), &payload)
                 && rejection.log
@@ -141,8 +145,12 @@ async fn fusion_loop(
             }
         }
         counters.handled.fetch_add(handled, Ordering::Relaxed);
+        if !core.has_changes() {
+            // Nothing to publish: the current version already reflects these samples.
+            observe_latencies(&state, &mut unpublished);
+        }
         if last_publish.elapsed() >= config.publish_interval {
-            publish(&mut core, &state, &counters);
+            publish(&mut core, &state, &counters, &mut unpublished);
             last_publish = Instant::now();
             let dropped = counters.dropped.load(Ordering::Relaxed);
             if dropped > drops_reported
@@ -158,15 +166,30 @@ async fn fusion_loop(
             }
         }
     }
-    publish(&mut core, &state, &counters);
+    publish(&mut core, &state, &counters, &mut unpublished);
     core
 }
 
-fn publish(core: &mut ServerCore, state: &AppState, counters: &IngestCounters) {
+/// Publishes a version if anything changed; the samples in `unpublished` are then in the
+/// published map (or changed nothing), and their latencies are observed.
+fn publish(
+    core: &mut ServerCore,
+    state: &AppState,
+    counters: &IngestCounters,
+    unpublished: &mut Vec<Instant>,
+) {
     if let Some(version) = core.snapshot(state.clock.now_s()) {
         let number = version.version;
         state.map.store(Arc::new(version));
         state.events.published(number);
         counters.published.fetch_add(1, Ordering::Relaxed);
+    }
+    observe_latencies(state, unpublished);
+}
+
+fn observe_latencies(state: &AppState, unpublished: &mut Vec<Instant>) {
+    let now = Instant::now();
+    for received_at in unpublished.drain(..) {
+        state.metrics.observe_fusion_latency(now - received_at);
     }
 }

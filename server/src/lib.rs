@@ -8,7 +8,12 @@
 //!   PCM) and the world-frame fusion of matched landmarks, sans-IO.
 //! - [`grid`]: the fused occupancy grid (per-robot tiles, merged sum), sans-IO.
 //! - [`grid_render`]: grid images (PNG, ROS `map_server` PGM + YAML) and metadata, sans-IO.
+//! - [`delta`]: per-entity change versions and `map?since=` deltas, sans-IO.
+//! - [`export`]: landmarks in a box, GeoJSON and g2o exports of a version, sans-IO.
+//! - [`metrics`]: `GET /metrics`, Prometheus text (per-robot counters, latency histograms).
+//! - [`query`]: query-string parameters, checked and parsed, errors naming the parameter.
 //! - [`map`]: the immutable [`MapVersion`]s it publishes (JSON serialized once per version).
+//! - [`trajectory`]: each robot's recorded poses (bounded, chunked), sans-IO.
 //! - [`ingest`]: zenoh subscriber → bounded queue → fusion task → new version.
 //! - [`http`]: the axum API ([`app`]), reading only the latest version.
 //! - [`events`]: `GET /api/v1/events`, Server-Sent Events of map versions and robots.
@@ -24,16 +29,21 @@ pub mod alignment;
 pub mod assets;
 pub mod bench;
 pub mod core;
+pub mod delta;
 pub mod demo;
 pub mod eval;
 pub mod events;
+pub mod export;
 pub mod grid;
 pub mod grid_render;
 pub mod http;
 pub mod http_client;
 pub mod ingest;
 pub mod map;
+pub mod metrics;
+pub mod query;
 pub mod server;
+pub mod trajectory;
 
 pub use crate::core::{CoreConfig, Outcome, RejectReason, Rejection, ServerCore};
 pub use crate::http::{AppState, app};

@@ -45,7 +45,9 @@ use bytes::Bytes;
 use serde::Serialize;
 
 use crate::core::{CoreStats, FusedEstimate};
+use crate::delta::ChangeIndex;
 use crate::grid::GridSnapshot;
+use crate::trajectory::TrajectorySnapshot;
 
 /// One landmark of the served map.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -316,6 +318,8 @@ pub struct MapVersion {
     pub etag: String,
     /// The `GET /api/v1/map` body, serialized once.
     pub json: Bytes,
+    /// What `json` is the serialization of (for the filtered views and exports).
+    pub view: Arc<MapView>,
     /// Every robot's status, by id (robots seen only through rejected messages included).
     pub robots: HashMap<String, RobotStatus>,
     /// Landmarks in the map.
@@ -330,6 +334,10 @@ pub struct MapVersion {
     pub alignment_json: Bytes,
     /// Server time when it was built \[s since server start\].
     pub built_s: f64,
+    /// Every robot's recorded poses, by id (see [`crate::trajectory`]).
+    pub trajectories: HashMap<String, Arc<TrajectorySnapshot>>,
+    /// When each entity last changed (`GET /api/v1/map?since=`, see [`crate::delta`]).
+    pub changes: Arc<ChangeIndex>,
 }
 
 impl MapVersion {
@@ -347,6 +355,7 @@ impl MapVersion {
         // floats as `null`, so serialization cannot fail.
         let json = serde_json::to_vec(&view).expect("map view serializes");
         let alignment_json = serde_json::to_vec(&alignment).expect("alignment view serializes");
+        let view = Arc::new(view);
         Self {
             version: view.version,
             instance_id,
@@ -354,11 +363,14 @@ impl MapVersion {
             json: Bytes::from(json),
             robots,
             landmarks: view.landmarks.len(),
+            view,
             stats,
             grid,
             alignment: Arc::new(alignment),
             alignment_json: Bytes::from(alignment_json),
             built_s,
+            trajectories: HashMap::new(),
+            changes: Arc::default(),
         }
     }
 

@@ -103,6 +103,10 @@ fn cores_do_not_await() {
         "server/src/alignment.rs",
         "server/src/grid.rs",
         "server/src/grid_render.rs",
+        "server/src/delta.rs",
+        "server/src/trajectory.rs",
+        "server/src/export.rs",
+        "server/src/query.rs",
     ] {
         let path = workspace_root().join(core);
         let Ok(text) = std::fs::read_to_string(&path) else {
