@@ -1,5 +1,6 @@
 //! The web viewer's files (`server/assets/`), embedded in the binary and served from a fixed
-//! table: `GET /` is `index.html`, `GET /viewer/{name}` the file named exactly `name`.
+//! table: `GET /` is `index.html`, `GET /api/docs` the API documentation page `api.html`
+//! (which renders `/api/v1/openapi.json`), `GET /viewer/{name}` the file named exactly `name`.
 //!
 //! Nothing is read from disk at run time, and a request names a table entry or gets a 404, so
 //! no path (`..`, `%2e%2e`, absolute, encoded slashes) can reach anything else. Every response
@@ -8,11 +9,9 @@
 //! and gets a 304 until the binary changes. `index.html` also carries a
 //! `Content-Security-Policy` that allows only this origin (no CDN, no inline script).
 
-use axum::Router;
 use axum::extract::Path;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use axum::routing::get;
 
 use crate::http::{error_response, etag_matches};
 
@@ -83,6 +82,9 @@ pub const ASSETS: &[Asset] = &[
     asset!("draw.js", JS),
     asset!("panel.js", JS),
     asset!("geometry.js", JS),
+    asset!("api.html", HTML),
+    asset!("api.css", CSS),
+    asset!("api.js", JS),
 ];
 
 /// The file named exactly `name`, if any.
@@ -94,16 +96,26 @@ pub fn lookup(name: &str) -> Option<&'static Asset> {
 pub const CONTENT_SECURITY_POLICY: &str = "default-src 'self'; img-src 'self' blob:; object-src 'none'; \
                                            base-uri 'none'; frame-ancestors 'none'; form-action 'none'";
 
-/// The viewer's routes (`/` and `/viewer/{name}`), to merge into the API router.
-pub fn routes<S: Clone + Send + Sync + 'static>() -> Router<S> {
-    Router::new().route("/", get(index)).route("/viewer/{name}", get(file))
-}
-
-async fn index(headers: HeaderMap) -> Response {
+/// `GET /`: the viewer.
+#[utoipa::path(get, path = "/", tag = "viewer", summary = "The web viewer",
+    responses((status = 200, description = "index.html", content_type = "text/html")))]
+pub(crate) async fn index(headers: HeaderMap) -> Response {
     serve(lookup("index.html").expect("index.html is embedded"), &headers)
 }
 
-async fn file(Path(name): Path<String>, headers: HeaderMap) -> Response {
+/// `GET /api/docs`: the API's documentation page (renders `/api/v1/openapi.json`).
+#[utoipa::path(get, path = "/api/docs", tag = "viewer", summary = "This documentation, as a page",
+    responses((status = 200, description = "api.html", content_type = "text/html")))]
+pub(crate) async fn api_docs(headers: HeaderMap) -> Response {
+    serve(lookup("api.html").expect("api.html is embedded"), &headers)
+}
+
+/// `GET /viewer/{name}`: one embedded file.
+#[utoipa::path(get, path = "/viewer/{name}", tag = "viewer", summary = "A file of the viewer or the docs page",
+    params(("name" = String, Path, description = "A file name of the embedded table, exactly")),
+    responses((status = 200, description = "The file, with its content type"),
+              (status = 404, description = "Not in the table", body = crate::http::ErrorView)))]
+pub(crate) async fn file(Path(name): Path<String>, headers: HeaderMap) -> Response {
     match lookup(&name) {
         Some(asset) => serve(asset, &headers),
         None => error_response(StatusCode::NOT_FOUND, format!("no viewer file {name:?}")),

@@ -260,7 +260,7 @@ pub struct Rejection {
 }
 
 /// Counters over every message the core has seen.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, utoipa::ToSchema)]
 pub struct CoreStats {
     /// Messages handled (accepted or rejected).
     pub received: u64,

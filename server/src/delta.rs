@@ -196,7 +196,7 @@ impl ChangeLog {
 }
 
 /// A tile's coordinates in a delta.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 pub struct TileRef {
     /// Tile column.
     pub x: i32,
@@ -205,7 +205,7 @@ pub struct TileRef {
 }
 
 /// What a client needs to place tiles.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 pub struct GridInfo {
     /// The grid's version.
     pub version: u64,
@@ -216,7 +216,7 @@ pub struct GridInfo {
 }
 
 /// The body of `GET /api/v1/map?since=VERSION`. See the [module docs](self).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct MapDelta<'a> {
     /// The version the delta brings a client to.
     pub version: u64,
@@ -227,16 +227,22 @@ pub struct MapDelta<'a> {
     /// Whether this is the whole map (forget everything first).
     pub full: bool,
     /// Landmarks changed or added.
+    #[schema(value_type = Vec<LandmarkView>)]
     pub landmarks: Vec<&'a LandmarkView>,
     /// Ids of landmarks gone.
+    #[schema(value_type = Vec<String>)]
     pub removed_landmarks: Vec<&'a str>,
     /// Robots changed or added.
+    #[schema(value_type = Vec<RobotView>)]
     pub robots: Vec<&'a RobotView>,
     /// Ids of robots gone.
+    #[schema(value_type = Vec<String>)]
     pub removed_robots: Vec<&'a str>,
     /// Unaligned robots' layers changed or added (whole).
+    #[schema(value_type = Vec<LayerView>)]
     pub layers: Vec<&'a LayerView>,
     /// Robots whose layer is gone.
+    #[schema(value_type = Vec<String>)]
     pub removed_layers: Vec<&'a str>,
     /// Merged grid tiles changed or added.
     pub tiles: Vec<TileRef>,

@@ -48,7 +48,7 @@ pub const LIVENESS_TICK: Duration = Duration::from_secs(1);
 pub const KEEP_ALIVE_INTERVAL: Duration = Duration::from_secs(15);
 
 /// One event of the stream (its JSON is the SSE `data`).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum FleetEvent {
     /// A map version was published.
@@ -208,6 +208,10 @@ impl Stream {
 }
 
 /// `GET /api/v1/events`.
+#[utoipa::path(get, path = "/api/v1/events", tag = "map",
+    summary = "Server-Sent Events: new map versions, robots joining and leaving",
+    description = "One JSON `FleetEvent` per `data:` line; a new stream starts with the current state.",
+    responses((status = 200, description = "An event stream", body = FleetEvent, content_type = "text/event-stream")))]
 pub async fn events(State(state): State<AppState>) -> impl IntoResponse {
     let mut tick = tokio::time::interval(LIVENESS_TICK);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);

@@ -35,7 +35,7 @@ use crate::query::BoundingBox;
 pub const MAX_LANDMARKS_PER_RESPONSE: usize = 10_000;
 
 /// The body of `GET /api/v1/landmarks`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct LandmarksInBox<'a> {
     /// The map version the landmarks belong to.
     pub version: u64,
@@ -43,6 +43,7 @@ pub struct LandmarksInBox<'a> {
     pub bbox: Option<[f64; 4]>,
     /// The landmarks whose mean lies in the box (border included), in map order, at most
     /// [`MAX_LANDMARKS_PER_RESPONSE`].
+    #[schema(value_type = Vec<LandmarkView>)]
     pub landmarks: Vec<&'a LandmarkView>,
     /// Whether more landmarks matched than were returned.
     pub truncated: bool,

@@ -98,6 +98,23 @@ impl Format {
     }
 }
 
+/// The documented form of an image request's query (for the OpenAPI document; requests are
+/// parsed from their raw pairs by [`GridQuery::parse`], which names a bad parameter).
+#[derive(Debug, Clone, Default, PartialEq, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct GridImageParams {
+    /// Render this robot's own layer instead of the merged grid.
+    pub robot: Option<String>,
+    /// Region: smallest x \[m\] (all four of `x0, y0, x1, y1` or none).
+    pub x0: Option<f64>,
+    /// Region: smallest y \[m\].
+    pub y0: Option<f64>,
+    /// Region: largest x \[m\].
+    pub x1: Option<f64>,
+    /// Region: largest y \[m\].
+    pub y1: Option<f64>,
+}
+
 /// The query of an image request.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct GridQuery {
@@ -372,7 +389,7 @@ fn copy_tile(
 }
 
 /// An axis-aligned rectangle in the world frame \[m\].
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct BoundsM {
     /// Smallest x.
     pub x0: f64,
@@ -385,7 +402,7 @@ pub struct BoundsM {
 }
 
 /// One robot's line of [`GridMeta`].
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct RobotGridMeta {
     /// Robot id.
     pub id: String,
@@ -398,7 +415,7 @@ pub struct RobotGridMeta {
 }
 
 /// The body of `GET /api/v1/grid/meta`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct GridMeta {
     /// Grid version (the `g<N>` of the image ETags).
     pub version: u64,

@@ -35,15 +35,16 @@ use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use axum::routing::get;
+use axum::routing::{MethodRouter, get};
 use serde::Serialize;
 use tower_http::compression::CompressionLayer;
 use tower_http::compression::predicate::{NotForContentType, Predicate, SizeAbove};
 
 use crate::delta::MapDelta;
 use crate::export;
-use crate::grid_render::{self, Format, GridQuery, Plan, QueryError, RenderError};
-use crate::map::{MapVersion, RobotStatus};
+use crate::export::LandmarksInBox;
+use crate::grid_render::{self, Format, GridImageParams, GridMeta, GridQuery, Plan, QueryError, RenderError};
+use crate::map::{AlignmentView, MapVersion, MapView, RobotStatus};
 use crate::metrics::Metrics;
 use crate::query::Params;
 use crate::trajectory::TrajectoryView;
@@ -86,7 +87,7 @@ pub struct IngestCounters {
 }
 
 /// A snapshot of [`IngestCounters`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, utoipa::ToSchema)]
 pub struct IngestStats {
     /// Samples the zenoh callback received.
     pub received: u64,
@@ -136,25 +137,37 @@ impl AppState {
     }
 }
 
+/// Every route of the server, path and handlers: [`app`] is built from exactly this table, and
+/// the tests check that the OpenAPI document ([`crate::openapi`]) lists the same paths.
+pub fn routes() -> Vec<(&'static str, MethodRouter<AppState>)> {
+    vec![
+        ("/api/v1/health", get(health)),
+        ("/api/v1/map", get(map)),
+        ("/api/v1/robots/{id}", get(robot)),
+        ("/api/v1/robots/{id}/trajectory", get(trajectory)),
+        ("/api/v1/stats", get(stats)),
+        ("/api/v1/alignment", get(alignment)),
+        ("/api/v1/landmarks", get(landmarks)),
+        ("/api/v1/grid.png", get(grid_png)),
+        ("/api/v1/grid.pgm", get(grid_pgm)),
+        ("/api/v1/grid.yaml", get(grid_yaml)),
+        ("/api/v1/grid/meta", get(grid_meta)),
+        ("/api/v1/export/landmarks.geojson", get(export_geojson)),
+        ("/api/v1/export/graph.g2o", get(export_g2o)),
+        ("/api/v1/events", get(crate::events::events)),
+        ("/api/v1/openapi.json", get(crate::openapi::openapi_json)),
+        ("/metrics", get(metrics)),
+        ("/", get(crate::assets::index)),
+        ("/api/docs", get(crate::assets::api_docs)),
+        ("/viewer/{name}", get(crate::assets::file)),
+    ]
+}
+
 /// The API router; serve it with `axum::serve`, or test it with `tower::ServiceExt::oneshot`.
 pub fn app(state: AppState) -> Router {
-    Router::new()
-        .route("/api/v1/health", get(health))
-        .route("/api/v1/map", get(map))
-        .route("/api/v1/robots/{id}", get(robot))
-        .route("/api/v1/stats", get(stats))
-        .route("/api/v1/alignment", get(alignment))
-        .route("/api/v1/grid.png", get(grid_png))
-        .route("/api/v1/grid.pgm", get(grid_pgm))
-        .route("/api/v1/grid.yaml", get(grid_yaml))
-        .route("/api/v1/grid/meta", get(grid_meta))
-        .route("/api/v1/robots/{id}/trajectory", get(trajectory))
-        .route("/api/v1/landmarks", get(landmarks))
-        .route("/api/v1/export/landmarks.geojson", get(export_geojson))
-        .route("/api/v1/export/graph.g2o", get(export_g2o))
-        .route("/api/v1/events", get(crate::events::events))
-        .route("/metrics", get(metrics))
-        .merge(crate::assets::routes())
+    routes()
+        .into_iter()
+        .fold(Router::new(), |router, (path, handlers)| router.route(path, handlers))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(axum::middleware::from_fn(content_etag))
@@ -232,7 +245,9 @@ async fn time_request(
     response
 }
 
-async fn metrics(State(state): State<AppState>, pairs: QueryPairs) -> Response {
+#[utoipa::path(get, path = "/metrics", tag = "meta", summary = "Prometheus text: per-robot counters, map version, latency histograms",
+    responses((status = 200, description = "Prometheus text format 0.0.4", content_type = "text/plain; version=0.0.4")))]
+pub(crate) async fn metrics(State(state): State<AppState>, pairs: QueryPairs) -> Response {
     if let Err(response) = checked_params(pairs, &[]) {
         return response;
     }
@@ -251,7 +266,21 @@ fn checked_params(pairs: QueryPairs, known: &[&str]) -> Result<Params, Response>
     Params::new(pairs, known).map_err(|e| parameter_error(&e))
 }
 
-async fn trajectory(State(state): State<AppState>, Path(id): Path<String>, pairs: QueryPairs) -> Response {
+#[utoipa::path(get, path = "/api/v1/robots/{id}/trajectory", tag = "robots", summary = "The poses the server took from a robot",
+    params(
+        ("id" = String, Path, description = "Robot id"),
+        ("since" = Option<f64>, Query, description = "Only points stamped after this robot time [s]"),
+    ),
+    responses(
+        (status = 200, description = "The trajectory", body = TrajectoryView),
+        (status = 400, description = "A bad parameter", body = ErrorView),
+        (status = 404, description = "Unknown robot", body = ErrorView),
+    ))]
+pub(crate) async fn trajectory(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    pairs: QueryPairs,
+) -> Response {
     let since_s = match checked_params(pairs, &["since"]).map(|p| p.f64("since")) {
         Ok(Ok(since_s)) => since_s,
         Ok(Err(e)) => return parameter_error(&e),
@@ -282,7 +311,13 @@ fn unknown_robot(id: &str) -> Response {
     error_response(StatusCode::NOT_FOUND, format!("unknown robot {id:?}"))
 }
 
-async fn landmarks(State(state): State<AppState>, pairs: QueryPairs) -> Response {
+#[utoipa::path(get, path = "/api/v1/landmarks", tag = "map", summary = "The landmarks in a bounding box",
+    params(("bbox" = Option<String>, Query, description = "`x0,y0,x1,y1` in metres of the world frame, within ±1e6 m")),
+    responses(
+        (status = 200, description = "At most 10,000 landmarks (`truncated` beyond)", body = LandmarksInBox),
+        (status = 400, description = "A bad parameter", body = ErrorView),
+    ))]
+pub(crate) async fn landmarks(State(state): State<AppState>, pairs: QueryPairs) -> Response {
     let bbox = match checked_params(pairs, &["bbox"]).map(|p| p.bbox("bbox")) {
         Ok(Ok(bbox)) => bbox,
         Ok(Err(e)) => return parameter_error(&e),
@@ -314,7 +349,16 @@ fn per_version(
     (StatusCode::OK, headers, render()).into_response()
 }
 
-async fn export_geojson(State(state): State<AppState>, headers: HeaderMap, pairs: QueryPairs) -> Response {
+#[utoipa::path(get, path = "/api/v1/export/landmarks.geojson", tag = "export", summary = "The landmarks as RFC 7946 GeoJSON (metres, world frame)",
+    responses(
+        (status = 200, description = "A FeatureCollection of Points", content_type = "application/geo+json"),
+        (status = 304, description = "Not modified"),
+    ))]
+pub(crate) async fn export_geojson(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    pairs: QueryPairs,
+) -> Response {
     if let Err(response) = checked_params(pairs, &[]) {
         return response;
     }
@@ -324,7 +368,16 @@ async fn export_geojson(State(state): State<AppState>, headers: HeaderMap, pairs
     })
 }
 
-async fn export_g2o(State(state): State<AppState>, headers: HeaderMap, pairs: QueryPairs) -> Response {
+#[utoipa::path(get, path = "/api/v1/export/graph.g2o", tag = "export", summary = "Robot frames and alignment constraints as a g2o pose graph",
+    responses(
+        (status = 200, description = "VERTEX_SE2, FIX and EDGE_SE2 lines", content_type = "text/plain"),
+        (status = 304, description = "Not modified"),
+    ))]
+pub(crate) async fn export_g2o(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    pairs: QueryPairs,
+) -> Response {
     if let Err(response) = checked_params(pairs, &[]) {
         return response;
     }
@@ -334,16 +387,52 @@ async fn export_g2o(State(state): State<AppState>, headers: HeaderMap, pairs: Qu
     })
 }
 
-/// `{"error": message}` with `status`.
-pub fn error_response(status: StatusCode, message: impl Into<String>) -> Response {
-    #[derive(Serialize)]
-    struct ErrorBody {
-        error: String,
-    }
-    (status, axum::Json(ErrorBody { error: message.into() })).into_response()
+/// The body of every error response.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, utoipa::ToSchema)]
+pub struct ErrorView {
+    /// What went wrong.
+    pub error: String,
+    /// The query or path parameter at fault (400s only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub parameter: Option<String>,
 }
 
-async fn health() -> Response {
+/// `{"error": message}` with `status`.
+pub fn error_response(status: StatusCode, message: impl Into<String>) -> Response {
+    (status, axum::Json(ErrorView { error: message.into(), parameter: None })).into_response()
+}
+
+/// The body of `GET /api/v1/stats`.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct StatsView {
+    /// The map version.
+    pub version: u64,
+    /// Landmarks in the map.
+    pub landmarks: usize,
+    /// Robots with at least one valid message.
+    pub robots: usize,
+    /// The core's counters.
+    pub core: crate::core::CoreStats,
+    /// The receive path's counters.
+    pub ingest: IngestStats,
+}
+
+/// The body of `GET /api/v1/robots/{id}`: the robot's status, flattened, plus two fields.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct RobotStatusView<'a> {
+    /// The status.
+    #[serde(flatten)]
+    #[schema(value_type = RobotStatus)]
+    pub status: &'a RobotStatus,
+    /// Seconds since the last valid message, `null` if none.
+    pub last_message_age_s: Option<f64>,
+    /// Map version the status belongs to.
+    pub version: u64,
+}
+
+#[utoipa::path(get, path = "/api/v1/health", tag = "meta", summary = "Liveness: `{\"status\":\"ok\"}`",
+    responses((status = 200, description = "The server answers", content_type = "application/json")))]
+pub(crate) async fn health() -> Response {
     json_bytes(StatusCode::OK, bytes::Bytes::from_static(br#"{"status":"ok"}"#))
 }
 
@@ -354,7 +443,18 @@ pub(crate) fn etag_matches(headers: &HeaderMap, etag: &str) -> bool {
     })
 }
 
-async fn map(State(state): State<AppState>, headers: HeaderMap, pairs: QueryPairs) -> Response {
+#[utoipa::path(get, path = "/api/v1/map", tag = "map",
+    summary = "The fused map, or with `since` only what changed since that version",
+    params(
+        ("since" = Option<u64>, Query, description = "A version this client holds: answer with a `MapDelta` (304 if nothing changed)"),
+        ("instance" = Option<String>, Query, description = "With `since`: the server instance (hex) the version is from; another gets the full map"),
+    ),
+    responses(
+        (status = 200, description = "The map; with `since`, a `MapDelta` instead", body = MapView),
+        (status = 304, description = "Not modified (`If-None-Match`, or nothing changed since `since`)"),
+        (status = 400, description = "A bad parameter", body = ErrorView),
+    ))]
+pub(crate) async fn map(State(state): State<AppState>, headers: HeaderMap, pairs: QueryPairs) -> Response {
     let params = match checked_params(pairs, &["since", "instance"]) {
         Ok(params) => params,
         Err(response) => return response,
@@ -399,21 +499,19 @@ fn map_delta(headers: &HeaderMap, version: &MapVersion, since: u64, instance: Op
     response
 }
 
-async fn robot(State(state): State<AppState>, Path(id): Path<String>) -> Response {
-    #[derive(Serialize)]
-    struct Body<'a> {
-        #[serde(flatten)]
-        status: &'a RobotStatus,
-        /// Seconds since the last valid message, `null` if none.
-        last_message_age_s: Option<f64>,
-        /// Map version the status belongs to.
-        version: u64,
-    }
+#[utoipa::path(get, path = "/api/v1/robots/{id}", tag = "robots", summary = "One robot's status and counters",
+    params(("id" = String, Path, description = "Robot id, `[A-Za-z0-9_-]{1,64}`")),
+    responses(
+        (status = 200, description = "The status", body = RobotStatusView),
+        (status = 400, description = "Not a robot id", body = ErrorView),
+        (status = 404, description = "Unknown robot", body = ErrorView),
+    ))]
+pub(crate) async fn robot(State(state): State<AppState>, Path(id): Path<String>) -> Response {
     let version = state.map.load();
     match version.robots.get(&id) {
         Some(status) => {
             let now_s = state.clock.now_s();
-            let body = Body {
+            let body = RobotStatusView {
                 status,
                 last_message_age_s: status.last_message_s.map(|t| (now_s - t).max(0.0)),
                 version: version.version,
@@ -424,17 +522,11 @@ async fn robot(State(state): State<AppState>, Path(id): Path<String>) -> Respons
     }
 }
 
-async fn stats(State(state): State<AppState>) -> Response {
-    #[derive(Serialize)]
-    struct Body {
-        version: u64,
-        landmarks: usize,
-        robots: usize,
-        core: crate::core::CoreStats,
-        ingest: IngestStats,
-    }
+#[utoipa::path(get, path = "/api/v1/stats", tag = "meta", summary = "Core and receive-path counters",
+    responses((status = 200, description = "The counters", body = StatsView)))]
+pub(crate) async fn stats(State(state): State<AppState>) -> Response {
     let version = state.map.load();
-    let body = Body {
+    let body = StatsView {
         version: version.version,
         landmarks: version.landmarks,
         robots: version.robots.values().filter(|r| r.messages > 0).count(),
@@ -444,7 +536,19 @@ async fn stats(State(state): State<AppState>) -> Response {
     (StatusCode::OK, axum::Json(body)).into_response()
 }
 
-async fn alignment(State(state): State<AppState>, headers: HeaderMap, params: GridParams) -> Response {
+#[utoipa::path(get, path = "/api/v1/alignment", tag = "map", summary = "Every robot's `world_from_robot` and its evidence",
+    params(("robot" = Option<String>, Query, description = "Only this robot's entry (a `RobotAlignmentView`)")),
+    responses(
+        (status = 200, description = "The alignment", body = AlignmentView),
+        (status = 304, description = "Not modified"),
+        (status = 400, description = "A bad parameter", body = ErrorView),
+        (status = 404, description = "Unknown robot", body = ErrorView),
+    ))]
+pub(crate) async fn alignment(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    params: GridParams,
+) -> Response {
     let pairs = match params {
         Ok(Query(pairs)) => pairs,
         Err(e) => return parameter_error(&QueryError { parameter: "query".into(), message: e.body_text() }),
@@ -490,15 +594,39 @@ async fn alignment(State(state): State<AppState>, headers: HeaderMap, params: Gr
 /// The query of a grid request, as `(name, value)` pairs.
 type GridParams = Result<Query<Vec<(String, String)>>, QueryRejection>;
 
-async fn grid_png(state: State<AppState>, headers: HeaderMap, params: GridParams) -> Response {
+#[utoipa::path(get, path = "/api/v1/grid.png", tag = "grid", summary = "The occupancy grid as a grayscale PNG",
+    params(GridImageParams),
+    responses(
+        (status = 200, description = "occupied 0, free 254, unknown 205", content_type = "image/png"),
+        (status = 304, description = "Not modified"),
+        (status = 400, description = "A bad parameter, or more than 2^25 pixels", body = ErrorView),
+        (status = 404, description = "No grid yet, or the robot has no tiles", body = ErrorView),
+    ))]
+pub(crate) async fn grid_png(state: State<AppState>, headers: HeaderMap, params: GridParams) -> Response {
     grid_image(state, headers, params, Format::Png).await
 }
 
-async fn grid_pgm(state: State<AppState>, headers: HeaderMap, params: GridParams) -> Response {
+#[utoipa::path(get, path = "/api/v1/grid.pgm", tag = "grid", summary = "The grid as a binary PGM for ROS `map_server`",
+    params(GridImageParams),
+    responses(
+        (status = 200, description = "P5 PGM", content_type = "image/x-portable-graymap"),
+        (status = 304, description = "Not modified"),
+        (status = 400, description = "A bad parameter", body = ErrorView),
+        (status = 404, description = "No grid yet", body = ErrorView),
+    ))]
+pub(crate) async fn grid_pgm(state: State<AppState>, headers: HeaderMap, params: GridParams) -> Response {
     grid_image(state, headers, params, Format::Pgm).await
 }
 
-async fn grid_yaml(state: State<AppState>, headers: HeaderMap, params: GridParams) -> Response {
+#[utoipa::path(get, path = "/api/v1/grid.yaml", tag = "grid", summary = "`map_server`'s YAML for the PGM",
+    params(GridImageParams),
+    responses(
+        (status = 200, description = "origin, resolution, thresholds", content_type = "application/yaml"),
+        (status = 304, description = "Not modified"),
+        (status = 400, description = "A bad parameter", body = ErrorView),
+        (status = 404, description = "No grid yet", body = ErrorView),
+    ))]
+pub(crate) async fn grid_yaml(state: State<AppState>, headers: HeaderMap, params: GridParams) -> Response {
     grid_image(state, headers, params, Format::Yaml).await
 }
 
@@ -545,20 +673,17 @@ async fn grid_image(
     (StatusCode::OK, headers, body).into_response()
 }
 
-async fn grid_meta(State(state): State<AppState>) -> Response {
+#[utoipa::path(get, path = "/api/v1/grid/meta", tag = "grid", summary = "Resolution, tile size, bounds, version, tile counts",
+    responses((status = 200, description = "The metadata", body = GridMeta)))]
+pub(crate) async fn grid_meta(State(state): State<AppState>) -> Response {
     let version = state.map.load();
     (StatusCode::OK, axum::Json(grid_render::meta(&version.grid, &version.robots))).into_response()
 }
 
 /// A 400 `{"error": ..., "parameter": ...}`.
 fn parameter_error(e: &QueryError) -> Response {
-    #[derive(Serialize)]
-    struct ErrorBody<'a> {
-        error: &'a str,
-        parameter: &'a str,
-    }
-    (StatusCode::BAD_REQUEST, axum::Json(ErrorBody { error: &e.message, parameter: &e.parameter }))
-        .into_response()
+    let body = ErrorView { error: e.message.clone(), parameter: Some(e.parameter.clone()) };
+    (StatusCode::BAD_REQUEST, axum::Json(body)).into_response()
 }
 
 fn render_error(e: &RenderError) -> Response {

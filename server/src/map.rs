@@ -50,7 +50,7 @@ use crate::grid::GridSnapshot;
 use crate::trajectory::TrajectorySnapshot;
 
 /// One landmark of the served map.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct LandmarkView {
     /// `"<id>"` for a global landmark, `"<robot>/<id>"` for a robot's local one.
     pub id: String,
@@ -94,7 +94,7 @@ impl LandmarkView {
 }
 
 /// One robot in the served map.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct RobotView {
     /// Robot id.
     pub id: String,
@@ -110,7 +110,7 @@ pub struct RobotView {
 }
 
 /// An unaligned robot's own landmarks, in its own frame (`Estimate` mode).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct LayerView {
     /// Robot id.
     pub robot: String,
@@ -121,7 +121,7 @@ pub struct LayerView {
 }
 
 /// `{x_m, y_m, theta_rad}`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct PoseView {
     /// \[m\]
     pub x_m: f64,
@@ -132,7 +132,7 @@ pub struct PoseView {
 }
 
 /// Candidate counts per kind.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 pub struct KindCounts {
     /// Landmark-map alignments.
     pub landmarks: usize,
@@ -150,7 +150,7 @@ impl KindCounts {
 }
 
 /// Candidates accepted into and rejected from the last PCM decision.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 pub struct EvidenceView {
     /// In the accepted clique.
     pub accepted: KindCounts,
@@ -159,7 +159,7 @@ pub struct EvidenceView {
 }
 
 /// One robot in `GET /api/v1/alignment`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct RobotAlignmentView {
     /// Robot id.
     pub id: String,
@@ -210,11 +210,12 @@ impl RobotAlignmentView {
 }
 
 /// The body of `GET /api/v1/alignment`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct AlignmentView {
     /// The map version it belongs to.
     pub version: u64,
-    /// The start-pose mode.
+    /// The start-pose mode: `"known"` or `"estimate"`.
+    #[schema(value_type = String)]
     pub mode: crate::alignment::StartPoseMode,
     /// The anchor robot (`Estimate` mode, once known).
     pub anchor: Option<String>,
@@ -223,7 +224,7 @@ pub struct AlignmentView {
 }
 
 /// The body of `GET /api/v1/map`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct MapView {
     /// Version number (increases by one per version built by this server process).
     pub version: u64,
@@ -240,7 +241,7 @@ pub struct MapView {
 }
 
 /// The body of `GET /api/v1/robots/{id}` (without the age, which the handler adds).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct RobotStatus {
     /// Robot id.
     pub id: String,
@@ -261,6 +262,7 @@ pub struct RobotStatus {
     /// Messages rejected (counted by the robot id of their key).
     pub rejected: u64,
     /// Rejected messages by reason ([`RejectReason::kind`](crate::core::RejectReason::kind)).
+    #[schema(value_type = BTreeMap<String, u64>)]
     pub rejected_by_reason: BTreeMap<&'static str, u64>,
     /// Why the last rejected message was rejected; `None` if none was.
     pub last_rejection: Option<String>,

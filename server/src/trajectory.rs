@@ -120,7 +120,7 @@ impl TrajectorySnapshot {
 }
 
 /// The body of `GET /api/v1/robots/{id}/trajectory`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct TrajectoryView {
     /// Robot id.
     pub robot: String,
@@ -131,6 +131,7 @@ pub struct TrajectoryView {
     /// The `since` asked for (robot clock, s), `null` for all.
     pub since_s: Option<f64>,
     /// `[stamp_s, x_m, y_m, theta_rad]` per point, oldest first.
+    #[schema(value_type = Vec<Vec<f64>>)]
     pub points: Vec<TrajectoryPoint>,
     /// Whether older points were dropped by the memory bound ([`MAX_POINTS`]).
     pub truncated: bool,

@@ -383,3 +383,66 @@ async fn metrics_in_prometheus_text() {
     assert!(text.contains("# TYPE fleetmap_fusion_latency_seconds histogram"));
     assert!(m.contains_key("fleetmap_fusion_latency_seconds_bucket{le=\"+Inf\"}"));
 }
+
+/// Every `"$ref"` string anywhere in `value`.
+fn refs(value: &serde_json::Value, out: &mut Vec<String>) {
+    match value {
+        serde_json::Value::Object(map) => {
+            for (key, v) in map {
+                match (key.as_str(), v) {
+                    ("$ref", serde_json::Value::String(r)) => out.push(r.clone()),
+                    _ => refs(v, out),
+                }
+            }
+        }
+        serde_json::Value::Array(items) => items.iter().for_each(|v| refs(v, out)),
+        _ => {}
+    }
+}
+
+#[tokio::test]
+async fn openapi_document_lists_exactly_the_routes_and_the_docs_page_renders_it() {
+    let (state, _) = state();
+    let (status, headers, body) = get(&state, "/api/v1/openapi.json", &[]).await;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(headers[header::CONTENT_TYPE], "application/json");
+    let doc = json(&body);
+    assert!(doc["openapi"].as_str().unwrap().starts_with("3."), "{}", doc["openapi"]);
+
+    let documented: BTreeSet<String> = doc["paths"].as_object().unwrap().keys().cloned().collect();
+    let routed: BTreeSet<String> =
+        fleetmap_server::http::routes().iter().map(|(p, _)| (*p).to_owned()).collect();
+    assert_eq!(documented, routed, "the router and the document disagree");
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        let get_op = &item["get"];
+        assert!(get_op["summary"].as_str().is_some_and(|s| !s.is_empty()), "{path}: no summary");
+        assert!(get_op["responses"]["200"].is_object(), "{path}: no 200 response");
+        // Each documented path is served by a route, not the fallback (the event stream
+        // never ends, so its body cannot be read to the end here; the events tests cover it).
+        if path == "/api/v1/events" {
+            continue;
+        }
+        let uri = path.replace("{id}", "r1").replace("{name}", "main.js");
+        let (status, _, body) = get(&state, &uri, &[]).await;
+        let fallback = status == StatusCode::NOT_FOUND && String::from_utf8_lossy(&body).contains("no route");
+        assert!(!fallback, "{path} is documented but not routed");
+    }
+    let mut found = Vec::new();
+    refs(&doc, &mut found);
+    assert!(found.len() > 10, "{found:?}");
+    for r in found {
+        let name = r.strip_prefix("#/components/schemas/").unwrap_or_else(|| panic!("non-local $ref {r}"));
+        assert!(doc["components"]["schemas"][name].is_object(), "$ref {r} does not resolve");
+    }
+    for schema in ["MapView", "MapDelta", "LandmarksInBox", "TrajectoryView", "ErrorView", "GridMeta"] {
+        assert!(doc["components"]["schemas"][schema].is_object(), "{schema} missing");
+    }
+
+    let (status, headers, body) = get(&state, "/api/docs", &[]).await;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(headers[header::CONTENT_TYPE], "text/html; charset=utf-8");
+    assert!(String::from_utf8(body).unwrap().contains("src=\"/viewer/api.js\""));
+    let (status, _, body) = get(&state, "/viewer/api.js", &[]).await;
+    assert_eq!(status, StatusCode::OK);
+    assert!(String::from_utf8(body).unwrap().contains("fetch(\"/api/v1/openapi.json\")"));
+}
