@@ -12,7 +12,20 @@
 //! | `GET /api/v1/grid.yaml`   | `map_server`'s YAML for that PGM (origin, resolution, thresholds), with `ETag` |
 //! | `GET /api/v1/grid/meta`   | resolution, tile size, bounds, version, tile counts (see [`crate::grid_render::GridMeta`]) |
 //! | `GET /api/v1/events`      | Server-Sent Events: new map versions, robots joining and leaving (see [`crate::events`]) |
-//! | `GET /`, `/viewer/{name}` | the web viewer, embedded files from a fixed table (see [`crate::assets`]) |
+//! | `GET /api/v1/map?since=V` | what changed after version `V` ([`crate::delta`]), 304 if nothing; `&instance=HEX` |
+//! | `GET /api/v1/landmarks?bbox=x0,y0,x1,y1` | the landmarks in the box, at most [`MAX_LANDMARKS_PER_RESPONSE`](crate::export::MAX_LANDMARKS_PER_RESPONSE) |
+//! | `GET /api/v1/robots/{id}/trajectory?since=T` | the robot's recorded poses after robot time `T` ([`crate::trajectory`]) |
+//! | `GET /api/v1/export/landmarks.geojson` | RFC 7946 points (`application/geo+json`, see [`crate::export`]) |
+//! | `GET /api/v1/export/graph.g2o` | robot frames and alignment edges as g2o text |
+//! | `GET /api/v1/openapi.json` | the OpenAPI 3 document ([`crate::openapi`]) |
+//! | `GET /metrics`            | Prometheus text ([`crate::metrics`]) |
+//! | `GET /`, `/viewer/{name}`, `/api/docs` | the web viewer and the API docs page, embedded files from a fixed table (see [`crate::assets`]) |
+//!
+//! [`routes`] is the table of all of them. Every route is wrapped by three layers: a content
+//! ETag for any `200` `GET` that has none (`If-None-Match` → 304 everywhere), the per-route
+//! duration histogram of `/metrics`, and gzip for clients that accept it (not PNG, SSE, or
+//! bodies under [`MIN_COMPRESSED_BYTES`]). Query parameters go through [`crate::query`]: an
+//! unknown, repeated or malformed one is a 400 naming it.
 //!
 //! The three grid images take `?robot=ID` (that robot's own layer instead of the merged
 //! grid) and `?x0=&y0=&x1=&y1=` (a region in metres, all four or none); see
