@@ -8,34 +8,11 @@ use std::io::Read;
 use std::sync::Arc;
 
 use arc_swap::ArcSwap;
-use axum::body::Body;
-use axum::http::{HeaderMap, Request, StatusCode, header};
-use common::{entry, envelope, msg, retraction};
+use axum::http::{StatusCode, header};
+use common::{entry, envelope, get, json, msg, retraction};
+use fleetmap_server::AppState;
 use fleetmap_server::core::{CoreConfig, ServerCore};
-use fleetmap_server::{AppState, app};
 use rand::{Rng, SeedableRng};
-use tower::ServiceExt;
-
-async fn get(
-    state: &AppState,
-    uri: &str,
-    headers: &[(header::HeaderName, &str)],
-) -> (StatusCode, HeaderMap, Vec<u8>) {
-    let mut request = Request::builder().uri(uri);
-    for (name, value) in headers {
-        request = request.header(name, *value);
-    }
-    let response = app(state.clone()).oneshot(request.body(Body::empty()).unwrap()).await.unwrap();
-    let status = response.status();
-    let headers = response.headers().clone();
-    let body = axum::body::to_bytes(response.into_body(), 1 << 24).await.unwrap().to_vec();
-    (status, headers, body)
-}
-
-fn json(body: &[u8]) -> serde_json::Value {
-    serde_json::from_slice(body)
-        .unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(body)))
-}
 
 fn apply(core: &mut ServerCore, now_s: f64, envelope: &fleetmap_proto::Envelope) {
     let m = msg(envelope);

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use arc_swap::ArcSwap;
 use axum::body::Body;
 use axum::http::{Request, StatusCode, header};
-use common::{entry, envelope, msg};
+use common::{entry, envelope, get, json, msg};
 use fleetmap_server::core::{CoreConfig, ServerCore};
 use fleetmap_server::{AppState, MapVersion, app};
 use tower::ServiceExt;
@@ -25,27 +25,6 @@ fn state() -> (AppState, ServerCore) {
     core.handle_message(0.6, "r3", b"junk").unwrap_err();
     let version = core.snapshot(1.0).unwrap();
     (AppState::new(Arc::new(ArcSwap::from_pointee(version))), core)
-}
-
-async fn get(
-    state: &AppState,
-    uri: &str,
-    headers: &[(header::HeaderName, &str)],
-) -> (StatusCode, axum::http::HeaderMap, Vec<u8>) {
-    let mut request = Request::builder().uri(uri);
-    for (name, value) in headers {
-        request = request.header(name, *value);
-    }
-    let response = app(state.clone()).oneshot(request.body(Body::empty()).unwrap()).await.unwrap();
-    let status = response.status();
-    let headers = response.headers().clone();
-    let body = axum::body::to_bytes(response.into_body(), 1 << 20).await.unwrap().to_vec();
-    (status, headers, body)
-}
-
-fn json(body: &[u8]) -> serde_json::Value {
-    serde_json::from_slice(body)
-        .unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(body)))
 }
 
 #[tokio::test]

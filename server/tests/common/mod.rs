@@ -195,3 +195,31 @@ pub fn grid_envelope(
 pub fn uniform_tile(x: i32, y: i32, version: u32, q: i8) -> proto::TileEntry {
     proto::TileEntry::from_cells(x, y, version, &[q; proto::GRID_TILE_CELL_COUNT])
 }
+
+/// One request through the router (no socket): status, headers and the whole body (at most
+/// 16 MiB).
+pub async fn get(
+    state: &fleetmap_server::AppState,
+    uri: &str,
+    headers: &[(axum::http::header::HeaderName, &str)],
+) -> (axum::http::StatusCode, axum::http::HeaderMap, Vec<u8>) {
+    use tower::ServiceExt;
+    let mut request = axum::http::Request::builder().uri(uri);
+    for (name, value) in headers {
+        request = request.header(name, *value);
+    }
+    let response = fleetmap_server::app(state.clone())
+        .oneshot(request.body(axum::body::Body::empty()).unwrap())
+        .await
+        .unwrap();
+    let status = response.status();
+    let headers = response.headers().clone();
+    let body = axum::body::to_bytes(response.into_body(), 1 << 24).await.unwrap().to_vec();
+    (status, headers, body)
+}
+
+/// `body` as JSON, or a panic showing it.
+pub fn json(body: &[u8]) -> serde_json::Value {
+    serde_json::from_slice(body)
+        .unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(body)))
+}
