@@ -195,6 +195,10 @@ function subscribe() {
     } else if (event.type === "robot_left") {
       state.live.set(event.id, false);
       renderPanel();
+    } else if (event.type === "alignment") {
+      // The map moves the robot between its own layer and the world frame.
+      refreshMap();
+      refreshStatuses();
     }
   };
 }

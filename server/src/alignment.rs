@@ -277,7 +277,7 @@ impl AlignmentStatus {
         Self { aligned: true, ..Self::unaligned() }
     }
 
-    fn unaligned() -> Self {
+    pub(crate) fn unaligned() -> Self {
         Self {
             aligned: false,
             anchor: false,

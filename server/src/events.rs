@@ -8,10 +8,13 @@
 //! {"type":"robot_joined","id":"r2"}                 a robot's first valid message, or its
 //!                                                   first after being silent
 //! {"type":"robot_left","id":"r2","silent_s":10.4}   no valid message for ROBOT_SILENT_AFTER_S
+//! {"type":"alignment","id":"r2","aligned":true,     r2's alignment was accepted, dropped or
+//!  "last_changed_s":512.3}                          its transform changed
 //! ```
 //!
 //! A new stream starts with the current state: a `map` event for the current version, then a
-//! `robot_joined` for every robot live at that moment. After that, the fusion task's
+//! `robot_joined` for every robot live at that moment, then an `alignment` event for every
+//! robot the alignment view lists. After that, the fusion task's
 //! [`VersionSignal::published`] wakes every stream (a `tokio::sync::watch`, so a slow client
 //! never holds anything up and only ever sees the latest version), and a one-second tick
 //! notices robots that went silent while nothing else changed. A stream sends at most one
@@ -22,7 +25,7 @@
 //! [`FleetTracker`] is the sans-IO part (what changed between two looks at the map); the rest
 //! is the async shell that feeds it.
 
-use std::collections::{BTreeSet, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::convert::Infallible;
 use std::time::Duration;
 
@@ -68,6 +71,16 @@ pub enum FleetEvent {
         /// Seconds since its last valid message (`null` if the map no longer has the robot).
         silent_s: Option<f64>,
     },
+    /// A robot's alignment changed: accepted, dropped, or a new `world_from_robot`
+    /// (`GET /api/v1/alignment?robot=ID` has the details).
+    Alignment {
+        /// Robot id.
+        id: String,
+        /// Whether its `world_from_robot` is accepted now.
+        aligned: bool,
+        /// Server time of the change \[s\].
+        last_changed_s: Option<f64>,
+    },
 }
 
 /// What one stream has told its client so far; [`Self::update`] gives what changed since.
@@ -77,18 +90,20 @@ pub struct FleetTracker {
     silent_after_s: f64,
     version: Option<u64>,
     live: BTreeSet<String>,
+    /// Per robot, the alignment last told: `(aligned, last_changed_s)`.
+    alignment: BTreeMap<String, (bool, Option<f64>)>,
 }
 
 impl FleetTracker {
     /// A tracker that has told nothing yet; robots are live while their last valid message
     /// is at most `silent_after_s` old.
     pub fn new(silent_after_s: f64) -> Self {
-        Self { silent_after_s, version: None, live: BTreeSet::new() }
+        Self { silent_after_s, version: None, live: BTreeSet::new(), alignment: BTreeMap::new() }
     }
 
     /// The events that bring a client from what it was told to `map` at server time `now_s`:
     /// `map` first (if the version differs), then robots that left, then robots that joined,
-    /// each by id.
+    /// then alignment changes, each by id.
     pub fn update(&mut self, map: &MapVersion, now_s: f64) -> Vec<FleetEvent> {
         let mut events = Vec::new();
         if self.version != Some(map.version) {
@@ -114,6 +129,17 @@ impl FleetTracker {
             events.push(FleetEvent::RobotJoined { id: id.clone() });
         }
         self.live = live;
+        for robot in &map.alignment.robots {
+            let told = (robot.aligned, robot.last_changed_s);
+            if self.alignment.get(&robot.id) != Some(&told) {
+                self.alignment.insert(robot.id.clone(), told);
+                events.push(FleetEvent::Alignment {
+                    id: robot.id.clone(),
+                    aligned: robot.aligned,
+                    last_changed_s: robot.last_changed_s,
+                });
+            }
+        }
         events
     }
 }
@@ -209,7 +235,7 @@ impl Stream {
 
 /// `GET /api/v1/events`.
 #[utoipa::path(get, path = "/api/v1/events", tag = "map",
-    summary = "Server-Sent Events: new map versions, robots joining and leaving",
+    summary = "Server-Sent Events: new map versions, robots joining and leaving, alignment changes",
     description = "One JSON `FleetEvent` per `data:` line; a new stream starts with the current state.",
     responses((status = 200, description = "An event stream", body = FleetEvent, content_type = "text/event-stream")))]
 pub async fn events(State(state): State<AppState>) -> impl IntoResponse {
@@ -303,6 +329,48 @@ mod tests {
     }
 
     #[test]
+    fn tracker_reports_each_alignment_change_once() {
+        use crate::alignment::AlignmentStatus;
+        use crate::map::RobotAlignmentView;
+        let with_alignment = |n: u64, robots: &[(&str, bool, Option<f64>)]| {
+            let mut v = version(n, &[]);
+            let views = robots
+                .iter()
+                .map(|&(id, aligned, changed)| {
+                    let status =
+                        AlignmentStatus { aligned, last_changed_s: changed, ..AlignmentStatus::unaligned() };
+                    RobotAlignmentView::new(id, &status, None)
+                })
+                .collect();
+            v.alignment = Arc::new(crate::map::AlignmentView {
+                version: n,
+                mode: crate::alignment::StartPoseMode::Estimate,
+                anchor: Some("r1".into()),
+                robots: views,
+            });
+            v
+        };
+        let told =
+            |id: &str, aligned, at| FleetEvent::Alignment { id: id.into(), aligned, last_changed_s: at };
+        let mut tracker = FleetTracker::new(10.0);
+        let v1 = with_alignment(1, &[("r1", true, Some(0.0)), ("r2", false, None)]);
+        assert_eq!(
+            tracker.update(&v1, 1.0),
+            [FleetEvent::Map { version: 1 }, told("r1", true, Some(0.0)), told("r2", false, None)]
+        );
+        // A new version with the same alignments says only "map".
+        let v2 = with_alignment(2, &[("r1", true, Some(0.0)), ("r2", false, None)]);
+        assert_eq!(tracker.update(&v2, 2.0), [FleetEvent::Map { version: 2 }]);
+        // r2 aligned, then its transform re-estimated (same flag, new time), then dropped.
+        let v3 = with_alignment(3, &[("r1", true, Some(0.0)), ("r2", true, Some(2.5))]);
+        assert_eq!(tracker.update(&v3, 3.0), [FleetEvent::Map { version: 3 }, told("r2", true, Some(2.5))]);
+        let v4 = with_alignment(4, &[("r1", true, Some(0.0)), ("r2", true, Some(3.5))]);
+        assert_eq!(tracker.update(&v4, 4.0), [FleetEvent::Map { version: 4 }, told("r2", true, Some(3.5))]);
+        let v5 = with_alignment(5, &[("r1", true, Some(0.0)), ("r2", false, Some(4.5))]);
+        assert_eq!(tracker.update(&v5, 5.0), [FleetEvent::Map { version: 5 }, told("r2", false, Some(4.5))]);
+    }
+
+    #[test]
     fn events_serialize_as_documented() {
         let json = |e: &FleetEvent| serde_json::to_string(e).unwrap();
         assert_eq!(json(&FleetEvent::Map { version: 7 }), r#"{"type":"map","version":7}"#);
@@ -310,6 +378,10 @@ mod tests {
         assert_eq!(
             json(&FleetEvent::RobotLeft { id: "r2".into(), silent_s: Some(10.5) }),
             r#"{"type":"robot_left","id":"r2","silent_s":10.5}"#
+        );
+        assert_eq!(
+            json(&FleetEvent::Alignment { id: "r2".into(), aligned: true, last_changed_s: Some(512.25) }),
+            r#"{"type":"alignment","id":"r2","aligned":true,"last_changed_s":512.25}"#
         );
     }
 
