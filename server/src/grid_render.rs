@@ -19,12 +19,13 @@
 //! its origin).
 
 use std::collections::HashMap;
+use std::hash::{Hash, Hasher};
 use std::sync::Arc;
 
 use fleetmap_proto::{self as proto, GRID_TILE_CELLS, TileCells};
 use serde::Serialize;
 
-use crate::grid::{GridSnapshot, Layer};
+use crate::grid::{GridSnapshot, Layer, TileKey};
 use crate::map::RobotStatus;
 
 /// Most pixels of one rendered image (8192 × 4096: 410 m × 205 m at 5 cm).
@@ -231,7 +232,6 @@ pub struct Plan {
     layer: Arc<Layer>,
     /// `"merged"` or `"robot.<id>"`.
     layer_name: String,
-    version: u64,
     resolution_mm: u16,
     /// Global cells `[cx0, cy0, cx1, cy1)`.
     cells: [i64; 4],
@@ -259,7 +259,7 @@ impl Plan {
                 [cx0, cy0, cx1, cy1]
             }
         };
-        let plan = Self { layer, layer_name, version: grid.version, resolution_mm, cells };
+        let plan = Self { layer, layer_name, resolution_mm, cells };
         let (width, height) = (plan.width(), plan.height());
         if width * height > MAX_GRID_PIXELS {
             let (what, hint) = match query.region_m {
@@ -293,33 +293,63 @@ impl Plan {
         [(self.cells[0] * mm) as f64 / 1000.0, (self.cells[1] * mm) as f64 / 1000.0]
     }
 
-    /// Strong ETag of the image in `format`: server instance, grid version, layer and cells.
+    /// Strong ETag of the image in `format`: server instance, the content of the tiles it
+    /// covers, layer and cells. A change elsewhere in the grid keeps it, so a client that
+    /// polls a region only downloads it again when that region changed.
     pub fn etag(&self, instance_id: u64, format: Format) -> String {
         let [cx0, cy0, cx1, cy1] = self.cells;
         format!(
-            "\"{instance_id:x}-g{}-{}-{}-{cx0}_{cy0}_{cx1}_{cy1}\"",
-            self.version,
+            "\"{instance_id:x}-c{:016x}-{}-{}-{cx0}_{cy0}_{cx1}_{cy1}\"",
+            self.content_hash(),
             format.extension(),
             self.layer_name
         )
     }
 
-    /// The pixels, row-major, the first row at the largest y.
-    pub fn raster(&self) -> Vec<u8> {
+    /// A hash of the cells of every tile the image covers (with their coordinates) and the
+    /// cell size: equal for equal images within one server build. SipHash with fixed keys
+    /// over at most [`MAX_GRID_PIXELS`] bytes, far cheaper than encoding the image.
+    pub fn content_hash(&self) -> u64 {
+        let mut hasher = std::hash::DefaultHasher::new();
+        self.resolution_mm.hash(&mut hasher);
+        for (key, cells) in self.covered_tiles() {
+            key.hash(&mut hasher);
+            cells[..].hash(&mut hasher);
+        }
+        hasher.finish()
+    }
+
+    /// The layer's tiles that overlap the plan's cells, in key order.
+    fn covered_tiles(&self) -> impl Iterator<Item = (&TileKey, &Arc<TileCells>)> {
         let [cx0, cy0, cx1, cy1] = self.cells;
-        let (width, n) = (self.width() as usize, GRID_TILE_CELLS as i64);
-        let mut pixels = vec![PIXEL_UNKNOWN; width * self.height() as usize];
+        let n = GRID_TILE_CELLS as i64;
         let tile_range = |c0: i64, c1: i64| {
             let clamp = |t: i64| t.clamp(i64::from(i32::MIN), i64::from(i32::MAX)) as i32;
             (clamp(c0.div_euclid(n)), clamp((c1 - 1).div_euclid(n)))
         };
         let (tx0, tx1) = tile_range(cx0, cx1);
         let (ty0, ty1) = tile_range(cy0, cy1);
-        let tiles = self.layer.tiles.range((tx0, i32::MIN)..=(tx1, i32::MAX));
-        for (&(tx, ty), cells) in tiles.filter(|((_, ty), _)| (ty0..=ty1).contains(ty)) {
-            copy_tile(cells, (i64::from(tx) * n, i64::from(ty) * n), self.cells, width, &mut pixels);
+        self.layer
+            .tiles
+            .range((tx0, i32::MIN)..=(tx1, i32::MAX))
+            .filter(move |((_, ty), _)| (ty0..=ty1).contains(ty))
+    }
+
+    /// The pixels, row-major, the first row at the largest y.
+    pub fn raster(&self) -> Vec<u8> {
+        self.classified(RowOrder::TopFirst, PIXEL_UNKNOWN, pixel)
+    }
+
+    /// Every cell of the plan mapped through `classify`, row-major in `order`; cells without a
+    /// tile are `unknown`.
+    pub fn classified(&self, order: RowOrder, unknown: u8, classify: impl Fn(i8) -> u8) -> Vec<u8> {
+        let n = GRID_TILE_CELLS as i64;
+        let mut out = vec![unknown; self.width() as usize * self.height() as usize];
+        for (&(tx, ty), cells) in self.covered_tiles() {
+            let origin = (i64::from(tx) * n, i64::from(ty) * n);
+            copy_tile(cells, origin, self.cells, order, &classify, &mut out);
         }
-        pixels
+        out
     }
 
     /// The image as a grayscale 8-bit PNG.
@@ -364,26 +394,40 @@ fn snap_to_cells(lo_m: f64, hi_m: f64, cells_per_m: f64) -> (i64, i64) {
     (c0, c1.max(c0 + 1))
 }
 
-/// Writes the pixels of the tile whose lower-left cell is `origin` into `pixels` (the image of
-/// cells `[cx0, cy0, cx1, cy1)`, `width` wide, first row at `cy1 − 1`).
+/// The order of the rows of a raster.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RowOrder {
+    /// The first row is the largest y (images: PNG, PGM).
+    TopFirst,
+    /// The first row is the smallest y (ROS `nav_msgs/OccupancyGrid`: row-major from the origin).
+    BottomFirst,
+}
+
+/// Writes the classified cells of the tile whose lower-left cell is `origin` into `out` (the
+/// raster of cells `[cx0, cy0, cx1, cy1)`, rows in `order`).
 fn copy_tile(
     cells: &TileCells,
     origin: (i64, i64),
     [cx0, cy0, cx1, cy1]: [i64; 4],
-    width: usize,
-    pixels: &mut [u8],
+    order: RowOrder,
+    classify: &impl Fn(i8) -> u8,
+    out: &mut [u8],
 ) {
     let n = GRID_TILE_CELLS as i64;
+    let width = (cx1 - cx0) as usize;
     let (ix0, ix1) = ((cx0 - origin.0).max(0), (cx1 - origin.0).min(n));
     if ix0 >= ix1 {
         return;
     }
     for iy in (cy0 - origin.1).max(0)..(cy1 - origin.1).min(n) {
-        let row = (cy1 - 1 - (origin.1 + iy)) as usize;
+        let row = match order {
+            RowOrder::TopFirst => (cy1 - 1 - (origin.1 + iy)) as usize,
+            RowOrder::BottomFirst => (origin.1 + iy - cy0) as usize,
+        };
         let start = row * width + (origin.0 + ix0 - cx0) as usize;
         let source = &cells[(iy * n + ix0) as usize..(iy * n + ix1) as usize];
-        for (out, &q) in pixels[start..start + source.len()].iter_mut().zip(source) {
-            *out = pixel(q);
+        for (value, &q) in out[start..start + source.len()].iter_mut().zip(source) {
+            *value = classify(q);
         }
     }
 }

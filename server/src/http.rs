@@ -32,12 +32,17 @@
 //! [`crate::grid_render`] for pixels and geometry. A bad parameter is a 400
 //! `{"error": "...", "parameter": "x1"}`; an empty grid (or a robot without tiles) is a 404;
 //! an image over [`MAX_GRID_PIXELS`](crate::grid_render::MAX_GRID_PIXELS) is a 400. The ETag
-//! names the server instance, the grid version, the format, the layer and the cells covered.
+//! names the server instance, a hash of the covered tiles' cells, the format, the layer and
+//! the cells covered: a change elsewhere in the grid keeps a region's ETag. Rendered images
+//! are kept by ETag in a bounded [`RenderCache`], so a tile that many viewers poll is encoded
+//! once per change.
 //!
 //! Errors are `{"error": "..."}` with a matching status code (404 for unknown routes and
 //! robots, 405 for other methods). Handlers only load the current version from an
-//! [`ArcSwap`]; they never wait for fusion. Images are rendered on the blocking pool.
+//! [`ArcSwap`]; they never wait for fusion. Images larger than a few tiles are rendered on the
+//! blocking pool.
 
+use std::collections::HashMap;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
@@ -49,6 +54,7 @@ use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{MethodRouter, get};
+use bytes::Bytes;
 use serde::Serialize;
 use tower_http::compression::CompressionLayer;
 use tower_http::compression::predicate::{NotForContentType, Predicate, SizeAbove};
@@ -140,13 +146,22 @@ pub struct AppState {
     pub events: crate::events::VersionSignal,
     /// Histograms for `GET /metrics` (see [`crate::metrics`]).
     pub metrics: Arc<Metrics>,
+    /// Rendered grid images by ETag.
+    pub renders: Arc<RenderCache>,
 }
 
 impl AppState {
     /// State over `map` with a fresh clock and counters.
     pub fn new(map: MapStore) -> Self {
         let events = crate::events::VersionSignal::new(map.load().version);
-        Self { map, clock: ServerClock::start(), ingest: Arc::default(), events, metrics: Arc::default() }
+        Self {
+            map,
+            clock: ServerClock::start(),
+            ingest: Arc::default(),
+            events,
+            metrics: Arc::default(),
+            renders: Arc::default(),
+        }
     }
 }
 
@@ -668,15 +683,29 @@ async fn grid_image(
     if etag_matches(&headers, &etag) {
         return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag_value)]).into_response();
     }
-    let body = match format {
-        Format::Yaml => Ok(Ok(plan.yaml().into_bytes())),
-        Format::Pgm => tokio::task::spawn_blocking(move || Ok(plan.pgm())).await,
-        Format::Png => tokio::task::spawn_blocking(move || plan.png()).await,
-    };
-    let body = match body {
-        Ok(Ok(body)) => body,
-        Ok(Err(e)) => return render_error(&e),
-        Err(e) => return error_response(StatusCode::INTERNAL_SERVER_ERROR, format!("rendering failed: {e}")),
+    let body = match state.renders.get(&etag) {
+        Some(body) => body,
+        None => {
+            let rendered = match format {
+                Format::Yaml => Ok(plan.yaml().into_bytes()),
+                // Small images (a viewer's tile) cost less to render than a hop to the
+                // blocking pool under load; large ones must not hold a runtime worker.
+                _ if plan.width() * plan.height() <= INLINE_RENDER_PIXELS => render(&plan, format),
+                _ => match tokio::task::spawn_blocking(move || render(&plan, format)).await {
+                    Ok(rendered) => rendered,
+                    Err(e) => {
+                        return error_response(
+                            StatusCode::INTERNAL_SERVER_ERROR,
+                            format!("rendering failed: {e}"),
+                        );
+                    }
+                },
+            };
+            match rendered {
+                Ok(body) => state.renders.insert(&etag, Bytes::from(body)),
+                Err(e) => return render_error(&e),
+            }
+        }
     };
     let headers = [
         (header::CONTENT_TYPE, HeaderValue::from_static(format.content_type())),
@@ -684,6 +713,79 @@ async fn grid_image(
         (header::CACHE_CONTROL, HeaderValue::from_static("no-cache")),
     ];
     (StatusCode::OK, headers, body).into_response()
+}
+
+/// The PNG or PGM of `plan`.
+fn render(plan: &Plan, format: Format) -> Result<Vec<u8>, RenderError> {
+    match format {
+        Format::Png => plan.png(),
+        Format::Pgm => Ok(plan.pgm()),
+        Format::Yaml => Ok(plan.yaml().into_bytes()),
+    }
+}
+
+/// Largest image rendered on the request's own task \[pixels\] (four 128-pixel tiles).
+const INLINE_RENDER_PIXELS: u64 = 65_536;
+
+/// Most images kept by [`RenderCache`].
+const RENDER_CACHE_ENTRIES: usize = 512;
+/// Most bytes kept by [`RenderCache`]; an image over a quarter of it is not kept.
+const RENDER_CACHE_BYTES: usize = 64 << 20;
+
+/// Rendered grid images by ETag, bounded in count and bytes, oldest evicted first. The ETag
+/// names the content ([`Plan::etag`]), so an entry never goes stale: it is only evicted.
+#[derive(Debug, Default)]
+pub struct RenderCache {
+    inner: std::sync::Mutex<RenderCacheInner>,
+}
+
+#[derive(Debug, Default)]
+struct RenderCacheInner {
+    bodies: HashMap<String, Bytes>,
+    order: std::collections::VecDeque<String>,
+    bytes: usize,
+}
+
+impl RenderCache {
+    /// The image with ETag `etag`, if kept.
+    pub fn get(&self, etag: &str) -> Option<Bytes> {
+        self.lock().bodies.get(etag).cloned()
+    }
+
+    /// Keeps `body` as the image of `etag` (unless it is too large), evicting the oldest
+    /// images beyond the bounds; returns `body`.
+    pub fn insert(&self, etag: &str, body: Bytes) -> Bytes {
+        if body.len() > RENDER_CACHE_BYTES / 4 {
+            return body;
+        }
+        let mut inner = self.lock();
+        if inner.bodies.insert(etag.to_owned(), body.clone()).is_none() {
+            inner.order.push_back(etag.to_owned());
+            inner.bytes += body.len();
+        }
+        while inner.order.len() > RENDER_CACHE_ENTRIES || inner.bytes > RENDER_CACHE_BYTES {
+            let Some(oldest) = inner.order.pop_front() else { break };
+            if let Some(evicted) = inner.bodies.remove(&oldest) {
+                inner.bytes -= evicted.len();
+            }
+        }
+        body
+    }
+
+    /// Images kept.
+    pub fn len(&self) -> usize {
+        self.lock().bodies.len()
+    }
+
+    /// Whether no image is kept.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, RenderCacheInner> {
+        // The cache holds no invariant a panicking holder could break beyond a lost entry.
+        self.inner.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
 }
 
 #[utoipa::path(get, path = "/api/v1/grid/meta", tag = "grid", summary = "Resolution, tile size, bounds, version, tile counts",
@@ -721,4 +823,36 @@ async fn method_not_allowed(method: axum::http::Method, uri: axum::http::Uri) ->
 
 fn json_bytes(status: StatusCode, body: bytes::Bytes) -> Response {
     (status, [(header::CONTENT_TYPE, HeaderValue::from_static("application/json"))], body).into_response()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_render_cache_evicts_the_oldest_beyond_its_bounds() {
+        let cache = RenderCache::default();
+        for i in 0..RENDER_CACHE_ENTRIES + 10 {
+            cache.insert(&format!("e{i}"), Bytes::from(vec![0u8; 10]));
+        }
+        assert_eq!(cache.len(), RENDER_CACHE_ENTRIES);
+        assert!(cache.get("e9").is_none());
+        assert!(cache.get("e10").is_some());
+        // Re-inserting an entry does not count it twice.
+        cache.insert("e10", Bytes::from(vec![0u8; 10]));
+        assert_eq!(cache.len(), RENDER_CACHE_ENTRIES);
+
+        // Bytes: four images of a quarter each fit, the fifth evicts the oldest.
+        let cache = RenderCache::default();
+        let quarter = RENDER_CACHE_BYTES / 4;
+        for i in 0..5 {
+            cache.insert(&format!("big{i}"), Bytes::from(vec![0u8; quarter]));
+        }
+        assert_eq!(cache.len(), 4);
+        assert!(cache.get("big0").is_none() && cache.get("big4").is_some());
+        // Larger than a quarter: served, not kept.
+        let body = cache.insert("huge", Bytes::from(vec![0u8; quarter + 1]));
+        assert_eq!(body.len(), quarter + 1);
+        assert!(cache.get("huge").is_none());
+    }
 }

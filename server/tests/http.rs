@@ -266,15 +266,23 @@ async fn grid_png_decodes_to_the_expected_pixels() {
     assert_eq!(pixels[8 * 10 + 7], 0);
 }
 
+/// `"abc-c<16 hex digits>-<rest>"`: the rest, after checking the shape.
+fn etag_rest(etag: &str) -> &str {
+    let rest = etag.strip_prefix("\"abc-c").unwrap_or_else(|| panic!("{etag}"));
+    assert!(rest[..16].chars().all(|c| c.is_ascii_hexdigit()), "{etag}");
+    &rest[16..]
+}
+
 #[tokio::test]
-async fn grid_etags_follow_the_grid_version_and_the_query() {
+async fn grid_etags_follow_the_region_content_and_the_query() {
     let mut core = grid_core();
     let state = AppState::new(Arc::new(ArcSwap::from_pointee(core.build_version(1.0))));
-    let (_, headers, _) = get(&state, &format!("/api/v1/grid.png?{REGION}"), &[]).await;
+    let (_, headers, png) = get(&state, &format!("/api/v1/grid.png?{REGION}"), &[]).await;
     let etag = headers[header::ETAG].to_str().unwrap().to_owned();
-    assert_eq!(etag, "\"abc-g1-png-merged--2_-2_2_2\"");
+    assert_eq!(etag_rest(&etag), "-png-merged--2_-2_2_2\"");
     assert_eq!(headers[header::CACHE_CONTROL], "no-cache");
-    for tag in [etag.as_str(), "*", "\"x\", W/\"abc-g1-png-merged--2_-2_2_2\""] {
+    let w_etag = format!("\"x\", W/{etag}");
+    for tag in [etag.as_str(), "*", w_etag.as_str()] {
         let (status, headers, body) =
             get(&state, &format!("/api/v1/grid.png?{REGION}"), &[(header::IF_NONE_MATCH, tag)]).await;
         assert_eq!(status, StatusCode::NOT_MODIFIED, "If-None-Match: {tag}");
@@ -291,13 +299,17 @@ async fn grid_etags_follow_the_grid_version_and_the_query() {
     assert_eq!(status, StatusCode::NOT_MODIFIED);
     // Another format, layer or region: another ETag.
     for (uri, expected) in [
-        (format!("/api/v1/grid.pgm?{REGION}"), "\"abc-g1-pgm-merged--2_-2_2_2\""),
-        (format!("/api/v1/grid.yaml?{REGION}"), "\"abc-g1-yaml-merged--2_-2_2_2\""),
-        (format!("/api/v1/grid.png?robot=r1&{REGION}"), "\"abc-g1-png-robot.r1--2_-2_2_2\""),
-        ("/api/v1/grid.png".to_owned(), "\"abc-g1-png-merged--32_-32_32_32\""),
+        (format!("/api/v1/grid.pgm?{REGION}"), "-pgm-merged--2_-2_2_2\""),
+        (format!("/api/v1/grid.yaml?{REGION}"), "-yaml-merged--2_-2_2_2\""),
+        (format!("/api/v1/grid.png?robot=r1&{REGION}"), "-png-robot.r1--2_-2_2_2\""),
+        ("/api/v1/grid.png".to_owned(), "-png-merged--32_-32_32_32\""),
     ] {
         let (status, headers, _) = get(&state, &uri, &[(header::IF_NONE_MATCH, &etag)]).await;
-        assert_eq!((status, headers[header::ETAG].to_str().unwrap()), (StatusCode::OK, expected), "{uri}");
+        assert_eq!(
+            (status, etag_rest(headers[header::ETAG].to_str().unwrap())),
+            (StatusCode::OK, expected),
+            "{uri}"
+        );
     }
 
     // A landmark message makes a new map version but not a new grid version.
@@ -307,14 +319,39 @@ async fn grid_etags_follow_the_grid_version_and_the_query() {
     let (status, _, _) =
         get(&state, &format!("/api/v1/grid.png?{REGION}"), &[(header::IF_NONE_MATCH, &etag)]).await;
     assert_eq!(status, StatusCode::NOT_MODIFIED);
-    // A tile does.
+    // A tile outside the region makes a new grid version, but the region's image is the same.
     let m = msg(&common::grid_envelope("r2", 1, 1, 50, vec![common::uniform_tile(5, 5, 1, 50)]));
     core.handle_message(3.0, &m.robot, &m.bytes).unwrap();
     state.map.store(Arc::new(core.build_version(3.0)));
-    let (status, headers, _) =
+    let (status, _, _) =
+        get(&state, &format!("/api/v1/grid.png?{REGION}"), &[(header::IF_NONE_MATCH, &etag)]).await;
+    assert_eq!(status, StatusCode::NOT_MODIFIED);
+    // A tile inside it changes the image and the ETag.
+    let m = msg(&common::grid_envelope("r2", 1, 2, 50, vec![common::uniform_tile(0, 0, 1, 50)]));
+    core.handle_message(4.0, &m.robot, &m.bytes).unwrap();
+    state.map.store(Arc::new(core.build_version(4.0)));
+    let (status, headers, changed) =
         get(&state, &format!("/api/v1/grid.png?{REGION}"), &[(header::IF_NONE_MATCH, &etag)]).await;
     assert_eq!(status, StatusCode::OK);
-    assert_eq!(headers[header::ETAG], "\"abc-g2-png-merged--2_-2_2_2\"");
+    assert_ne!(headers[header::ETAG], etag.as_str());
+    assert_eq!(etag_rest(headers[header::ETAG].to_str().unwrap()), "-png-merged--2_-2_2_2\"");
+    assert_ne!(changed, png);
+}
+
+#[tokio::test]
+async fn rendered_images_are_cached_by_etag_and_served_identically() {
+    let state = grid_state();
+    assert!(state.renders.is_empty());
+    let (_, headers, first) = get(&state, &format!("/api/v1/grid.png?{REGION}"), &[]).await;
+    assert_eq!(state.renders.len(), 1);
+    let etag = headers[header::ETAG].to_str().unwrap().to_owned();
+    assert_eq!(state.renders.get(&etag).as_deref(), Some(&first[..]));
+    let (_, headers, second) = get(&state, &format!("/api/v1/grid.png?{REGION}"), &[]).await;
+    assert_eq!((headers[header::ETAG].to_str().unwrap(), &second), (etag.as_str(), &first));
+    assert_eq!(state.renders.len(), 1);
+    // The whole grid is a second entry.
+    get(&state, "/api/v1/grid.png", &[]).await;
+    assert_eq!(state.renders.len(), 2);
 }
 
 #[tokio::test]
