@@ -49,6 +49,10 @@ pub struct DemoArgs {
     /// Fleet name.
     #[arg(long, default_value = proto::keys::DEFAULT_FLEET)]
     pub fleet: String,
+    /// Also publish the merged grid as ROS 2 `nav_msgs/OccupancyGrid` (rmw_zenoh) on this
+    /// domain id, topic `/map`.
+    #[arg(long, value_name = "DOMAIN_ID")]
+    pub ros2_domain: Option<u32>,
 }
 
 /// The JSON line `demo --duration` prints.
@@ -139,6 +143,11 @@ pub async fn run(args: &DemoArgs) -> anyhow::Result<Option<DemoReport>> {
         zenoh: vec![args.zenoh.clone()],
         http: args.http.clone(),
         fleet: args.fleet.clone(),
+        ros2: crate::ros2::Ros2Config {
+            enabled: args.ros2_domain.is_some(),
+            domain_id: args.ros2_domain.unwrap_or(0),
+            ..crate::ros2::Ros2Config::default()
+        },
         ..ServerConfig::default()
     };
     let server = Server::start(&config).await?;

@@ -146,7 +146,7 @@ impl FleetTracker {
 
 /// What the watch carries: the newest published version number, or that the server stops.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Published {
+pub(crate) enum Published {
     Version(u64),
     Closed,
 }
@@ -186,7 +186,9 @@ impl VersionSignal {
         *self.tx.borrow() == Published::Closed
     }
 
-    fn subscribe(&self) -> watch::Receiver<Published> {
+    /// A receiver that sees every later [`Self::published`] / [`Self::close`] (the value's
+    /// content is private: read the [`MapStore`] after a change).
+    pub(crate) fn subscribe(&self) -> watch::Receiver<Published> {
         self.tx.subscribe()
     }
 }

@@ -44,6 +44,8 @@ pub mod map;
 pub mod metrics;
 pub mod openapi;
 pub mod query;
+pub mod ros2;
+pub mod ros2_publish;
 pub mod server;
 pub mod trajectory;
 

@@ -43,6 +43,10 @@ struct RunArgs {
     /// Fleet served.
     #[arg(long)]
     fleet: Option<String>,
+    /// Publish the merged grid as ROS 2 `nav_msgs/OccupancyGrid` over rmw_zenoh on this
+    /// domain id (the `[ros2]` section of `--config` sets the rest).
+    #[arg(long, value_name = "DOMAIN_ID")]
+    ros2_domain: Option<u32>,
 }
 
 impl RunArgs {
@@ -63,6 +67,10 @@ impl RunArgs {
         }
         if let Some(fleet) = &self.fleet {
             config.fleet = fleet.clone();
+        }
+        if let Some(domain_id) = self.ros2_domain {
+            config.ros2.enabled = true;
+            config.ros2.domain_id = domain_id;
         }
         config.validate()?;
         Ok(config)

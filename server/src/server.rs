@@ -18,6 +18,8 @@ use crate::core::{CoreConfig, ServerCore};
 use crate::http::{AppState, app};
 use crate::ingest::{Ingest, IngestConfig, IngestError};
 use crate::map::MapVersion;
+use crate::ros2::Ros2Config;
+use crate::ros2_publish::Ros2Publisher;
 
 /// Server settings: the `run` flags, or a TOML file with the same fields.
 ///
@@ -28,6 +30,9 @@ use crate::map::MapVersion;
 /// publish_interval_ms = 10
 /// queue_capacity = 65536
 /// grid_resolution_mm = 50   # optional: else the first grid message fixes it
+///
+/// [ros2]                    # optional: the merged grid as nav_msgs/OccupancyGrid
+/// enabled = true            # (see crate::ros2::Ros2Config for every field)
 /// ```
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -44,6 +49,8 @@ pub struct ServerConfig {
     pub queue_capacity: usize,
     /// The fleet's occupancy-grid cell size \[mm\]; `None`: the first grid message fixes it.
     pub grid_resolution_mm: Option<u16>,
+    /// Publishing the merged grid for ROS 2 over `rmw_zenoh` (off by default).
+    pub ros2: Ros2Config,
 }
 
 impl Default for ServerConfig {
@@ -55,6 +62,7 @@ impl Default for ServerConfig {
             publish_interval_ms: 10,
             queue_capacity: 65_536,
             grid_resolution_mm: None,
+            ros2: Ros2Config::default(),
         }
     }
 }
@@ -85,6 +93,7 @@ impl ServerConfig {
                 proto::GRID_MAX_RESOLUTION_MM
             )));
         }
+        self.ros2.validate().map_err(ServerError::Config)?;
         Ok(())
     }
 }
@@ -130,6 +139,7 @@ pub struct Server {
     http_addr: SocketAddr,
     session: zenoh::Session,
     ingest: Ingest,
+    ros2: Option<Ros2Publisher>,
     http_task: JoinHandle<()>,
     http_shutdown: tokio::sync::oneshot::Sender<()>,
 }
@@ -173,6 +183,19 @@ impl Server {
             }
         };
 
+        let ros2 = if config.ros2.enabled {
+            match Ros2Publisher::start(&session, state.clone(), config.ros2.clone()).await {
+                Ok(publisher) => Some(publisher),
+                Err(e) => {
+                    let _ = ingest.stop().await;
+                    let _ = session.close().await;
+                    return Err(ServerError::Zenoh(format!("declaring the ROS 2 map publisher: {e}")));
+                }
+            }
+        } else {
+            None
+        };
+
         let (http_shutdown, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
         let router = app(state.clone());
         let http_task = tokio::spawn(async move {
@@ -184,7 +207,7 @@ impl Server {
             }
         });
         tracing::info!(zenoh = ?config.zenoh, http = %http_addr, key = %key, "server running");
-        Ok(Self { state, http_addr, session, ingest, http_task, http_shutdown })
+        Ok(Self { state, http_addr, session, ingest, ros2, http_task, http_shutdown })
     }
 
     /// The address HTTP is served on.
@@ -215,6 +238,14 @@ impl Server {
         let _ = self.http_shutdown.send(());
         if tokio::time::timeout(Duration::from_secs(5), self.http_task).await.is_err() {
             tracing::warn!("HTTP did not shut down within 5 s");
+        }
+        if let Some(ros2) = self.ros2 {
+            let counters = ros2.stop().await;
+            tracing::info!(
+                published = counters.published,
+                too_large = counters.too_large,
+                "ROS 2 map publisher stopped"
+            );
         }
         let core = self.ingest.stop().await?;
         self.session.close().await.map_err(|e| ServerError::Zenoh(format!("closing the session: {e}")))?;
