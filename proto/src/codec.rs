@@ -26,7 +26,7 @@ use bincode::config::{self, Configuration, Limit};
 use bincode::error::{DecodeError as BincodeDecodeError, EncodeError as BincodeEncodeError};
 
 use crate::types::{
-    Body, Envelope, GRID_TILE_CELL_COUNT, MAX_GRID_TILES, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES,
+    Ack, Body, Envelope, GRID_TILE_CELL_COUNT, MAX_GRID_TILES, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES,
     MAX_ROBOT_ID_LEN, WIRE_VERSION,
 };
 
@@ -95,6 +95,15 @@ pub const MAX_GRID_ENVELOPE_BYTES_ONE_TILE: usize = GRID_ENVELOPE_OVERHEAD_WORST
 const _: () = assert!(MAX_TILE_ENTRY_BYTES <= GRID_TILE_BUDGET_BYTES);
 const _: () = assert!(MAX_GRID_ENVELOPE_BYTES_ONE_TILE <= MAX_MESSAGE_BYTES);
 
+/// The exact encoded size of the largest [`Ack`] \[bytes\]: version, a [`MAX_ROBOT_ID_LEN`]-byte
+/// robot id, the `Some` tag and `u64::MAX` epoch and seq. [`decode_ack`] refuses longer input
+/// before looking at it.
+pub const MAX_ACK_BYTES: usize = varint_len(WIRE_VERSION as u64)
+    + varint_len(MAX_ROBOT_ID_LEN as u64)
+    + MAX_ROBOT_ID_LEN
+    + TAG
+    + 2 * varint_len(u64::MAX);
+
 /// Encoded size of a signed integer as a bincode `standard()` varint (zigzag first).
 pub(crate) const fn zigzag_varint_len(value: i32) -> usize {
     varint_len(((value << 1) ^ (value >> 31)) as u32 as u64)
@@ -157,12 +166,13 @@ impl From<BincodeEncodeError> for EncodeError {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[non_exhaustive]
 pub enum DecodeError {
-    /// The input is longer than [`MAX_MESSAGE_BYTES`]; it was not looked at.
+    /// The input is longer than [`MAX_MESSAGE_BYTES`] (an ack: [`MAX_ACK_BYTES`]); it was
+    /// not looked at.
     #[error("message is {len} bytes, at most {max} are allowed")]
     TooLong {
         /// Input length \[bytes\].
         len: usize,
-        /// [`MAX_MESSAGE_BYTES`].
+        /// [`MAX_MESSAGE_BYTES`], or [`MAX_ACK_BYTES`] for an ack.
         max: usize,
     },
     /// The leading version is not the one this build reads; the body was not decoded.
@@ -274,15 +284,18 @@ pub enum BoundsError {
     },
 }
 
+/// Checks that a robot id is 1..=[`MAX_ROBOT_ID_LEN`] bytes long.
+fn check_robot_id_len(robot_id: &str) -> Result<(), BoundsError> {
+    match robot_id.len() {
+        0 => Err(BoundsError::EmptyRobotId),
+        len if len > MAX_ROBOT_ID_LEN => Err(BoundsError::RobotIdTooLong { len, max: MAX_ROBOT_ID_LEN }),
+        _ => Ok(()),
+    }
+}
+
 /// Checks the robot id length, the entry or tile count and the tile data lengths.
 fn check_bounds(envelope: &Envelope) -> Result<(), BoundsError> {
-    match envelope.robot_id.len() {
-        0 => return Err(BoundsError::EmptyRobotId),
-        len if len > MAX_ROBOT_ID_LEN => {
-            return Err(BoundsError::RobotIdTooLong { len, max: MAX_ROBOT_ID_LEN });
-        }
-        _ => {}
-    }
+    check_robot_id_len(&envelope.robot_id)?;
     match &envelope.body {
         Body::LandmarkInfo(info) => {
             let count = info.entries.len();
@@ -339,28 +352,106 @@ pub fn encoded_len(envelope: &Envelope) -> usize {
 /// envelope has one encoding). It does not check semantics: run
 /// [`validate`](crate::validate()) before trusting the result.
 pub fn decode(bytes: &[u8]) -> Result<Envelope, DecodeError> {
-    if bytes.len() > MAX_MESSAGE_BYTES {
-        return Err(DecodeError::TooLong { len: bytes.len(), max: MAX_MESSAGE_BYTES });
+    decode_exact::<Envelope, MAX_MESSAGE_BYTES>(bytes, check_bounds)
+}
+
+/// The checks of [`decode`] for any wire type `T` of at most `LIMIT` encoded bytes whose first
+/// field is the version: length, version, the value, trailing bytes, `check`, canonical form.
+fn decode_exact<T, const LIMIT: usize>(
+    bytes: &[u8],
+    check: fn(&T) -> Result<(), BoundsError>,
+) -> Result<T, DecodeError>
+where
+    T: bincode::Decode<()> + bincode::Encode,
+{
+    if bytes.len() > LIMIT {
+        return Err(DecodeError::TooLong { len: bytes.len(), max: LIMIT });
     }
     let (found, _): (u16, usize) = bincode::decode_from_slice(bytes, wire_config())?;
     if found != WIRE_VERSION {
         return Err(DecodeError::WrongVersion { found, expected: WIRE_VERSION });
     }
-    let (envelope, read): (Envelope, usize) = bincode::decode_from_slice(bytes, wire_config())?;
+    let (value, read): (T, usize) = bincode::decode_from_slice(bytes, wire_config())?;
     if read < bytes.len() {
         return Err(DecodeError::TrailingBytes { extra: bytes.len() - read });
     }
-    check_bounds(&envelope)?;
-    let mut canonical = [0u8; MAX_MESSAGE_BYTES];
-    match bincode::encode_into_slice(&envelope, &mut canonical, wire_config()) {
-        Ok(len) if canonical[..len] == *bytes => Ok(envelope),
+    check(&value)?;
+    let mut canonical = [0u8; LIMIT];
+    match bincode::encode_into_slice(&value, &mut canonical, wire_config()) {
+        Ok(len) if canonical[..len] == *bytes => Ok(value),
         _ => Err(DecodeError::NonCanonical),
     }
+}
+
+/// Encodes an [`Ack`] for the wire (at most [`MAX_ACK_BYTES`]), refusing another version or
+/// a robot id of the wrong length.
+pub fn encode_ack(ack: &Ack) -> Result<Vec<u8>, EncodeError> {
+    if ack.version != WIRE_VERSION {
+        return Err(EncodeError::WrongVersion { found: ack.version, expected: WIRE_VERSION });
+    }
+    check_robot_id_len(&ack.robot_id)?;
+    Ok(bincode::encode_to_vec(ack, wire_config())?)
+}
+
+/// Decodes one [`Ack`] that must fill `bytes` exactly, with the checks of [`decode`]: input
+/// length (at most [`MAX_ACK_BYTES`]), version before the rest, trailing bytes, robot id
+/// length, canonical encoding. Whether the ack is about the robot that asked is the caller's
+/// check.
+pub fn decode_ack(bytes: &[u8]) -> Result<Ack, DecodeError> {
+    decode_exact::<Ack, MAX_ACK_BYTES>(bytes, |ack| check_robot_id_len(&ack.robot_id))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::types::StoredSeq;
+
+    #[test]
+    fn ack_round_trips_and_malformed_acks_are_rejected() {
+        let longest =
+            Ack::new("x".repeat(MAX_ROBOT_ID_LEN), Some(StoredSeq { epoch: u64::MAX, seq: u64::MAX }));
+        let bytes = encode_ack(&longest).unwrap();
+        assert_eq!(bytes.len(), MAX_ACK_BYTES);
+        assert_eq!(decode_ack(&bytes), Ok(longest));
+        let none = Ack::new("r1".into(), None);
+        assert_eq!(decode_ack(&encode_ack(&none).unwrap()), Ok(none.clone()));
+
+        let good = encode_ack(&Ack::new("r1".into(), Some(StoredSeq { epoch: 3, seq: 7 }))).unwrap();
+        for n in 0..good.len() {
+            assert!(decode_ack(&good[..n]).is_err(), "truncated to {n} bytes");
+        }
+        let mut trailing = good.clone();
+        trailing.push(0);
+        assert_eq!(decode_ack(&trailing), Err(DecodeError::TrailingBytes { extra: 1 }));
+        assert!(matches!(decode_ack(&[0; MAX_ACK_BYTES + 1]), Err(DecodeError::TooLong { .. })));
+        let mut version = good.clone();
+        version[0] = 2;
+        assert!(matches!(decode_ack(&version), Err(DecodeError::WrongVersion { found: 2, .. })));
+        let mut tag = good.clone();
+        tag[1 + 1 + 2] = 2; // the Option tag after version, id length and "r1"
+        assert!(decode_ack(&tag).is_err());
+        // The seq 7 as a 3-byte varint: decodes, but is not canonical.
+        let mut wide = good[..good.len() - 1].to_vec();
+        wide.extend([251, 7, 0]);
+        assert_eq!(decode_ack(&wide), Err(DecodeError::NonCanonical));
+        assert!(matches!(
+            encode_ack(&Ack::new(String::new(), None)),
+            Err(EncodeError::Bounds(BoundsError::EmptyRobotId))
+        ));
+        // An envelope is not an ack.
+        let envelope = crate::Envelope::new(
+            "r1".into(),
+            0,
+            0,
+            0.0,
+            crate::Body::LandmarkInfo(crate::LandmarkInfo {
+                pose: crate::PoseEstimate { pose: [0.0; 3], cov: [0.0; 6] },
+                landmarks_total: 0,
+                entries: vec![],
+            }),
+        );
+        assert!(decode_ack(&encode(&envelope).unwrap()).is_err());
+    }
 
     #[test]
     fn varint_lengths_match_bincode() {

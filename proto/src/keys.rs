@@ -5,6 +5,7 @@
 //!
 //! fleetmap/<fleet>/robots/<robot_id>/landmarks   Envelope with Body::LandmarkInfo
 //! fleetmap/<fleet>/robots/<robot_id>/grid        Envelope with Body::GridTiles
+//! fleetmap/<fleet>/robots/<robot_id>/ack         the server's queryable: an Ack reply
 //! ```
 //!
 //! - `<fleet>` separates independent fleets sharing one Zenoh network; [`DEFAULT_FLEET`]
@@ -21,6 +22,11 @@
 //! A server subscribes to [`robots_wildcard`], `fleetmap/<fleet>/robots/*/*`: one robot-id
 //! chunk and one kind chunk. `*` (exactly one chunk), not `**`, so every key it receives has
 //! the shape [`parse_robot_key`] parses; kinds added later are still matched.
+//!
+//! The server also declares a *queryable* on [`acks_wildcard`], `fleetmap/<fleet>/robots/*/ack`:
+//! a robot queries [`robot_ack_key`] and gets an [`Ack`](crate::Ack) with what the server has
+//! durably stored of its messages. `ack` is not a [`TopicKind`]: nothing is published there
+//! (a put on it is rejected like any unknown kind), and [`parse_ack_key`] parses its keys.
 
 use std::fmt;
 
@@ -99,6 +105,29 @@ pub fn parse_robot_key<'k>(fleet: &str, key: &'k str) -> Option<(&'k str, TopicK
     Some((robot_id, TopicKind::from_chunk(kind)?))
 }
 
+/// Last chunk of the ack queryable's keys.
+pub const ACK_CHUNK: &str = "ack";
+
+/// `fleetmap/<fleet>/robots/<robot_id>/ack`: the key robot `robot_id` queries for its
+/// [`Ack`](crate::Ack). `fleet` and `robot_id` as in [`robot_topic`].
+pub fn robot_ack_key(fleet: &str, robot_id: &str) -> String {
+    format!("{KEY_PREFIX}/{fleet}/robots/{robot_id}/{ACK_CHUNK}")
+}
+
+/// `fleetmap/<fleet>/robots/*/ack`: the server's ack queryable, for every robot of `fleet`.
+pub fn acks_wildcard(fleet: &str) -> String {
+    format!("{KEY_PREFIX}/{fleet}/robots/*/{ACK_CHUNK}")
+}
+
+/// The robot id of an ack key of `fleet`; `None` if the key belongs to another fleet, has
+/// another shape or an invalid robot id.
+pub fn parse_ack_key<'k>(fleet: &str, key: &'k str) -> Option<&'k str> {
+    let rest =
+        key.strip_prefix(KEY_PREFIX)?.strip_prefix('/')?.strip_prefix(fleet)?.strip_prefix("/robots/")?;
+    let robot_id = rest.strip_suffix(ACK_CHUNK)?.strip_suffix('/')?;
+    valid_robot_id(robot_id).then_some(robot_id)
+}
+
 /// Whether `id` is 1..=[`MAX_ROBOT_ID_LEN`] bytes of `[A-Za-z0-9_-]`.
 pub fn valid_robot_id(id: &str) -> bool {
     (1..=MAX_ROBOT_ID_LEN).contains(&id.len())
@@ -160,6 +189,28 @@ mod tests {
         }
         let long = format!("fleetmap/lab/robots/{}/landmarks", "a".repeat(65));
         assert_eq!(parse_robot_key("lab", &long), None);
+    }
+
+    #[test]
+    fn ack_keys() {
+        let key = robot_ack_key("lab", "r-1");
+        assert_eq!(key, "fleetmap/lab/robots/r-1/ack");
+        assert_eq!(acks_wildcard("lab"), "fleetmap/lab/robots/*/ack");
+        assert_eq!(parse_ack_key("lab", &key), Some("r-1"));
+        // Not a topic: a put on it is no robot message.
+        assert_eq!(parse_robot_key("lab", &key), None);
+        for bad in [
+            "fleetmap/lab/robots/ack",
+            "fleetmap/lab/robots//ack",
+            "fleetmap/lab/robots/r*/ack",
+            "fleetmap/lab/robots/a/b/ack",
+            "fleetmap/lab/robots/r1/acks",
+            "fleetmap/lab/robots/r1/landmarks",
+            "fleetmap/other/robots/r1/ack",
+            "fleetmap/lab/robots/r1ack",
+        ] {
+            assert_eq!(parse_ack_key("lab", bad), None, "{bad:?}");
+        }
     }
 
     #[test]

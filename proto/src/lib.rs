@@ -6,7 +6,8 @@
 //! the wire version, so a reader can refuse a message it does not understand before it
 //! decodes the body.
 //!
-//! - [`codec`]: [`encode`] / [`decode`], the only way bytes become envelopes and back;
+//! - [`codec`]: [`encode`] / [`decode`], the only way bytes become envelopes and back
+//!   ([`encode_ack`] / [`decode_ack`] for the server's [`Ack`] replies);
 //! - [`keys`]: the Zenoh key expressions messages are published on;
 //! - [`validate`](mod@validate): semantic checks the server applies before it trusts a
 //!   decoded message;
@@ -52,6 +53,16 @@
 //!             └─ data           len varint + bytes       1..=3 + 0..=1024
 //! ```
 //!
+//! The server's reply to an ack query is not an envelope:
+//!
+//! ```text
+//! Ack                                                    at most MAX_ACK_BYTES = 85
+//! ├─ version            u16 varint                       1
+//! ├─ robot_id           len varint + UTF-8 bytes         1 + 1..=64
+//! └─ stored             Option tag u8 (0 = None, 1 = Some)  1
+//!    └─ StoredSeq: epoch u64 varint, seq u64 varint      2..=18
+//! ```
+//!
 //! Fixed-size arrays carry no length prefix. The largest landmark envelope [`encode`] accepts
 //! is [`MAX_ENVELOPE_BYTES_WORST_CASE`] bytes, well inside [`MAX_MESSAGE_BYTES`]. A grid
 //! envelope is packed up to [`MAX_MESSAGE_BYTES`] ([`grid::tiles_fitting`]); one carrying a
@@ -67,8 +78,8 @@ pub mod types;
 pub mod validate;
 
 pub use codec::{
-    BoundsError, DecodeError, EncodeError, MAX_ENVELOPE_BYTES_WORST_CASE, MAX_GRID_ENVELOPE_BYTES_ONE_TILE,
-    decode, encode,
+    BoundsError, DecodeError, EncodeError, MAX_ACK_BYTES, MAX_ENVELOPE_BYTES_WORST_CASE,
+    MAX_GRID_ENVELOPE_BYTES_ONE_TILE, decode, decode_ack, encode, encode_ack,
 };
 pub use types::*;
 pub use validate::{ValidationError, validate, validate_decoding_tiles};

@@ -190,3 +190,36 @@ pub enum TileEncoding {
     /// exactly [`GRID_TILE_CELL_COUNT`] bytes and be at most that long itself.
     Deflate,
 }
+
+/// The server's answer to a robot's query on
+/// [`robot_ack_key`](crate::keys::robot_ack_key)`(fleet, robot_id)`: how far the server has
+/// *durably stored* that robot's messages. Not an [`Envelope`] (it flows from the server to a
+/// robot and carries no map state); encoded with [`encode_ack`](crate::encode_ack), decoded
+/// with [`decode_ack`](crate::decode_ack), at most
+/// [`MAX_ACK_BYTES`](crate::codec::MAX_ACK_BYTES) bytes.
+#[derive(Debug, Clone, PartialEq, Eq, Encode, Decode)]
+pub struct Ack {
+    /// Wire format version; always [`WIRE_VERSION`] when written by this build.
+    pub version: u16,
+    /// The robot the answer is about (the robot id of the query's key).
+    pub robot_id: String,
+    /// The largest `(epoch, seq)` of the robot's accepted messages whose effect is committed to
+    /// the server's store; `None` if the server holds nothing of this robot.
+    pub stored: Option<StoredSeq>,
+}
+
+impl Ack {
+    /// An ack of the current [`WIRE_VERSION`].
+    pub fn new(robot_id: String, stored: Option<StoredSeq>) -> Self {
+        Self { version: WIRE_VERSION, robot_id, stored }
+    }
+}
+
+/// A position in a robot's message stream: `(epoch, seq)` of one message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Encode, Decode)]
+pub struct StoredSeq {
+    /// The message's [`Envelope::epoch`].
+    pub epoch: u64,
+    /// The message's [`Envelope::seq`].
+    pub seq: u64,
+}

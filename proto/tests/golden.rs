@@ -10,11 +10,11 @@ use std::{env, fs};
 
 use fleetmap_proto::grid::decode_tile;
 use fleetmap_proto::{
-    Body, Envelope, GRID_MAX_RESOLUTION_MM, GRID_MAX_TILE_INDEX, GRID_TILE_CELL_COUNT, GRID_TILE_CELLS,
-    GridTiles, IdScope, LandmarkEntry, LandmarkInfo, MAX_ENVELOPE_BYTES_WORST_CASE,
+    Ack, Body, Envelope, GRID_MAX_RESOLUTION_MM, GRID_MAX_TILE_INDEX, GRID_TILE_CELL_COUNT, GRID_TILE_CELLS,
+    GridTiles, IdScope, LandmarkEntry, LandmarkInfo, MAX_ACK_BYTES, MAX_ENVELOPE_BYTES_WORST_CASE,
     MAX_GRID_ENVELOPE_BYTES_ONE_TILE, MAX_GRID_TILES, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES,
-    MAX_ROBOT_ID_LEN, PoseEstimate, TileCells, TileEncoding, TileEntry, WIRE_VERSION, decode, encode,
-    validate,
+    MAX_ROBOT_ID_LEN, PoseEstimate, StoredSeq, TileCells, TileEncoding, TileEntry, WIRE_VERSION, decode,
+    decode_ack, encode, encode_ack, validate,
 };
 
 /// Builds the envelope of one fixture.
@@ -32,6 +32,10 @@ const FIXTURES: &[(&str, Constructor)] = &[
     ("grid_max_tiles", grid_max_tiles),
     ("grid_one_raw_tile_worst_case", grid_one_raw_tile_worst_case),
 ];
+
+/// Every v1 fixture of the server's ack reply: file stem and constructor.
+const ACK_FIXTURES: &[(&str, fn() -> Ack)] =
+    &[("ack_nothing_stored", ack_nothing_stored), ("ack_stored_worst_case", ack_stored_worst_case)];
 
 fn dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/v1")
@@ -221,24 +225,53 @@ fn grid_one_raw_tile_worst_case() -> Envelope {
     )
 }
 
+/// The server holds nothing of the robot (small varints, the `None` tag).
+fn ack_nothing_stored() -> Ack {
+    Ack::new("robot-1".to_owned(), None)
+}
+
+/// The largest ack: longest robot id, `u64::MAX` epoch and seq.
+fn ack_stored_worst_case() -> Ack {
+    let robot_id: String =
+        (0..MAX_ROBOT_ID_LEN).map(|i| char::from(b"abcdefghijklmnopqrstuvwxyz0123456789"[i % 36])).collect();
+    Ack::new(robot_id, Some(StoredSeq { epoch: u64::MAX, seq: u64::MAX }))
+}
+
+/// The bytes of fixture `name`, written from `bytes` first if it is missing and blessing is on.
+fn fixture_file(name: &str, bytes: &[u8]) -> Vec<u8> {
+    let bless = env::var("FLEETMAP_BLESS").as_deref() == Ok("1");
+    let path = dir().join(format!("{name}.bin"));
+    if !path.exists() {
+        assert!(bless, "fixture {} is missing: run with FLEETMAP_BLESS=1 to create it", path.display());
+        fs::create_dir_all(dir()).unwrap();
+        fs::write(&path, bytes).unwrap();
+        eprintln!("blessed new fixture {} ({} bytes)", path.display(), bytes.len());
+    }
+    fs::read(&path).unwrap()
+}
+
 #[test]
 fn fixtures_match_constructors() {
-    let bless = env::var("FLEETMAP_BLESS").as_deref() == Ok("1");
     for &(name, make) in FIXTURES {
         let envelope = make();
         validate(&envelope).unwrap_or_else(|e| panic!("{name}: not a valid envelope: {e}"));
         let bytes = encode(&envelope).unwrap_or_else(|e| panic!("{name}: {e}"));
-        let path = dir().join(format!("{name}.bin"));
-        if !path.exists() {
-            assert!(bless, "fixture {} is missing: run with FLEETMAP_BLESS=1 to create it", path.display());
-            fs::create_dir_all(dir()).unwrap();
-            fs::write(&path, &bytes).unwrap();
-            eprintln!("blessed new fixture {} ({} bytes)", path.display(), bytes.len());
-        }
-        let file = fs::read(&path).unwrap();
+        let file = fixture_file(name, &bytes);
         assert_eq!(decode(&file).as_ref(), Ok(&envelope), "{name}: decode(file)");
         assert!(bytes == file, "{name}: encode(constructor()) differs from the fixture");
     }
+}
+
+#[test]
+fn ack_fixtures_match_constructors() {
+    for &(name, make) in ACK_FIXTURES {
+        let ack = make();
+        let bytes = encode_ack(&ack).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let file = fixture_file(name, &bytes);
+        assert_eq!(decode_ack(&file).as_ref(), Ok(&ack), "{name}: decode_ack(file)");
+        assert!(bytes == file, "{name}: encode_ack(constructor()) differs from the fixture");
+    }
+    assert_eq!(encode_ack(&ack_stored_worst_case()).unwrap().len(), MAX_ACK_BYTES);
 }
 
 #[test]
@@ -247,7 +280,9 @@ fn every_fixture_file_has_a_constructor() {
         let path = file.unwrap().path();
         let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or_default();
         assert!(
-            path.extension().is_some_and(|e| e == "bin") && FIXTURES.iter().any(|&(name, _)| name == stem),
+            path.extension().is_some_and(|e| e == "bin")
+                && (FIXTURES.iter().any(|&(name, _)| name == stem)
+                    || ACK_FIXTURES.iter().any(|&(name, _)| name == stem)),
             "{} has no constructor in tests/golden.rs",
             path.display()
         );
