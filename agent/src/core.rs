@@ -20,6 +20,17 @@
 //! [`TOMBSTONE_RESENDS`] more passes, so a lost retraction is repeated like any lost entry,
 //! and is then forgotten, so that deleted ids do not lengthen the cycle forever. A landmark
 //! that comes back (the same id is live again) drops its tombstone.
+//!
+//! # Acknowledgements
+//! The core remembers, per landmark, the sequence number of the last message that carried
+//! it (live or retracted). [`AgentCore::handle_ack`] takes what the server reports to have
+//! durably stored of this robot (its highest stored `(epoch, seq)`, asked by the shell on
+//! every (re)connection) and marks changed again every landmark last sent after that, so the
+//! tail of messages lost while the link or the server was down is resent at once instead of
+//! waiting for the round-robin. Losses *below* the watermark (a lost message followed by a
+//! stored one) are left to the round-robin, as before. The pending state is the core's own
+//! changed set: latest state per landmark, so however long the outage, what is resent is
+//! bounded by the map, not by the number of messages missed.
 
 use fleetmap_proto as proto;
 use fleetmap_slam::{Estimator, LandmarkId, Observation, SlamError, UpdateReport, VelocityControl};
@@ -137,6 +148,27 @@ pub struct AgentCore {
     sent: BTreeSet<LandmarkId>,
     /// Retracted landmarks still in the round-robin cycle, with the resends they have left.
     tombstones: BTreeMap<LandmarkId, u32>,
+    /// Per landmark the server may hold an entry for (live or tombstone), the `seq` of the
+    /// last message that carried it.
+    last_sent_seq: BTreeMap<LandmarkId, u64>,
+}
+
+/// What [`AgentCore::handle_ack`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AckOutcome {
+    /// Landmarks last sent after the acknowledged message were marked to be sent again.
+    Resend {
+        /// Live landmarks marked changed.
+        landmarks: usize,
+        /// Retractions queued again.
+        retractions: usize,
+    },
+    /// The server holds a *newer* epoch of this robot: it ignores this agent's messages as
+    /// stale (another agent with this robot id, or a restart without the state file).
+    NewerEpochOnServer {
+        /// The server's epoch.
+        server_epoch: u64,
+    },
 }
 
 impl AgentCore {
@@ -154,6 +186,7 @@ impl AgentCore {
             round_robin_from: 0,
             sent: BTreeSet::new(),
             tombstones: BTreeMap::new(),
+            last_sent_seq: BTreeMap::new(),
         })
     }
 
@@ -170,6 +203,12 @@ impl AgentCore {
     /// Sequence number the next message will carry.
     pub fn next_seq(&self) -> u64 {
         self.next_seq
+    }
+
+    /// Continues numbering at `seq` or later (a restarted agent starts after the seqs it
+    /// reserved before, see `state.rs`); never moves the sequence back.
+    pub fn skip_to_seq(&mut self, seq: u64) {
+        self.next_seq = self.next_seq.max(seq);
     }
 
     fn advance_clock(&mut self, now_s: f64) -> Result<(), AgentError> {
@@ -232,6 +271,41 @@ impl AgentCore {
                 self.tombstones.remove(&id);
             }
         }
+    }
+
+    /// Takes the server's acknowledgement: `stored` is the highest `(epoch, seq)` of this
+    /// robot it has durably stored (`None`: nothing). Every landmark last sent in a later
+    /// message of this epoch (all of them, if the server holds nothing of this epoch) is marked
+    /// changed again, and retractions sent after it are queued again; see the
+    /// [module docs](self).
+    pub fn handle_ack(&mut self, stored: Option<proto::StoredSeq>) -> AckOutcome {
+        let acked_seq = match stored {
+            Some(s) if s.epoch > self.config.epoch => {
+                return AckOutcome::NewerEpochOnServer { server_epoch: s.epoch };
+            }
+            Some(s) if s.epoch == self.config.epoch => Some(s.seq),
+            _ => None,
+        };
+        let live: BTreeSet<LandmarkId> = self.estimator.landmark_ids().into_iter().collect();
+        let (mut landmarks, mut retractions) = (0, 0);
+        for (&id, &seq) in &self.last_sent_seq {
+            if acked_seq.is_some_and(|acked| seq <= acked) {
+                continue;
+            }
+            if live.contains(&id) {
+                if self.dirty_set.insert(id) {
+                    self.dirty_queue.push_back(id);
+                }
+                landmarks += 1;
+            } else {
+                // Sent (as live or retracted) and gone: `sent` makes the next message retract
+                // it in the changed share, and the tombstone is repeated again.
+                self.tombstones.remove(&id);
+                self.sent.insert(id);
+                retractions += 1;
+            }
+        }
+        AckOutcome::Resend { landmarks, retractions }
     }
 
     /// Retracted landmarks whose tombstones are still being repeated.
@@ -305,10 +379,16 @@ impl AgentCore {
             });
         }
 
-        let pose = self.estimator.pose();
-        let c = self.estimator.pose_covariance();
         let seq = self.next_seq;
         self.next_seq += 1;
+        for entry in &entries {
+            self.last_sent_seq.insert(entry.landmark, seq);
+        }
+        // Tombstones forgotten after their last resend are not tracked any more.
+        let (sent, tombstones) = (&self.sent, &self.tombstones);
+        self.last_sent_seq.retain(|id, _| sent.contains(id) || tombstones.contains_key(id));
+        let pose = self.estimator.pose();
+        let c = self.estimator.pose_covariance();
         proto::Envelope::new(
             self.config.robot_id.clone(),
             self.config.epoch,
@@ -540,5 +620,76 @@ mod tests {
         }
         assert!(live_again);
         assert_eq!(agent.tombstone_count(), 0);
+    }
+
+    /// The live landmark ids of a message.
+    fn live_ids(envelope: &proto::Envelope) -> BTreeSet<LandmarkId> {
+        let info = envelope.body.as_landmark_info().expect("a landmark message");
+        info.entries.iter().filter(|e| e.information != [0.0; 4]).map(|e| e.landmark).collect()
+    }
+
+    #[test]
+    fn an_ack_resends_what_was_sent_after_it_and_only_that() {
+        let mut agent = agent_with_landmarks(FilterKind::Ekf, 24);
+        let epoch = agent.config().epoch;
+        // 24 changed landmarks, 12 per message: two messages empty the changed queue.
+        let first = agent.build_message(1.0);
+        let second = agent.build_message(2.0);
+        assert_eq!((first.seq, second.seq), (0, 1));
+        let in_second: BTreeSet<LandmarkId> = live_ids(&second);
+        // The server stored seq 0 only: what the second message carried last goes again (not
+        // the landmarks the round-robin share of message 0 carried and nothing since).
+        let outcome = agent.handle_ack(Some(proto::StoredSeq { epoch, seq: 0 }));
+        assert_eq!(outcome, AckOutcome::Resend { landmarks: in_second.len(), retractions: 0 });
+        let changed_share = proto::MAX_LANDMARK_ENTRIES - agent.config().anti_entropy_entries;
+        let resent = agent.build_message(3.0);
+        let info = resent.body.as_landmark_info().unwrap();
+        let resent_changed: BTreeSet<LandmarkId> =
+            info.entries.iter().take(changed_share.min(in_second.len())).map(|e| e.landmark).collect();
+        assert!(
+            resent_changed.iter().all(|id| in_second.contains(id)),
+            "{resent_changed:?} vs {in_second:?}"
+        );
+
+        // Everything acknowledged: nothing to resend. A newer epoch on the server is reported.
+        assert_eq!(
+            agent.handle_ack(Some(proto::StoredSeq { epoch, seq: resent.seq })),
+            AckOutcome::Resend { landmarks: 0, retractions: 0 }
+        );
+        assert_eq!(
+            agent.handle_ack(Some(proto::StoredSeq { epoch: epoch + 1, seq: 0 })),
+            AckOutcome::NewerEpochOnServer { server_epoch: epoch + 1 }
+        );
+        // Nothing of this epoch stored (a server without our old messages): everything sent
+        // goes again.
+        assert_eq!(agent.handle_ack(None), AckOutcome::Resend { landmarks: 24, retractions: 0 });
+    }
+
+    #[test]
+    fn an_ack_before_a_retraction_sends_the_retraction_again() {
+        let map = std::sync::Arc::new(std::sync::Mutex::new(std::collections::BTreeMap::new()));
+        for id in 0..8 {
+            map.lock().unwrap().insert(id, Vector2::new(id as f64, 0.0));
+        }
+        let mut agent = AgentCore::new(AgentConfig::default(), Box::new(ScriptedMap(map.clone()))).unwrap();
+        let all = agent.build_message(0.0);
+        assert_eq!(live_ids(&all).len(), 8);
+        map.lock().unwrap().remove(&3);
+        let retracting = agent.build_message(1.0);
+        assert_eq!(retractions(&retracting), vec![3]);
+        // The retraction was lost: the server stored only the first message.
+        let outcome = agent.handle_ack(Some(proto::StoredSeq { epoch: 0, seq: all.seq }));
+        assert!(matches!(outcome, AckOutcome::Resend { retractions: 1, .. }), "{outcome:?}");
+        assert_eq!(retractions(&agent.build_message(2.0)), vec![3], "retracted again at once");
+        assert_eq!(agent.tombstone_count(), 1);
+    }
+
+    #[test]
+    fn skip_to_seq_never_goes_back() {
+        let mut agent = agent_with_landmarks(FilterKind::Ekf, 2);
+        agent.skip_to_seq(5_000);
+        assert_eq!(agent.build_message(1.0).seq, 5_000);
+        agent.skip_to_seq(10);
+        assert_eq!(agent.build_message(2.0).seq, 5_001);
     }
 }

@@ -244,6 +244,12 @@ impl GridCore {
         self.next_seq
     }
 
+    /// Continues numbering at `seq` or later (a restarted agent starts after the seqs it
+    /// reserved before, see `state.rs`); never moves the sequence back.
+    pub fn skip_to_seq(&mut self, seq: u64) {
+        self.next_seq = self.next_seq.max(seq);
+    }
+
     /// Tiles waiting in the changed queue.
     pub fn dirty_count(&self) -> usize {
         self.dirty_queue.len()

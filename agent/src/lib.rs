@@ -9,6 +9,7 @@
 //!   through the same cores, on a simulated scenario or a dataset, with plots.
 //! - [`progress`]: the progress bar of long offline runs (stderr, hidden for short runs).
 //! - [`shell`]: the thin tokio + zenoh shell that runs a core online.
+//! - [`state`]: the persisted `(robot id, epoch, seq)` of `run --state-dir`.
 
 pub mod core;
 pub mod datasets;
@@ -21,6 +22,7 @@ pub mod progress;
 pub mod report;
 pub mod shell;
 pub mod source;
+pub mod state;
 
 pub use crate::core::{AgentConfig, AgentCore, AgentError};
 pub use filters::FilterKind;

@@ -13,8 +13,19 @@
 //!   the session (however long opening takes), then publishes every queued message with
 //!   reliability `Reliable` (zenoh's default; its setter is behind zenoh's `unstable`
 //!   feature) and congestion control `Drop` (messages are state: the next one
-//!   supersedes a lost one, and anti-entropy repairs the rest). The SLAM loop never waits on
+//!   supersedes a lost one, and anti-entropy repairs the rest), landmarks at priority `Data`
+//!   and grid tiles at `DataLow`. [`transport_config`] sets the transport (message size
+//!   limit, lease, congestion timing) for agents and the server alike. The SLAM loop never waits on
 //!   the network: when the queue is full, the message is dropped and counted.
+//!   The link's task also asks the server's ack queryable
+//!   ([`robot_ack_key`](proto::keys::robot_ack_key)) what it has durably stored of this robot,
+//!   whenever the session connects to a router it was not connected to (the first connection,
+//!   a reconnection after a server restart); [`drive`] hands each answer to the core
+//!   ([`AgentCore::handle_ack`]), which marks the landmarks sent after it to be sent again.
+//!   (We do not use zenoh-ext's advanced publisher/subscriber for this: its subscriber drops
+//!   samples whose source sequence number restarts, and a restarted agent's does; our own
+//!   `(epoch, seq)` and the ack query cover recovery instead.) A malformed or foreign ack
+//!   reply is logged and ignored.
 //! - [`drive`]: the agent loop. It steps a [`RobotAgent`] (an [`AgentCore`] for landmark
 //!   filters or a [`GridCore`] for `grid-rbpf`, and its [`SimRobotSource`]) through the
 //!   scenario paced at `speed` simulated seconds per wall second, hands every due message to
@@ -22,8 +33,9 @@
 //!   round-robin share to cover every landmark or tile).
 
 use std::future::Future;
-use std::sync::Arc;
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -32,10 +44,11 @@ use fleetmap_sim::Scenario;
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
 
-use crate::core::{AgentConfig, AgentCore};
+use crate::core::{AckOutcome, AgentConfig, AgentCore};
 use crate::filters::{FilterKind, build_estimator, params_for_scenario};
 use crate::grid_core::{GridCore, GridCoreConfig};
 use crate::source::{SimRobotSource, grid_scan, load_scenario};
+use crate::state::AgentState;
 use fleetmap_slam::gridslam::GridSlamConfig;
 use rand::SeedableRng;
 
@@ -68,8 +81,13 @@ pub struct RunArgs {
     pub fleet: String,
     /// Agent incarnation (default: milliseconds since the Unix epoch, so a restart without
     /// state supersedes the previous run).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "state_dir")]
     pub epoch: Option<u64>,
+    /// Directory of this robot's persisted `(robot id, epoch, seq)` (created if missing): a
+    /// restarted agent continues its sequence numbers, and its epoch where its map allows it
+    /// (see `state.rs`). Without it every start is a new epoch.
+    #[arg(long, value_name = "DIR")]
+    pub state_dir: Option<PathBuf>,
     /// Exit once the scenario is done and the final map is flushed, instead of re-sending
     /// the final map every publish period until Ctrl-C.
     #[arg(long)]
@@ -87,9 +105,32 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
     }
     let scenario = load_scenario(&args.scenario)?;
     let seed = args.seed.unwrap_or(scenario.seed);
-    let epoch = args.epoch.unwrap_or_else(default_epoch);
-    let mut agent =
-        RobotAgent::with_particles(&scenario, seed, &args.robot_id, args.filter, epoch, args.particles)?;
+    let mut agent = match &args.state_dir {
+        None => {
+            let epoch = args.epoch.unwrap_or_else(default_epoch);
+            RobotAgent::with_particles(&scenario, seed, &args.robot_id, args.filter, epoch, args.particles)?
+        }
+        Some(dir) => {
+            let (state, start) = AgentState::open(
+                dir,
+                &args.robot_id,
+                RobotAgent::may_continue_epoch(&scenario, args.filter),
+                default_epoch(),
+            )?;
+            tracing::info!(path = %state.path().display(), ?start, "agent state loaded");
+            let mut agent = RobotAgent::with_particles(
+                &scenario,
+                seed,
+                &args.robot_id,
+                args.filter,
+                start.epoch,
+                args.particles,
+            )?;
+            agent.persist_state(state, start.first_seq);
+            agent
+        }
+    };
+    let epoch = agent.epoch();
     let config = client_config(&args.connect)?;
     tracing::info!(robot = %args.robot_id, connect = ?args.connect, epoch, "agent starting; connecting in the background");
     let link = Link::spawn(open_client(config), &args.fleet, &args.robot_id, Link::DEFAULT_CAPACITY);
@@ -123,7 +164,8 @@ pub fn default_epoch() -> u64 {
 }
 
 /// A zenoh client configuration connecting to `endpoints`: retries forever (so `open` waits
-/// for a router that is not up yet, and reconnects after it restarts), no scouting.
+/// for a router that is not up yet, and reconnects after it restarts), no scouting, and the
+/// fleet's [`transport_config`].
 pub fn client_config(endpoints: &[String]) -> anyhow::Result<zenoh::Config> {
     if endpoints.is_empty() {
         anyhow::bail!("no zenoh endpoint to connect to");
@@ -134,12 +176,62 @@ pub fn client_config(endpoints: &[String]) -> anyhow::Result<zenoh::Config> {
             "endpoints": endpoints,
             "timeout_ms": -1,
             "exit_on_failure": false,
+            // Reconnect quickly after a server restart (its fusion resumes from its store and
+            // the ack query tells the agent what to resend), but a fleet of robots retrying a
+            // down server costs at most one attempt per robot per second.
             "retry": { "period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2.0 },
         },
         "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
+        "transport": transport_config(),
     });
     zenoh::Config::from_json5(&config.to_string())
         .map_err(|e| anyhow::anyhow!("zenoh client config {config}: {e}"))
+}
+
+/// Largest zenoh message a fleetmap session reassembles \[bytes\]: eight times the largest
+/// envelope ([`proto::MAX_MESSAGE_BYTES`]), room for zenoh's own framing and key expressions.
+/// Every fleetmap payload is at most [`proto::MAX_MESSAGE_BYTES`] (an ack
+/// [`proto::MAX_ACK_BYTES`]), so anything larger is not ours and is dropped by the transport
+/// before it is buffered (zenoh's default allows 1 GiB per message).
+pub const MAX_ZENOH_MESSAGE_BYTES: usize = 8 * proto::MAX_MESSAGE_BYTES;
+
+/// Link lease \[ms\]: a link silent this long is closed (keep-alives are sent 4 times per
+/// lease). 5 s instead of zenoh's 10 s: a robot notices a dead server (and starts reconnecting)
+/// within 5 s, while a Wi-Fi roaming gap of a second or two does not tear the session down.
+pub const ZENOH_LEASE_MS: u64 = 5_000;
+
+/// The transport section of every fleetmap zenoh configuration (agents and the server's
+/// router): see the constants for why.
+pub fn transport_config() -> serde_json::Value {
+    serde_json::json!({
+        "unicast": {
+            // Opening or accepting a link that takes longer than this is retried; a fleet on a
+            // LAN or Wi-Fi completes the handshake in milliseconds.
+            "open_timeout": 5_000,
+            "accept_timeout": 5_000,
+            // QoS (per-message priority) on: landmark messages overtake grid tiles, ack queries
+            // overtake both (see `Link` and `query_ack`).
+            "qos": { "enabled": true },
+        },
+        "link": {
+            "tx": {
+                "lease": ZENOH_LEASE_MS,
+                "keep_alive": 4,
+                "queue": {
+                    "congestion_control": {
+                        // Our map messages are `CongestionControl::Drop`: state, superseded by
+                        // the next one, so under congestion wait at most 1 ms for a batch and
+                        // drop (the round-robin and the ack query repair the loss).
+                        "drop": { "wait_before_drop": 1_000, "max_wait_before_drop_fragments": 50_000 },
+                        // Ack queries and replies are `Block` (tiny and rare): a link that cannot
+                        // take one for 5 s is closed and reopened rather than left stuck.
+                        "block": { "wait_before_close": 5_000_000 },
+                    },
+                },
+            },
+            "rx": { "max_message_size": MAX_ZENOH_MESSAGE_BYTES },
+        },
+    })
 }
 
 /// Opens a zenoh session with `config`; with [`client_config`] this waits until a router
@@ -158,10 +250,12 @@ enum Mapper {
     Grid(Box<GridCore>),
 }
 
-/// One simulated robot: its agent core (landmark or grid) and its data source.
+/// One simulated robot: its agent core (landmark or grid), its data source and, with
+/// `--state-dir`, its persisted state.
 pub struct RobotAgent {
     mapper: Mapper,
     source: SimRobotSource,
+    state: Option<AgentState>,
 }
 
 impl RobotAgent {
@@ -206,7 +300,7 @@ impl RobotAgent {
             };
             let rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
             let core = GridCore::new(config, slam, params.initial_pose, robot_from_sensor, rng)?;
-            return Ok(Self { mapper: Mapper::Grid(Box::new(core)), source });
+            return Ok(Self { mapper: Mapper::Grid(Box::new(core)), source, state: None });
         }
         if let Some(particles) = particles {
             params.particles = particles;
@@ -219,17 +313,87 @@ impl RobotAgent {
             scope: if anonymous { proto::IdScope::Local } else { proto::IdScope::Global },
             ..AgentConfig::default()
         };
-        Ok(Self { mapper: Mapper::Landmarks(Box::new(AgentCore::new(config, estimator)?)), source })
+        Ok(Self {
+            mapper: Mapper::Landmarks(Box::new(AgentCore::new(config, estimator)?)),
+            source,
+            state: None,
+        })
     }
 
     /// Wraps an existing core and source.
     pub fn from_parts(core: AgentCore, source: SimRobotSource) -> Self {
-        Self { mapper: Mapper::Landmarks(Box::new(core)), source }
+        Self { mapper: Mapper::Landmarks(Box::new(core)), source, state: None }
     }
 
     /// Wraps an existing grid core and source.
     pub fn from_grid_parts(core: GridCore, source: SimRobotSource) -> Self {
-        Self { mapper: Mapper::Grid(Box::new(core)), source }
+        Self { mapper: Mapper::Grid(Box::new(core)), source, state: None }
+    }
+
+    /// Whether a restarted `filter` agent of `scenario` may continue its stored epoch: its
+    /// landmarks have fleet-wide ids (a known-id scenario) in the world frame, so the new
+    /// run's entries are about the same landmarks as the server's entries of the old run.
+    /// A grid robot's tile versions restart, and local ids mean other landmarks: those take a
+    /// new epoch.
+    pub fn may_continue_epoch(scenario: &Scenario, filter: FilterKind) -> bool {
+        !filter.is_grid() && !matches!(scenario.sensor.mode, fleetmap_sim::IdMode::Anonymous)
+    }
+
+    /// From now on, numbers messages from `first_seq` on and keeps `state`'s seq reservation
+    /// ahead of them (see [`crate::state`]).
+    pub fn persist_state(&mut self, state: AgentState, first_seq: u64) {
+        match &mut self.mapper {
+            Mapper::Landmarks(core) => core.skip_to_seq(first_seq),
+            Mapper::Grid(core) => core.skip_to_seq(first_seq),
+        }
+        self.state = Some(state);
+    }
+
+    /// The epoch it publishes as.
+    pub fn epoch(&self) -> u64 {
+        match &self.mapper {
+            Mapper::Landmarks(core) => core.config().epoch,
+            Mapper::Grid(core) => core.config().epoch,
+        }
+    }
+
+    /// Sequence number of its next message.
+    pub fn next_seq(&self) -> u64 {
+        match &self.mapper {
+            Mapper::Landmarks(core) => core.next_seq(),
+            Mapper::Grid(core) => core.next_seq(),
+        }
+    }
+
+    /// Writes a new seq reservation if the next message's seq is not covered yet.
+    fn reserve_next_seq(&mut self) -> anyhow::Result<()> {
+        let next = self.next_seq();
+        if let Some(state) = &mut self.state {
+            state.reserve(next)?;
+        }
+        Ok(())
+    }
+
+    /// Hands the server's acknowledgement to the core (see [`AgentCore::handle_ack`]). A grid
+    /// robot's tiles are repaired by its round-robin share alone.
+    pub fn handle_ack(&mut self, stored: Option<proto::StoredSeq>) {
+        let robot = self.robot_id().to_owned();
+        match &mut self.mapper {
+            Mapper::Landmarks(core) => match core.handle_ack(stored) {
+                AckOutcome::Resend { landmarks, retractions } => {
+                    tracing::info!(%robot, ?stored, landmarks, retractions, "server ack: resending what it lacks");
+                }
+                AckOutcome::NewerEpochOnServer { server_epoch } => tracing::warn!(
+                    %robot,
+                    epoch = core.config().epoch,
+                    server_epoch,
+                    "the server holds a newer epoch of this robot: it will ignore these messages"
+                ),
+            },
+            Mapper::Grid(_) => {
+                tracing::debug!(%robot, ?stored, "server ack (grid tiles resend by round-robin)")
+            }
+        }
     }
 
     /// The landmark agent core (`None` for a grid robot).
@@ -271,6 +435,7 @@ impl RobotAgent {
 
     /// Feeds one simulated step to the core; returns the message due, if any.
     fn step(&mut self, sample: &crate::source::RobotSample) -> anyhow::Result<Option<proto::Envelope>> {
+        self.reserve_next_seq()?;
         match &mut self.mapper {
             Mapper::Landmarks(core) => {
                 core.handle_control(sample.t_s, &sample.control, sample.dt_s)?;
@@ -293,11 +458,12 @@ impl RobotAgent {
     }
 
     /// A message now, regardless of the publish period (the final flush and the heartbeat).
-    fn build_message(&mut self, now_s: f64) -> proto::Envelope {
-        match &mut self.mapper {
+    fn build_message(&mut self, now_s: f64) -> anyhow::Result<proto::Envelope> {
+        self.reserve_next_seq()?;
+        Ok(match &mut self.mapper {
             Mapper::Landmarks(core) => core.build_message(now_s),
             Mapper::Grid(core) => core.build_message(now_s),
-        }
+        })
     }
 
     /// Messages after which the whole final map has been sent once more.
@@ -396,6 +562,9 @@ pub async fn drive(
             // yield until tokio's cooperative budget runs out, ~128 steps later).
             tokio::task::yield_now().await;
         }
+        if let Some(stored) = link.take_ack() {
+            agent.handle_ack(stored);
+        }
         if let Some(envelope) = agent.step(&sample)? {
             send(link, &envelope, &mut report)?;
         }
@@ -416,7 +585,7 @@ pub async fn drive(
     }
     if options.final_flush {
         for _ in 0..agent.flush_message_count() {
-            let envelope = agent.build_message(report.t_s);
+            let envelope = agent.build_message(report.t_s)?;
             send(link, &envelope, &mut report)?;
             // Let the publisher task drain the queue between messages.
             tokio::task::yield_now().await;
@@ -438,7 +607,10 @@ pub async fn heartbeat(agent: &mut RobotAgent, link: &Link) -> anyhow::Result<()
     loop {
         ticker.tick().await;
         t_s += period.as_secs_f64();
-        let envelope = agent.build_message(t_s);
+        if let Some(stored) = link.take_ack() {
+            agent.handle_ack(stored);
+        }
+        let envelope = agent.build_message(t_s)?;
         send(link, &envelope, &mut report)?;
     }
 }
@@ -473,12 +645,105 @@ pub struct LinkSummary {
     pub failed: u64,
 }
 
+/// The zenoh priority of a kind of message. Both kinds are state, sent with
+/// `CongestionControl::Drop`; landmark messages (≤ 1 KiB, the most information per byte) go
+/// ahead of grid tiles (≤ 2 KiB each, many per map) when a link is busy.
+fn publish_priority(kind: proto::keys::TopicKind) -> zenoh::qos::Priority {
+    match kind {
+        proto::keys::TopicKind::Grid => zenoh::qos::Priority::DataLow,
+        _ => zenoh::qos::Priority::Data,
+    }
+}
+
+/// The latest ack answer not yet taken by the agent loop: `Some(stored)` once one arrived.
+type AckSlot = Arc<Mutex<Option<Option<proto::StoredSeq>>>>;
+
 /// A bounded outbound queue drained by a zenoh publisher task. See the [module docs](self).
 pub struct Link {
     tx: mpsc::Sender<(proto::keys::TopicKind, Vec<u8>)>,
     task: JoinHandle<anyhow::Result<LinkSummary>>,
     connected: Arc<AtomicBool>,
     published: Arc<AtomicU64>,
+    ack: AckSlot,
+}
+
+/// How often the link checks which routers its session is connected to.
+const ROUTER_CHECK_PERIOD: Duration = Duration::from_millis(500);
+
+/// How often a router that did not answer the ack query is asked again.
+const ACK_RETRY_PERIOD: Duration = Duration::from_secs(2);
+
+/// How long an ack query waits for the server's reply.
+const ACK_QUERY_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Asks the server's ack queryable whenever the session is connected to a set of routers it
+/// has no answer from yet (the first connection, a reconnection to a restarted server), and
+/// puts each valid answer in `slot`. A router that does not answer (not up yet, or a server
+/// without a store) is asked again every [`ACK_RETRY_PERIOD`]. Runs until aborted.
+async fn watch_acks(session: zenoh::Session, key: String, robot_id: String, slot: AckSlot) {
+    let mut answered: Vec<zenoh::session::ZenohId> = Vec::new();
+    let mut unanswered: Option<(Vec<zenoh::session::ZenohId>, Instant)> = None;
+    let mut ticker = tokio::time::interval(ROUTER_CHECK_PERIOD);
+    loop {
+        ticker.tick().await;
+        let info = session.info();
+        let mut routers: Vec<zenoh::session::ZenohId> = info.routers_zid().await.collect();
+        routers.sort_unstable();
+        let retry_later =
+            unanswered.as_ref().is_some_and(|(r, at)| *r == routers && at.elapsed() < ACK_RETRY_PERIOD);
+        if routers.is_empty() || routers == answered || retry_later {
+            continue;
+        }
+        match query_ack(&session, &key, &robot_id).await {
+            Ok(Some(stored)) => {
+                *slot.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = Some(stored);
+                answered = routers;
+                unanswered = None;
+            }
+            Ok(None) => {
+                if unanswered.as_ref().is_none_or(|(r, _)| *r != routers) {
+                    tracing::info!(%key, "no ack queryable answered yet (a server without a store?)");
+                }
+                unanswered = Some((routers, Instant::now()));
+            }
+            Err(reason) => {
+                tracing::warn!(%key, "ignoring the ack reply: {reason}");
+                unanswered = Some((routers, Instant::now()));
+            }
+        }
+    }
+}
+
+/// One ack query: `Ok(Some(stored))` for a valid answer about `robot_id`, `Ok(None)` if
+/// nothing answered, `Err` for a malformed, foreign or error reply.
+async fn query_ack(
+    session: &zenoh::Session,
+    key: &str,
+    robot_id: &str,
+) -> Result<Option<Option<proto::StoredSeq>>, String> {
+    // Block, not Drop: a lost query would wait for the next reconnection; the reply travels
+    // with the query's QoS.
+    let replies = session
+        .get(key)
+        .timeout(ACK_QUERY_TIMEOUT)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .priority(zenoh::qos::Priority::InteractiveHigh)
+        .await
+        .map_err(|e| format!("query failed: {e}"))?;
+    let Ok(reply) = replies.recv_async().await else { return Ok(None) };
+    let sample = reply.into_result().map_err(|e| {
+        format!("the server refused the query: {}", String::from_utf8_lossy(&e.payload().to_bytes()))
+    })?;
+    parse_ack(&sample.payload().to_bytes(), robot_id).map(Some)
+}
+
+/// Decodes an ack reply and checks that it is about `robot_id`.
+pub fn parse_ack(bytes: &[u8], robot_id: &str) -> Result<Option<proto::StoredSeq>, String> {
+    let ack = proto::decode_ack(bytes).map_err(|e| format!("malformed ack: {e}"))?;
+    if ack.robot_id != robot_id {
+        return Err(format!("the ack is about robot {:?}, not {robot_id:?}", ack.robot_id));
+    }
+    Ok(ack.stored)
 }
 
 impl Link {
@@ -499,14 +764,19 @@ impl Link {
             .collect();
         let connected = Arc::new(AtomicBool::new(false));
         let published = Arc::new(AtomicU64::new(0));
-        let (connected2, published2) = (connected.clone(), published.clone());
+        let ack: AckSlot = Arc::default();
+        let (connected2, published2, ack2) = (connected.clone(), published.clone(), ack.clone());
+        let ack_key = proto::keys::robot_ack_key(fleet, robot_id);
+        let robot_id = robot_id.to_owned();
         let task = tokio::spawn(async move {
             let session = session.await?;
+            let ack_watch = tokio::spawn(watch_acks(session.clone(), ack_key, robot_id, ack2));
             let mut publishers = Vec::with_capacity(keys.len());
             for (kind, key) in &keys {
                 let publisher = session
                     .declare_publisher(key.clone())
                     .congestion_control(zenoh::qos::CongestionControl::Drop)
+                    .priority(publish_priority(*kind))
                     .await
                     .map_err(|e| anyhow::anyhow!("declaring the publisher on {key}: {e}"))?;
                 publishers.push((*kind, key.clone(), publisher));
@@ -534,13 +804,19 @@ impl Link {
             }
             // Queue closed and drained: give the transport a moment to flush, then close.
             tokio::time::sleep(Duration::from_millis(100)).await;
+            ack_watch.abort();
             drop(publishers);
             if let Err(e) = session.close().await {
                 tracing::warn!("closing the zenoh session: {e}");
             }
             Ok(summary)
         });
-        Self { tx, task, connected, published }
+        Self { tx, task, connected, published, ack }
+    }
+
+    /// The server's latest ack answer since the last call (`Some(stored)`), if one arrived.
+    pub fn take_ack(&self) -> Option<Option<proto::StoredSeq>> {
+        self.ack.lock().unwrap_or_else(std::sync::PoisonError::into_inner).take()
     }
 
     /// Queues one encoded landmark message; `false` (message dropped) if the queue is full.
@@ -593,6 +869,23 @@ mod tests {
         let json = format!("{config}");
         assert!(json.contains("client"), "{json}");
         assert!(client_config(&[]).is_err());
+        let get = |key: &str| config.get_json(key).unwrap();
+        assert_eq!(get("transport/link/rx/max_message_size"), MAX_ZENOH_MESSAGE_BYTES.to_string());
+        assert_eq!(get("transport/link/tx/lease"), ZENOH_LEASE_MS.to_string());
+        assert_eq!(get("transport/link/tx/queue/congestion_control/drop/wait_before_drop"), "1000");
+        assert!(MAX_ZENOH_MESSAGE_BYTES >= 2 * proto::MAX_MESSAGE_BYTES);
+    }
+
+    #[test]
+    fn malformed_and_foreign_ack_replies_are_rejected() {
+        let stored = Some(proto::StoredSeq { epoch: 4, seq: 9 });
+        let good = proto::encode_ack(&proto::Ack::new("r1".into(), stored)).unwrap();
+        assert_eq!(parse_ack(&good, "r1"), Ok(stored));
+        let error = parse_ack(&good, "r2").unwrap_err();
+        assert!(error.contains("\"r1\""), "{error}");
+        assert!(parse_ack(&good[..good.len() - 1], "r1").unwrap_err().contains("malformed"));
+        assert!(parse_ack(b"", "r1").is_err());
+        assert!(parse_ack(&[0xff; 200], "r1").is_err());
     }
 
     #[test]
@@ -607,7 +900,7 @@ mod tests {
         assert!(count > 5);
         let mut seen = std::collections::BTreeSet::new();
         for _ in 0..agent.flush_message_count() {
-            let envelope = agent.build_message(30.0);
+            let envelope = agent.build_message(30.0).unwrap();
             let info = envelope.body.as_landmark_info().expect("a landmark message");
             seen.extend(info.entries.iter().map(|e| e.landmark));
         }
@@ -633,7 +926,7 @@ mod tests {
         assert!(tiles > 4, "{tiles} tiles");
         let mut seen = std::collections::BTreeSet::new();
         for _ in 0..agent.flush_message_count() {
-            let envelope = agent.build_message(10.0);
+            let envelope = agent.build_message(10.0).unwrap();
             assert!(proto::encode(&envelope).unwrap().len() <= proto::MAX_MESSAGE_BYTES);
             let grid = envelope.body.as_grid_tiles().expect("a grid message");
             seen.extend(grid.tiles.iter().map(|t| (t.tile_x, t.tile_y)));
