@@ -77,6 +77,9 @@ use crate::alignment::{
     WorldLandmark, fuse_world,
 };
 use crate::delta::ChangeLog;
+use crate::durable::{
+    DurableBatch, LandmarkRecord, PendingChanges, RobotRecord, RobotSnapshot, StoredState, TileRecord,
+};
 use crate::grid::{GridStore, TileOutcome};
 use crate::map::{
     AlignmentView, LandmarkView, LayerView, MapVersion, MapView, RobotAlignmentView, RobotStatus, RobotView,
@@ -437,6 +440,8 @@ pub struct ServerCore {
     alignment_pending: bool,
     /// Per-entity change versions for `GET /api/v1/map?since=`.
     change_log: ChangeLog,
+    /// Entities changed since the shell last committed them to its store.
+    pending: PendingChanges,
 }
 
 impl ServerCore {
@@ -456,6 +461,7 @@ impl ServerCore {
             landmark_sets: Vec::new(),
             alignment_pending: false,
             change_log: ChangeLog::default(),
+            pending: PendingChanges::default(),
             config,
         }
     }
@@ -587,7 +593,13 @@ impl ServerCore {
                 let reason = RejectReason::TooManyRobots { max: self.config.max_robots };
                 return Err(self.reject(now_s, key_robot_id, reason));
             }
-            None => self.add_robot(now_s, key_robot_id, envelope),
+            None => self.add_robot(
+                now_s,
+                key_robot_id,
+                envelope.epoch,
+                *body_pose(&envelope.body),
+                envelope.stamp_s,
+            ),
         };
         self.stats.received += 1;
         self.stats.accepted += 1;
@@ -623,7 +635,7 @@ impl ServerCore {
         Some(self.grid.robot_tile_count(robot) + new)
     }
 
-    fn add_robot(&mut self, now_s: f64, id: &str, envelope: &Envelope) -> u32 {
+    fn add_robot(&mut self, now_s: f64, id: &str, epoch: u64, pose: PoseEstimate, stamp_s: f64) -> u32 {
         let index = u32::try_from(self.robots.len()).expect("max_robots fits in u32");
         let anchor = match &self.config.anchor_robot {
             Some(anchor) => anchor == id,
@@ -636,10 +648,10 @@ impl ServerCore {
         }
         self.robots.push(RobotState {
             id: id.to_owned(),
-            epoch: envelope.epoch,
+            epoch,
             newest: None,
-            pose: *body_pose(&envelope.body),
-            stamp_s: envelope.stamp_s,
+            pose,
+            stamp_s,
             landmarks_total: 0,
             landmarks_stamp: None,
             tiles_total: 0,
@@ -707,6 +719,7 @@ impl ServerCore {
         }
         let new_epoch = envelope.epoch > current_epoch;
         if new_epoch {
+            self.pending.reset(robot);
             self.discard_robot_entries(robot);
             self.aligner.reset_robot(robot, now_s);
             self.grid.discard_robot(robot);
@@ -732,6 +745,7 @@ impl ServerCore {
             state.trajectory.record(envelope.stamp_s, state.pose.pose);
         }
         if changed_entries > 0 || pose || new_epoch {
+            self.pending.robot(robot);
             Outcome::Applied { entries: changed_entries, pose, new_epoch }
         } else {
             Outcome::Stale
@@ -748,6 +762,9 @@ impl ServerCore {
                 IdScope::Global => self.apply_global(entry.landmark, contribution),
                 IdScope::Local => self.apply_local(entry.landmark, contribution),
             };
+            if changed {
+                self.pending.robot(robot).landmarks.insert((entry.scope, entry.landmark));
+            }
             changed_entries += usize::from(changed);
         }
         let state = &mut self.robots[robot as usize];
@@ -766,6 +783,9 @@ impl ServerCore {
         grid: &GridTiles,
         cells: Vec<TileCells>,
     ) -> usize {
+        if self.grid.resolution_mm().is_none() {
+            self.pending.grid_resolution = true;
+        }
         self.grid.fix_resolution(grid.resolution_mm);
         let state = &mut self.robots[robot as usize];
         if state.tiles_stamp.is_none_or(|s| stamp > s) {
@@ -775,7 +795,10 @@ impl ServerCore {
         for (tile, cells) in grid.tiles.iter().zip(cells) {
             let (key, id) = ((tile.tile_x, tile.tile_y), &self.robots[robot as usize].id);
             match self.grid.apply_tile(robot, id, key, (tile.version, stamp.1), cells) {
-                TileOutcome::Applied => applied += 1,
+                TileOutcome::Applied => {
+                    self.pending.robot(robot).tiles.insert(key);
+                    applied += 1;
+                }
                 TileOutcome::Stale => {
                     self.stats.stale_tiles += 1;
                     self.robots[robot as usize].stale_tiles += 1;
@@ -1189,6 +1212,214 @@ impl ServerCore {
             self.robots.iter_mut().map(|s| (s.id.clone(), s.trajectory.snapshot())).collect();
         version.changes = self.change_log.record(&version);
         version
+    }
+}
+
+/// Why [`ServerCore::restore`] refused a stored state.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum RestoreError {
+    /// The core already holds state: restore only into a new core.
+    #[error("the core already holds {robots} robots: restore only into a new core")]
+    NotEmpty {
+        /// Robots it holds.
+        robots: usize,
+    },
+    /// A stored robot id is not a valid robot id.
+    #[error("stored robot id {0:?} is not a valid robot id")]
+    InvalidRobotId(String),
+    /// Two stored robots have the same id.
+    #[error("robot {0:?} is stored twice")]
+    DuplicateRobot(String),
+    /// The stored grid resolution differs from the configured one.
+    #[error("the store's grid resolution is {stored_mm} mm, the configuration says {configured_mm} mm")]
+    GridResolution {
+        /// The store's.
+        stored_mm: u16,
+        /// [`CoreConfig::grid_resolution_mm`].
+        configured_mm: u16,
+    },
+    /// A stored robot has tiles but the store has no grid resolution.
+    #[error("robot {0:?} has stored tiles but the store has no grid resolution")]
+    TilesWithoutResolution(String),
+}
+
+/// Durability: what changed since the last commit, and rebuilding from a store (see
+/// [`crate::durable`]).
+impl ServerCore {
+    /// Whether the accepted state changed since the last [`Self::durable_committed`].
+    pub fn has_pending_durable(&self) -> bool {
+        !self.pending.is_empty()
+    }
+
+    /// The records of everything that changed in the accepted state since the last
+    /// [`Self::durable_committed`], each entity with its current state: the shell writes them
+    /// in one transaction, then calls [`Self::durable_committed`]. Until then the same
+    /// changes (and any newer) are returned again, so a failed commit loses nothing.
+    pub fn pending_durable(&self) -> DurableBatch {
+        let mut batch = DurableBatch {
+            grid_resolution_mm: if self.pending.grid_resolution { self.grid.resolution_mm() } else { None },
+            ..DurableBatch::default()
+        };
+        for (&robot, pending) in &self.pending.robots {
+            let state = &self.robots[robot as usize];
+            if pending.reset {
+                batch.reset_robots.push(state.id.clone());
+            }
+            let mut landmarks = Vec::with_capacity(pending.landmarks.len());
+            for &(scope, landmark) in &pending.landmarks {
+                let contribution = match scope {
+                    IdScope::Global => self
+                        .global
+                        .get(&landmark)
+                        .and_then(|slot| slot.contributions.iter().find(|c| c.robot == robot)),
+                    IdScope::Local => state.local.get(&landmark).map(|slot| &slot.contribution),
+                };
+                if let Some(c) = contribution {
+                    landmarks.push(LandmarkRecord {
+                        scope,
+                        landmark,
+                        stamp: c.stamp,
+                        information: c.information,
+                        information_vector: c.information_vector,
+                    });
+                }
+            }
+            let tiles = pending
+                .tiles
+                .iter()
+                .filter_map(|&tile| {
+                    let ((version, seq), cells) = self.grid.robot_tile(robot, tile)?;
+                    Some(TileRecord { tile, version, seq, cells: Box::new(*cells) })
+                })
+                .collect();
+            batch.robots.push(RobotSnapshot { robot: self.robot_record(robot), landmarks, tiles });
+        }
+        batch
+    }
+
+    /// The shell committed the last [`Self::pending_durable`] batch: forget those changes.
+    pub fn durable_committed(&mut self) {
+        self.pending = PendingChanges::default();
+    }
+
+    fn robot_record(&self, robot: u32) -> RobotRecord {
+        let state = &self.robots[robot as usize];
+        RobotRecord {
+            robot_id: state.id.clone(),
+            order: robot,
+            epoch: state.epoch,
+            newest: state.newest,
+            pose: state.pose,
+            stamp_s: state.stamp_s,
+            landmarks_total: (state.landmarks_total, state.landmarks_stamp),
+            tiles_total: (state.tiles_total, state.tiles_stamp),
+        }
+    }
+
+    /// Everything the core's accepted state holds, as records: what a store holds after every
+    /// batch was committed.
+    pub fn stored_state(&self) -> StoredState {
+        let robots = (0..self.robots.len() as u32)
+            .map(|robot| {
+                let state = &self.robots[robot as usize];
+                let landmark = |scope, landmark, c: &Contribution| LandmarkRecord {
+                    scope,
+                    landmark,
+                    stamp: c.stamp,
+                    information: c.information,
+                    information_vector: c.information_vector,
+                };
+                let mut landmarks: Vec<LandmarkRecord> = state
+                    .global
+                    .iter()
+                    .filter_map(|&id| {
+                        let c = self.global.get(&id)?.contributions.iter().find(|c| c.robot == robot)?;
+                        Some(landmark(IdScope::Global, id, c))
+                    })
+                    .collect();
+                landmarks.sort_unstable_by_key(|l| l.landmark);
+                landmarks.extend(
+                    state.local.iter().map(|(&id, slot)| landmark(IdScope::Local, id, &slot.contribution)),
+                );
+                let tiles = self
+                    .grid
+                    .robot_tiles(robot)
+                    .map(|(tile, (version, seq), cells)| TileRecord {
+                        tile,
+                        version,
+                        seq,
+                        cells: Box::new(*cells),
+                    })
+                    .collect();
+                RobotSnapshot { robot: self.robot_record(robot), landmarks, tiles }
+            })
+            .collect();
+        StoredState { grid_resolution_mm: self.grid.resolution_mm(), robots }
+    }
+
+    /// Rebuilds a new core's accepted state from a store's: the robots (in their stored order),
+    /// their entries and tiles, the grid resolution. The fused map of the next version is then
+    /// the one the stored state gives (bit for bit the map of the core that wrote it, since
+    /// fusion is a function of the stored entries); counters start at zero. Nothing restored
+    /// is pending for the store.
+    pub fn restore(&mut self, now_s: f64, stored: StoredState) -> Result<(), RestoreError> {
+        if !self.robots.is_empty() {
+            return Err(RestoreError::NotEmpty { robots: self.robots.len() });
+        }
+        let mut robots = stored.robots;
+        robots.sort_by_key(|r| r.robot.order);
+        let mut seen = std::collections::HashSet::new();
+        for snapshot in &robots {
+            let id = &snapshot.robot.robot_id;
+            if !proto::keys::valid_robot_id(id) {
+                return Err(RestoreError::InvalidRobotId(id.clone()));
+            }
+            if !seen.insert(id.as_str()) {
+                return Err(RestoreError::DuplicateRobot(id.clone()));
+            }
+            if !snapshot.tiles.is_empty() && stored.grid_resolution_mm.is_none() {
+                return Err(RestoreError::TilesWithoutResolution(id.clone()));
+            }
+        }
+        if let Some(stored_mm) = stored.grid_resolution_mm {
+            match self.grid.resolution_mm() {
+                Some(configured_mm) if configured_mm != stored_mm => {
+                    return Err(RestoreError::GridResolution { stored_mm, configured_mm });
+                }
+                _ => self.grid.fix_resolution(stored_mm),
+            }
+        }
+        for RobotSnapshot { robot: record, landmarks, tiles } in robots {
+            let robot = self.add_robot(now_s, &record.robot_id, record.epoch, record.pose, record.stamp_s);
+            let state = &mut self.robots[robot as usize];
+            state.newest = record.newest;
+            (state.landmarks_total, state.landmarks_stamp) = record.landmarks_total;
+            (state.tiles_total, state.tiles_stamp) = record.tiles_total;
+            if record.newest.is_some() {
+                state.trajectory.record(record.stamp_s, record.pose.pose);
+            }
+            for l in landmarks {
+                let entry = LandmarkEntry {
+                    landmark: l.landmark,
+                    scope: l.scope,
+                    information: l.information,
+                    information_vector: l.information_vector,
+                };
+                let contribution = Contribution::from_entry(robot, l.stamp, &entry);
+                match l.scope {
+                    IdScope::Global => self.apply_global(l.landmark, contribution),
+                    IdScope::Local => self.apply_local(l.landmark, contribution),
+                };
+            }
+            for t in tiles {
+                let id = &self.robots[robot as usize].id;
+                self.grid.apply_tile(robot, id, t.tile, (t.version, t.seq), *t.cells);
+            }
+        }
+        self.pending = PendingChanges::default();
+        self.changed = true;
+        Ok(())
     }
 }
 

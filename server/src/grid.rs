@@ -198,6 +198,19 @@ impl GridStore {
         self.robot(robot).is_some_and(|r| r.tiles.contains_key(&key))
     }
 
+    /// Robot `robot`'s copy of tile `key`: its `(version, seq)` and cells.
+    pub fn robot_tile(&self, robot: u32, key: TileKey) -> Option<((u32, u64), &TileCells)> {
+        let tile = self.robot(robot)?.tiles.get(&key)?;
+        Some(((tile.version, tile.seq), &tile.cells))
+    }
+
+    /// Every tile of robot `robot`: coordinates, `(version, seq)` and cells, by coordinates.
+    pub fn robot_tiles(&self, robot: u32) -> impl Iterator<Item = (TileKey, (u32, u64), &TileCells)> {
+        self.robot(robot)
+            .into_iter()
+            .flat_map(|r| r.tiles.iter().map(|(&key, t)| (key, (t.version, t.seq), &*t.cells)))
+    }
+
     fn robot(&self, robot: u32) -> Option<&RobotGrid> {
         self.robots.get(robot as usize).and_then(Option::as_ref)
     }

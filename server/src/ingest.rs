@@ -7,6 +7,13 @@
 //! the channel in batches, applies every sample, and publishes a new [`MapVersion`](crate::map::MapVersion) at most
 //! every [`IngestConfig::publish_interval`] (and as soon as that interval has passed after a
 //! change), swapping it into the [`MapStore`] the HTTP handlers read.
+//!
+//! With a [`Store`], every publication first persists what changed in the accepted state
+//! ([`ServerCore::pending_durable`]) in one store transaction, on tokio's blocking pool, and
+//! only after that commit returns advances the robots' watermarks in the [`AckTable`] and
+//! publishes the version: what the ack queryable acknowledges, and what HTTP shows, is on disk.
+//! A failed commit is logged and retried with the next publication (the core keeps the
+//! changes until a commit succeeds).
 
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -17,8 +24,10 @@ use tokio::task::JoinHandle;
 use tokio::time::Instant;
 use zenoh::sample::Sample;
 
+use crate::acks::AckTable;
 use crate::core::ServerCore;
 use crate::http::{AppState, IngestCounters};
+use crate::store::Store;
 
 /// Tuning of the receive path.
 #[derive(Debug, Clone, PartialEq)]
@@ -61,13 +70,15 @@ pub struct Ingest {
 
 impl Ingest {
     /// Subscribes to `key_expr` on `session` and spawns the fusion task around `core`,
-    /// publishing versions into `state.map`.
+    /// publishing versions into `state.map`; with a `durability` store and ack table, every
+    /// version is committed to the store first (see the [module docs](self)).
     pub async fn start(
         session: &zenoh::Session,
         key_expr: &str,
         core: ServerCore,
         state: &AppState,
         config: &IngestConfig,
+        durability: Option<(Store, Arc<AckTable>)>,
     ) -> Result<Self, IngestError> {
         let (tx, rx) = mpsc::channel::<(Instant, Sample)>(config.queue_capacity.max(1));
         let counters = state.ingest.clone();
@@ -82,7 +93,8 @@ impl Ingest {
             })
             .await
             .map_err(|e| IngestError::Subscribe { key: key_expr.to_owned(), message: e.to_string() })?;
-        let task = tokio::spawn(fusion_loop(rx, core, state.clone(), counters, config.clone()));
+        let fusion = Fusion { core, state: state.clone(), counters, durability, commit_failures: 0 };
+        let task = tokio::spawn(fusion_loop(rx, fusion, config.clone()));
         Ok(Self { subscriber, task })
     }
 
@@ -96,12 +108,20 @@ impl Ingest {
     }
 }
 
+/// What the fusion task owns: the core, where it publishes, and the store.
+struct Fusion {
+    core: ServerCore,
+    state: AppState,
+    counters: Arc<IngestCounters>,
+    durability: Option<(Store, Arc<AckTable>)>,
+    /// Consecutive failed commits (logged on the first and then every 100th).
+    commit_failures: u64,
+}
+
 /// Owns the core: applies samples in batches, publishes versions.
 async fn fusion_loop(
     mut rx: mpsc::Receiver<(Instant, Sample)>,
-    mut core: ServerCore,
-    state: AppState,
-    counters: Arc<IngestCounters>,
+    mut fusion: Fusion,
     config: IngestConfig,
 ) -> ServerCore {
     let mut batch = Vec::with_capacity(config.batch);
@@ -112,12 +132,12 @@ async fn fusion_loop(
     let mut drops_reported = 0u64;
     let mut last_drop_warning: Option<Instant> = None;
     loop {
-        let received = if core.has_changes() {
+        let received = if fusion.core.has_changes() || fusion.core.has_pending_durable() {
             let deadline = last_publish + config.publish_interval;
             match tokio::time::timeout_at(deadline, rx.recv_many(&mut batch, config.batch)).await {
                 Ok(n) => n,
                 Err(_elapsed) => {
-                    publish(&mut core, &state, &counters, &mut unpublished);
+                    fusion.publish(&mut unpublished).await;
                     last_publish = Instant::now();
                     continue;
                 }
@@ -128,12 +148,13 @@ async fn fusion_loop(
         if received == 0 {
             break; // the subscriber (the only sender) is gone
         }
-        let now_s = state.clock.now_s();
+        let now_s = fusion.state.clock.now_s();
         let handled = batch.len() as u64;
         for (received_at, sample) in batch.drain(..) {
             unpublished.push(received_at);
             let payload = sample.payload().to_bytes();
-            if let Err(rejection) = core.handle_keyed_message(now_s, sample.key_expr().as_str(), &payload)
+            if let Err(rejection) =
+                fusion.core.handle_keyed_message(now_s, sample.key_expr().as_str(), &payload)
                 && rejection.log
             {
                 tracing::warn!(
@@ -144,15 +165,15 @@ async fn fusion_loop(
                 );
             }
         }
-        counters.handled.fetch_add(handled, Ordering::Relaxed);
-        if !core.has_changes() {
+        fusion.counters.handled.fetch_add(handled, Ordering::Relaxed);
+        if !fusion.core.has_changes() && !fusion.core.has_pending_durable() {
             // Nothing to publish: the current version already reflects these samples.
-            observe_latencies(&state, &mut unpublished);
+            observe_latencies(&fusion.state, &mut unpublished);
         }
         if last_publish.elapsed() >= config.publish_interval {
-            publish(&mut core, &state, &counters, &mut unpublished);
+            fusion.publish(&mut unpublished).await;
             last_publish = Instant::now();
-            let dropped = counters.dropped.load(Ordering::Relaxed);
+            let dropped = fusion.counters.dropped.load(Ordering::Relaxed);
             if dropped > drops_reported
                 && last_drop_warning.is_none_or(|t| t.elapsed() >= Duration::from_secs(10))
             {
@@ -166,25 +187,72 @@ async fn fusion_loop(
             }
         }
     }
-    publish(&mut core, &state, &counters, &mut unpublished);
-    core
+    fusion.publish(&mut unpublished).await;
+    fusion.core
 }
 
-/// Publishes a version if anything changed; the samples in `unpublished` are then in the
-/// published map (or changed nothing), and their latencies are observed.
-fn publish(
-    core: &mut ServerCore,
-    state: &AppState,
-    counters: &IngestCounters,
-    unpublished: &mut Vec<Instant>,
-) {
-    if let Some(version) = core.snapshot(state.clock.now_s()) {
-        let number = version.version;
-        state.map.store(Arc::new(version));
-        state.events.published(number);
-        counters.published.fetch_add(1, Ordering::Relaxed);
+impl Fusion {
+    /// Persists what changed, then publishes a version if anything changed; the samples in
+    /// `unpublished` are then in the published map (or changed nothing), and their latencies
+    /// are observed.
+    async fn publish(&mut self, unpublished: &mut Vec<Instant>) {
+        self.persist().await;
+        if let Some(version) = self.core.snapshot(self.state.clock.now_s()) {
+            let number = version.version;
+            self.state.map.store(Arc::new(version));
+            self.state.events.published(number);
+            self.counters.published.fetch_add(1, Ordering::Relaxed);
+        }
+        observe_latencies(&self.state, unpublished);
     }
-    observe_latencies(state, unpublished);
+
+    /// Commits the core's pending changes to the store (on the blocking pool: the commit
+    /// fsyncs), then advances the acknowledged watermarks. Without a store, forgets them.
+    async fn persist(&mut self) {
+        if !self.core.has_pending_durable() {
+            return;
+        }
+        let Some((store, acks)) = self.durability.take() else {
+            self.core.durable_committed();
+            return;
+        };
+        let batch = self.core.pending_durable();
+        let joined = tokio::task::spawn_blocking(move || {
+            let mut store = store;
+            let result = store.commit(&batch);
+            (store, batch, result)
+        })
+        .await;
+        let (store, batch, result) = match joined {
+            Ok(done) => done,
+            Err(e) => {
+                tracing::error!("the store's commit task failed ({e}): continuing without durability");
+                return;
+            }
+        };
+        match result {
+            Ok(()) => {
+                self.core.durable_committed();
+                for (robot_id, stored) in batch.stored_seqs() {
+                    acks.advance(robot_id, stored);
+                }
+                if self.commit_failures > 0 {
+                    tracing::info!(path = %store.path().display(), "store commits succeed again");
+                }
+                self.commit_failures = 0;
+            }
+            Err(e) => {
+                if self.commit_failures.is_multiple_of(100) {
+                    tracing::error!(
+                        failures = self.commit_failures + 1,
+                        "{e}; retrying with the next version"
+                    );
+                }
+                self.commit_failures += 1;
+            }
+        }
+        self.durability = Some((store, acks));
+    }
 }
 
 fn observe_latencies(state: &AppState, unpublished: &mut Vec<Instant>) {

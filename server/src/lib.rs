@@ -8,6 +8,9 @@
 //!   PCM) and the world-frame fusion of matched landmarks, sans-IO.
 //! - [`grid`]: the fused occupancy grid (per-robot tiles, merged sum), sans-IO.
 //! - [`grid_render`]: grid images (PNG, ROS `map_server` PGM + YAML) and metadata, sans-IO.
+//! - [`durable`]: the records of the accepted state that the store persists, sans-IO.
+//! - [`store`]: the durable store (a redb file): writes record batches, loads them at start.
+//! - [`acks`]: the ack queryable: what the store holds of each robot's messages.
 //! - [`delta`]: per-entity change versions and `map?since=` deltas, sans-IO.
 //! - [`export`]: landmarks in a box, GeoJSON and g2o exports of a version, sans-IO.
 //! - [`metrics`]: `GET /metrics`, Prometheus text (per-robot counters, latency histograms).
@@ -26,12 +29,14 @@
 //!   against ground truth (`fleetmap-server eval`).
 //! - [`bench`](mod@bench): the end-to-end ingest benchmark (`fleetmap-server bench-ingest`).
 
+pub mod acks;
 pub mod alignment;
 pub mod assets;
 pub mod bench;
 pub mod core;
 pub mod delta;
 pub mod demo;
+pub mod durable;
 pub mod eval;
 pub mod events;
 pub mod export;
@@ -47,6 +52,7 @@ pub mod query;
 pub mod ros2;
 pub mod ros2_publish;
 pub mod server;
+pub mod store;
 pub mod trajectory;
 
 pub use crate::core::{CoreConfig, Outcome, RejectReason, Rejection, ServerCore};

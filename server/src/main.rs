@@ -47,7 +47,15 @@ struct RunArgs {
     /// domain id (the `[ros2]` section of `--config` sets the rest).
     #[arg(long, value_name = "DOMAIN_ID")]
     ros2_domain: Option<u32>,
+    /// The durable store: a redb file, created if missing, from which a restarted server
+    /// rebuilds its map; `none` keeps everything in memory (and acknowledges nothing).
+    /// Default: the config file's `store`, else `fleetmap-server.redb` in the working directory.
+    #[arg(long, value_name = "PATH|none")]
+    store: Option<String>,
 }
+
+/// The store `run` uses when neither `--store` nor the config file names one.
+const DEFAULT_STORE: &str = "fleetmap-server.redb";
 
 impl RunArgs {
     fn server_config(&self) -> anyhow::Result<ServerConfig> {
@@ -72,9 +80,19 @@ impl RunArgs {
             config.ros2.enabled = true;
             config.ros2.domain_id = domain_id;
         }
+        config.store = match (&self.store, config.store.take()) {
+            (Some(flag), _) => store_path(flag),
+            (None, Some(path)) => path.to_str().map_or(Some(path.clone()), store_path),
+            (None, None) => Some(PathBuf::from(DEFAULT_STORE)),
+        };
         config.validate()?;
         Ok(config)
     }
+}
+
+/// `none` means no store; anything else is the store's path.
+fn store_path(setting: &str) -> Option<PathBuf> {
+    (setting != "none").then(|| PathBuf::from(setting))
 }
 
 fn main() -> anyhow::Result<()> {

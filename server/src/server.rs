@@ -4,8 +4,14 @@
 //! separate `zenohd`) listening on [`ServerConfig::zenoh`], subscribes to
 //! [`robots_wildcard`](proto::keys::robots_wildcard)`(fleet)`, starts the [`Ingest`] task and
 //! serves [`app`] on [`ServerConfig::http`]. [`Server::shutdown`] stops all three in order.
+//!
+//! With [`ServerConfig::store`] set, it first opens the [`Store`] there and rebuilds the core
+//! from it ([`ServerCore::restore`]), fills the [`AckTable`] with the stored watermarks, and
+//! declares the ack queryable ([`crate::acks`]); the fusion task then commits every change
+//! before it is acknowledged or served.
 
 use std::net::SocketAddr;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -14,12 +20,14 @@ use fleetmap_proto as proto;
 use serde::Deserialize;
 use tokio::task::JoinHandle;
 
-use crate::core::{CoreConfig, ServerCore};
+use crate::acks::AckTable;
+use crate::core::{CoreConfig, RestoreError, ServerCore};
 use crate::http::{AppState, app};
 use crate::ingest::{Ingest, IngestConfig, IngestError};
 use crate::map::MapVersion;
 use crate::ros2::Ros2Config;
 use crate::ros2_publish::Ros2Publisher;
+use crate::store::{Store, StoreError};
 
 /// Server settings: the `run` flags, or a TOML file with the same fields.
 ///
@@ -33,6 +41,7 @@ use crate::ros2_publish::Ros2Publisher;
 ///
 /// [ros2]                    # optional: the merged grid as nav_msgs/OccupancyGrid
 /// enabled = true            # (see crate::ros2::Ros2Config for every field)
+/// store = "fleetmap-server.redb"   # optional: the durable store (see `run --store`)
 /// ```
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -51,6 +60,10 @@ pub struct ServerConfig {
     pub grid_resolution_mm: Option<u16>,
     /// Publishing the merged grid for ROS 2 over `rmw_zenoh` (off by default).
     pub ros2: Ros2Config,
+    /// The durable store's file ([`crate::store`]), created if missing; `None`: the accepted
+    /// state lives in memory only and nothing is acknowledged. (`fleetmap-server run` stores in
+    /// `fleetmap-server.redb` unless told otherwise.)
+    pub store: Option<PathBuf>,
 }
 
 impl Default for ServerConfig {
@@ -63,6 +76,7 @@ impl Default for ServerConfig {
             queue_capacity: 65_536,
             grid_resolution_mm: None,
             ros2: Ros2Config::default(),
+            store: None,
         }
     }
 }
@@ -118,16 +132,31 @@ pub enum ServerError {
     /// The receive path failed.
     #[error(transparent)]
     Ingest(#[from] IngestError),
+    /// The durable store could not be opened or read.
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// The store's state could not be restored.
+    #[error("store {path}: restoring the map: {source}")]
+    Restore {
+        /// The store's file.
+        path: PathBuf,
+        /// Why.
+        source: RestoreError,
+    },
 }
 
 /// The zenoh configuration of the server's router: `router` mode listening on `endpoints`,
-/// no multicast or gossip scouting (clients connect to the endpoint explicitly).
+/// no multicast or gossip scouting (clients connect to the endpoint explicitly), and the
+/// transport settings the agents use
+/// ([`transport_config`](fleetmap_agent::shell::transport_config): message size limit, lease,
+/// congestion timing, each with its reason).
 pub fn router_config(endpoints: &[String]) -> Result<zenoh::Config, ServerError> {
     let config = serde_json::json!({
         "mode": "router",
         "listen": { "endpoints": endpoints },
         "connect": { "endpoints": [] },
         "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
+        "transport": fleetmap_agent::shell::transport_config(),
     });
     zenoh::Config::from_json5(&config.to_string())
         .map_err(|e| ServerError::Zenoh(format!("router config {config}: {e}")))
@@ -140,6 +169,8 @@ pub struct Server {
     session: zenoh::Session,
     ingest: Ingest,
     ros2: Option<Ros2Publisher>,
+    acks: Arc<AckTable>,
+    ack_queryable: Option<zenoh::query::Queryable<()>>,
     http_task: JoinHandle<()>,
     http_shutdown: tokio::sync::oneshot::Sender<()>,
 }
@@ -163,19 +194,42 @@ impl Server {
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_nanos() as u64);
         let state = AppState::new(Arc::new(ArcSwap::from_pointee(MapVersion::empty(instance_id))));
-        let core = ServerCore::new(CoreConfig {
+        let mut core = ServerCore::new(CoreConfig {
             fleet: config.fleet.clone(),
             instance_id,
             grid_resolution_mm: config.grid_resolution_mm,
             ..CoreConfig::default()
         });
+        let acks = Arc::new(AckTable::default());
+        let durability = match &config.store {
+            Some(path) => {
+                match open_store(path, &config.fleet, &mut core, &acks, state.clock.now_s()).await {
+                    Ok(store) => Some((store, acks.clone())),
+                    Err(e) => {
+                        let _ = session.close().await;
+                        return Err(e);
+                    }
+                }
+            }
+            None => None,
+        };
+        let ack_queryable = match &durability {
+            Some(_) => match crate::acks::declare_queryable(&session, &config.fleet, acks.clone()).await {
+                Ok(queryable) => Some(queryable),
+                Err(e) => {
+                    let _ = session.close().await;
+                    return Err(ServerError::Zenoh(e));
+                }
+            },
+            None => None,
+        };
         let ingest_config = IngestConfig {
             queue_capacity: config.queue_capacity,
             publish_interval: Duration::from_millis(config.publish_interval_ms),
             ..IngestConfig::default()
         };
         let key = proto::keys::robots_wildcard(&config.fleet);
-        let ingest = match Ingest::start(&session, &key, core, &state, &ingest_config).await {
+        let ingest = match Ingest::start(&session, &key, core, &state, &ingest_config, durability).await {
             Ok(ingest) => ingest,
             Err(e) => {
                 let _ = session.close().await;
@@ -207,7 +261,12 @@ impl Server {
             }
         });
         tracing::info!(zenoh = ?config.zenoh, http = %http_addr, key = %key, "server running");
-        Ok(Self { state, http_addr, session, ingest, ros2, http_task, http_shutdown })
+        Ok(Self { state, http_addr, session, ingest, ros2, acks, ack_queryable, http_task, http_shutdown })
+    }
+
+    /// Each robot's durably stored watermark, as the ack queryable answers it.
+    pub fn acks(&self) -> &AckTable {
+        &self.acks
     }
 
     /// The address HTTP is served on.
@@ -247,10 +306,56 @@ impl Server {
                 "ROS 2 map publisher stopped"
             );
         }
+        if let Some(queryable) = self.ack_queryable
+            && let Err(e) = queryable.undeclare().await
+        {
+            tracing::warn!("undeclaring the ack queryable: {e}");
+        }
         let core = self.ingest.stop().await?;
         self.session.close().await.map_err(|e| ServerError::Zenoh(format!("closing the session: {e}")))?;
         Ok(core)
     }
+}
+
+/// Opens the store at `path` (on the blocking pool), restores `core` from it and fills `acks`
+/// with the stored watermarks.
+async fn open_store(
+    path: &std::path::Path,
+    fleet: &str,
+    core: &mut ServerCore,
+    acks: &AckTable,
+    now_s: f64,
+) -> Result<Store, ServerError> {
+    let (path, fleet_name) = (path.to_owned(), fleet.to_owned());
+    let opened = tokio::task::spawn_blocking(move || {
+        let store = Store::open(&path, &fleet_name)?;
+        let stored = store.load()?;
+        Ok::<_, StoreError>((store, stored))
+    })
+    .await
+    .map_err(|e| ServerError::Config(format!("opening the store: {e}")))?;
+    let (store, stored) = opened?;
+    for snapshot in &stored.robots {
+        if let Some(seq) = snapshot.robot.stored_seq() {
+            acks.advance(&snapshot.robot.robot_id, seq);
+        }
+    }
+    let (robots, landmarks, tiles) = (
+        stored.robots.len(),
+        stored.robots.iter().map(|r| r.landmarks.len()).sum::<usize>(),
+        stored.robots.iter().map(|r| r.tiles.len()).sum::<usize>(),
+    );
+    core.restore(now_s, stored)
+        .map_err(|source| ServerError::Restore { path: store.path().to_owned(), source })?;
+    tracing::info!(
+        path = %store.path().display(),
+        robots,
+        landmarks,
+        tiles,
+        bytes = store.file_bytes(),
+        "store opened, map restored"
+    );
+    Ok(store)
 }
 
 #[cfg(test)]
