@@ -38,10 +38,10 @@ use crate::store::{Store, StoreError};
 /// publish_interval_ms = 10
 /// queue_capacity = 65536
 /// grid_resolution_mm = 50   # optional: else the first grid message fixes it
+/// store = "fleetmap-server.redb"   # optional: the durable store (see `run --store`)
 ///
 /// [ros2]                    # optional: the merged grid as nav_msgs/OccupancyGrid
 /// enabled = true            # (see crate::ros2::Ros2Config for every field)
-/// store = "fleetmap-server.redb"   # optional: the durable store (see `run --store`)
 /// ```
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]

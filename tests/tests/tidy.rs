@@ -104,6 +104,7 @@ fn cores_do_not_await() {
         "server/src/grid.rs",
         "server/src/grid_render.rs",
         "server/src/delta.rs",
+        "server/src/durable.rs",
         "server/src/trajectory.rs",
         "server/src/export.rs",
         "server/src/query.rs",
