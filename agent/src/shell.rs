@@ -873,7 +873,7 @@ mod tests {
         assert_eq!(get("transport/link/rx/max_message_size"), MAX_ZENOH_MESSAGE_BYTES.to_string());
         assert_eq!(get("transport/link/tx/lease"), ZENOH_LEASE_MS.to_string());
         assert_eq!(get("transport/link/tx/queue/congestion_control/drop/wait_before_drop"), "1000");
-        assert!(MAX_ZENOH_MESSAGE_BYTES >= 2 * proto::MAX_MESSAGE_BYTES);
+        const { assert!(MAX_ZENOH_MESSAGE_BYTES >= 2 * proto::MAX_MESSAGE_BYTES) };
     }
 
     #[test]

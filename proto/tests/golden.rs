@@ -34,7 +34,10 @@ const FIXTURES: &[(&str, Constructor)] = &[
 ];
 
 /// Every v1 fixture of the server's ack reply: file stem and constructor.
-const ACK_FIXTURES: &[(&str, fn() -> Ack)] =
+/// Builds the ack of one fixture.
+type AckConstructor = fn() -> Ack;
+
+const ACK_FIXTURES: &[(&str, AckConstructor)] =
     &[("ack_nothing_stored", ack_nothing_stored), ("ack_stored_worst_case", ack_stored_worst_case)];
 
 fn dir() -> PathBuf {
