@@ -198,3 +198,33 @@ fn missing_files_and_robots_are_reported() {
     let error = MrclamDataset::load(dir.path()).unwrap_err();
     assert!(error.path().ends_with("Barcodes.dat"), "{error}");
 }
+
+#[test]
+fn files_from_memory_load_like_files_from_disk() {
+    use fleetmap_agent::datasets::MemoryFiles;
+    let dir = fixture_dir();
+    let files = MemoryFiles(
+        std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|entry| {
+                let path = entry.unwrap().path();
+                let bytes = std::fs::read(&path).unwrap();
+                (path, bytes)
+            })
+            .collect(),
+    );
+    let disk = MrclamDataset::load(&dir).unwrap();
+    let memory = MrclamDataset::load_from(&dir, &files).unwrap();
+    assert_eq!(disk, memory);
+    assert_eq!(disk.load_robot(1).unwrap(), memory.load_robot_from(1, &files).unwrap());
+
+    // A file the source lacks is missing, as on disk; ground truth is optional.
+    let mut partial = files.clone();
+    partial.0.remove(&dir.join("Robot2_Measurement.dat"));
+    let error = memory.load_robot_from(2, &partial).unwrap_err();
+    assert!(matches!(error, DatasetError::Missing { .. }), "{error}");
+    partial.0.remove(&dir.join("Robot1_Groundtruth.dat"));
+    let robot = memory.load_robot_from(1, &partial).unwrap();
+    assert!(robot.ground_truth.is_none());
+    assert_eq!(robot.stats.ground_truth_rows, 0);
+}

@@ -53,7 +53,7 @@
 //! - If a log has `ROBOTLASER1` lines, they are its scans and its `FLASER` lines are counted
 //!   but not used: raw CARMEN logs write each front scan as both messages.
 
-use super::common::DatasetError;
+use super::common::{DatasetError, Disk, FileSource, read_file};
 use fleetmap_slam::{OdometryControl, OdometryMotionModel, Pose2, SlamError, wrap_angle};
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -173,13 +173,12 @@ pub struct CarmenLog {
 impl CarmenLog {
     /// Reads and validates a CARMEN log.
     pub fn load(path: &Path) -> Result<Self, DatasetError> {
-        let bytes = std::fs::read(path).map_err(|source| {
-            if source.kind() == std::io::ErrorKind::NotFound {
-                DatasetError::Missing { path: path.to_path_buf(), what: "CARMEN laser log".into() }
-            } else {
-                DatasetError::Io { path: path.to_path_buf(), source }
-            }
-        })?;
+        Self::load_from(path, &Disk)
+    }
+
+    /// [`Self::load`], reading the file from `source`.
+    pub fn load_from(path: &Path, source: &dyn FileSource) -> Result<Self, DatasetError> {
+        let bytes = read_file(source, path, "CARMEN laser log")?;
         let malformed =
             |line: usize, reason: String| DatasetError::Malformed { path: path.to_path_buf(), line, reason };
 

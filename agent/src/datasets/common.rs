@@ -3,6 +3,8 @@
 //! replay event stream that every loader produces.
 
 use fleetmap_slam::{Observation, Pose2, VelocityControl, wrap_angle};
+use std::borrow::Cow;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// Why a dataset could not be loaded. Every variant names the file; parse errors also name
@@ -76,8 +78,53 @@ pub struct Row<const N: usize> {
     pub values: [f64; N],
 }
 
+/// Where the loaders read their files from: [`Disk`], or [`MemoryFiles`] (tests, fuzzing).
+/// Only the bytes come from the source; parsing, validation and error messages are the same.
+pub trait FileSource {
+    /// The whole content of `path`, or `Ok(None)` if there is no such file.
+    fn read(&self, path: &Path) -> std::io::Result<Option<Cow<'_, [u8]>>>;
+}
+
+/// The file system.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Disk;
+
+impl FileSource for Disk {
+    fn read(&self, path: &Path) -> std::io::Result<Option<Cow<'_, [u8]>>> {
+        match std::fs::read(path) {
+            Ok(bytes) => Ok(Some(Cow::Owned(bytes))),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(e),
+        }
+    }
+}
+
+/// Files held in memory, by path; a path not in the map does not exist.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct MemoryFiles(pub BTreeMap<PathBuf, Vec<u8>>);
+
+impl FileSource for MemoryFiles {
+    fn read(&self, path: &Path) -> std::io::Result<Option<Cow<'_, [u8]>>> {
+        Ok(self.0.get(path).map(|bytes| Cow::Borrowed(bytes.as_slice())))
+    }
+}
+
+/// Reads `path` from `source`: [`DatasetError::Missing`] (saying `what` the file is for) if
+/// it does not exist, [`DatasetError::Io`] if it cannot be read.
+pub fn read_file<'s>(
+    source: &'s dyn FileSource,
+    path: &Path,
+    what: &str,
+) -> Result<Cow<'s, [u8]>, DatasetError> {
+    match source.read(path) {
+        Ok(Some(bytes)) => Ok(bytes),
+        Ok(None) => Err(DatasetError::Missing { path: path.to_path_buf(), what: what.to_string() }),
+        Err(source) => Err(DatasetError::Io { path: path.to_path_buf(), source }),
+    }
+}
+
 /// Reads a whitespace-separated (tabs and/or spaces) numeric table with exactly `N` columns
-/// named `columns` (the names appear in error messages).
+/// named `columns` (the names appear in error messages) from `source`.
 ///
 /// Lines whose first non-blank character is `#` are comments (MR.CLAM has 4 header lines),
 /// blank lines are skipped, LF and CRLF line ends are both accepted. The first malformed line
@@ -85,17 +132,34 @@ pub struct Row<const N: usize> {
 /// read with [`DatasetError::Malformed`]. `what` says what the file is for, for the message
 /// when it is missing.
 pub fn read_rows<const N: usize>(
+    source: &dyn FileSource,
     path: &Path,
     columns: [&str; N],
     what: &str,
 ) -> Result<Vec<Row<N>>, DatasetError> {
-    let bytes = std::fs::read(path).map_err(|source| {
-        if source.kind() == std::io::ErrorKind::NotFound {
-            DatasetError::Missing { path: path.to_path_buf(), what: what.to_string() }
-        } else {
-            DatasetError::Io { path: path.to_path_buf(), source }
-        }
-    })?;
+    parse_rows(path, &read_file(source, path, what)?, columns)
+}
+
+/// [`read_rows`] of a file that may be absent: `Ok(None)` if `source` has no `path`.
+pub fn read_optional_rows<const N: usize>(
+    source: &dyn FileSource,
+    path: &Path,
+    columns: [&str; N],
+) -> Result<Option<Vec<Row<N>>>, DatasetError> {
+    match source.read(path) {
+        Ok(None) => Ok(None),
+        Ok(Some(bytes)) => parse_rows(path, &bytes, columns).map(Some),
+        Err(source) => Err(DatasetError::Io { path: path.to_path_buf(), source }),
+    }
+}
+
+/// Parses the content `bytes` of the table `path` (see [`read_rows`]; `path` is only named
+/// in errors).
+fn parse_rows<const N: usize>(
+    path: &Path,
+    bytes: &[u8],
+    columns: [&str; N],
+) -> Result<Vec<Row<N>>, DatasetError> {
     let malformed =
         |line: usize, reason: String| DatasetError::Malformed { path: path.to_path_buf(), line, reason };
     let mut rows = Vec::with_capacity(bytes.len() / (12 * N).max(1));

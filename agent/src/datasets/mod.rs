@@ -3,7 +3,8 @@
 //!
 //! - [`mrclam`]: UTIAS MR.CLAM (5 robots, barcoded landmarks, Vicon ground truth);
 //! - [`victoria`]: Victoria Park (a car, trees as anonymous landmarks, GPS);
-//! - [`common`]: line-numbered table parsing, the typed [`DatasetError`], pose tracks with
+//! - [`common`]: where files come from ([`Disk`], or [`MemoryFiles`] for tests and fuzzing),
+//!   line-numbered table parsing, the typed [`DatasetError`], pose tracks with
 //!   interpolation, and the [`ReplayEvent`] stream.
 //!
 //! Formats and their traps are described in `shared/data/README.md` of the project; each
@@ -14,4 +15,4 @@ pub mod common;
 pub mod mrclam;
 pub mod victoria;
 
-pub use common::{DatasetError, PoseTrack, ReplayEvent, TimedPose};
+pub use common::{DatasetError, Disk, FileSource, MemoryFiles, PoseTrack, ReplayEvent, TimedPose};

@@ -28,7 +28,8 @@
 //!   `Barcodes.dat` (misreads; dataset 8's barcode 61) are dropped and counted per barcode.
 
 use super::common::{
-    DatasetError, PoseTrack, ReplayEvent, Row, TimedPose, integer_id, merge_events, read_rows, sort_by_time,
+    DatasetError, Disk, FileSource, PoseTrack, ReplayEvent, Row, TimedPose, integer_id, merge_events,
+    read_optional_rows, read_rows, sort_by_time,
 };
 use fleetmap_slam::{LandmarkId, Observation, Pose2, RangeBearing, VelocityControl};
 use std::collections::BTreeMap;
@@ -177,8 +178,13 @@ pub struct MrclamDataset {
 impl MrclamDataset {
     /// Reads `Barcodes.dat` and `Landmark_Groundtruth.dat` of the dataset in `dir`.
     pub fn load(dir: &Path) -> Result<Self, DatasetError> {
-        let barcodes = read_barcodes(&dir.join("Barcodes.dat"))?;
-        let landmarks = read_landmarks(&dir.join("Landmark_Groundtruth.dat"))?;
+        Self::load_from(dir, &Disk)
+    }
+
+    /// [`Self::load`], reading the files from `source`.
+    pub fn load_from(dir: &Path, source: &dyn FileSource) -> Result<Self, DatasetError> {
+        let barcodes = read_barcodes(source, &dir.join("Barcodes.dat"))?;
+        let landmarks = read_landmarks(source, &dir.join("Landmark_Groundtruth.dat"))?;
         Ok(Self { dir: dir.to_path_buf(), barcodes, landmarks })
     }
 
@@ -207,6 +213,11 @@ impl MrclamDataset {
 
     /// Reads robot `robot`'s odometry, measurements and (if present) ground truth.
     pub fn load_robot(&self, robot: u8) -> Result<MrclamRobot, DatasetError> {
+        self.load_robot_from(robot, &Disk)
+    }
+
+    /// [`Self::load_robot`], reading the files from `source`.
+    pub fn load_robot_from(&self, robot: u8, source: &dyn FileSource) -> Result<MrclamRobot, DatasetError> {
         if !(1..=ROBOT_COUNT).contains(&robot) {
             return Err(DatasetError::Invalid {
                 path: self.dir.clone(),
@@ -217,6 +228,7 @@ impl MrclamDataset {
 
         let path = self.robot_file(robot, "Odometry");
         let mut rows = read_rows(
+            source,
             &path,
             ["time [s]", "v [m/s]", "omega [rad/s]"],
             "odometry; MR.CLAM datasets 5 and 8 have none",
@@ -235,8 +247,12 @@ impl MrclamDataset {
         }
 
         let path = self.robot_file(robot, "Measurement");
-        let mut rows =
-            read_rows(&path, ["time [s]", "barcode", "range [m]", "bearing [rad]"], "landmark measurements")?;
+        let mut rows = read_rows(
+            source,
+            &path,
+            ["time [s]", "barcode", "range [m]", "bearing [rad]"],
+            "landmark measurements",
+        )?;
         stats.measurement_rows = rows.len();
         stats.measurement_out_of_order = sort_by_time(&mut rows);
         let mut scans: Vec<MeasurementScan> = Vec::new();
@@ -271,27 +287,25 @@ impl MrclamDataset {
         }
 
         let path = self.robot_file(robot, "Groundtruth");
-        let ground_truth = if path.exists() {
-            let rows = read_rows(&path, ["time [s]", "x [m]", "y [m]", "theta [rad]"], "robot ground truth")?;
+        let columns = ["time [s]", "x [m]", "y [m]", "theta [rad]"];
+        let ground_truth = read_optional_rows(source, &path, columns)?.map(|rows| {
             stats.ground_truth_rows = rows.len();
-            Some(PoseTrack::new(
+            PoseTrack::new(
                 rows.iter()
                     .map(|r| TimedPose {
                         t_s: r.values[0],
                         pose: Pose2::new(r.values[1], r.values[2], r.values[3]),
                     })
                     .collect(),
-            ))
-        } else {
-            None
-        };
+            )
+        });
 
         Ok(MrclamRobot { robot, odometry, scans, robot_sightings, ground_truth, stats })
     }
 }
 
-fn read_barcodes(path: &Path) -> Result<BTreeMap<u32, u32>, DatasetError> {
-    let rows = read_rows(path, ["subject", "barcode"], "barcode → subject table")?;
+fn read_barcodes(source: &dyn FileSource, path: &Path) -> Result<BTreeMap<u32, u32>, DatasetError> {
+    let rows = read_rows(source, path, ["subject", "barcode"], "barcode → subject table")?;
     let mut barcodes = BTreeMap::new();
     let mut subjects = BTreeMap::new();
     for Row { line, values: [subject, barcode] } in rows {
@@ -313,9 +327,13 @@ fn read_barcodes(path: &Path) -> Result<BTreeMap<u32, u32>, DatasetError> {
     Ok(barcodes)
 }
 
-fn read_landmarks(path: &Path) -> Result<Vec<LandmarkTruth>, DatasetError> {
-    let rows =
-        read_rows(path, ["subject", "x [m]", "y [m]", "x std [m]", "y std [m]"], "landmark ground truth")?;
+fn read_landmarks(source: &dyn FileSource, path: &Path) -> Result<Vec<LandmarkTruth>, DatasetError> {
+    let rows = read_rows(
+        source,
+        path,
+        ["subject", "x [m]", "y [m]", "x std [m]", "y std [m]"],
+        "landmark ground truth",
+    )?;
     let mut landmarks: Vec<LandmarkTruth> = Vec::with_capacity(rows.len());
     for Row { line, values: [subject, x_m, y_m, x_std_m, y_std_m] } in rows {
         let malformed = |reason: String| DatasetError::Malformed { path: path.to_path_buf(), line, reason };

@@ -32,7 +32,7 @@
 //! bearings in [0, π], and |steering| < 1 rad (the factor `1/(1 − tan α·H/L)` diverges at
 //! α = atan(L/H) ≈ 1.31 rad, and the car steers at most ~0.6 rad).
 
-use super::common::{DatasetError, ReplayEvent, merge_events, read_rows, sort_by_time};
+use super::common::{DatasetError, Disk, FileSource, ReplayEvent, merge_events, read_rows, sort_by_time};
 use fleetmap_slam::{Observation, RangeBearing, VelocityControl};
 use std::f64::consts::{FRAC_PI_2, PI};
 use std::path::{Path, PathBuf};
@@ -157,10 +157,16 @@ impl AckermannGeometry {
 impl VictoriaDataset {
     /// Reads `inputs.dat`, `measurements.dat` and `gps.dat` from `dir`.
     pub fn load(dir: &Path) -> Result<Self, DatasetError> {
+        Self::load_from(dir, &Disk)
+    }
+
+    /// [`Self::load`], reading the files from `source`.
+    pub fn load_from(dir: &Path, source: &dyn FileSource) -> Result<Self, DatasetError> {
         let mut stats = VictoriaLoadStats::default();
 
         let path = dir.join("inputs.dat");
-        let mut rows = read_rows(&path, ["time [s]", "speed [m/s]", "steering [rad]"], "speed and steering")?;
+        let mut rows =
+            read_rows(source, &path, ["time [s]", "speed [m/s]", "steering [rad]"], "speed and steering")?;
         for row in &rows {
             if row.values[2].abs() >= MAX_STEERING_RAD {
                 return Err(DatasetError::Malformed {
@@ -186,6 +192,7 @@ impl VictoriaDataset {
 
         let path = dir.join("measurements.dat");
         let mut rows = read_rows(
+            source,
             &path,
             ["time [s]", "range [m]", "laser bearing [rad]", "diameter [m]"],
             "tree detections",
@@ -219,7 +226,7 @@ impl VictoriaDataset {
 
         let path = dir.join("gps.dat");
         let mut rows =
-            read_rows(&path, ["time [s]", "x [m]", "y [m]"], "GPS fixes (the reference trajectory)")?;
+            read_rows(source, &path, ["time [s]", "x [m]", "y [m]"], "GPS fixes (the reference trajectory)")?;
         stats.gps_rows = rows.len();
         stats.out_of_order_rows += sort_by_time(&mut rows);
         let gps =
