@@ -156,8 +156,21 @@ pub enum Outcome {
     /// A valid message that changed nothing: a duplicate, or superseded by newer messages
     /// already received.
     Stale,
-    /// A valid message of an epoch older than the robot's current one: ignored.
+    /// A valid message of an epoch older than the robot's current one, or of the current one
+    /// after [`ServerCore::forget_robot`]: ignored.
     OldEpoch,
+}
+
+/// What [`ServerCore::forget_robot`] dropped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
+pub struct Forgotten {
+    /// The epoch whose messages are ignored from now on; the robot's next epoch (an agent
+    /// restart) is accepted again.
+    pub epoch: u64,
+    /// Live landmark contributions removed (global and local).
+    pub landmarks: usize,
+    /// Grid tiles removed.
+    pub tiles: usize,
 }
 
 /// Why a message was rejected.
@@ -404,6 +417,8 @@ struct RobotState {
     generation: u64,
     /// The poses it took in its current epoch (`GET /api/v1/robots/{id}/trajectory`).
     trajectory: TrajectoryLog,
+    /// [`ServerCore::forget_robot`] dropped the current epoch: its messages are ignored.
+    forgotten: bool,
 }
 
 /// Rejection counter of one key robot id.
@@ -623,8 +638,8 @@ impl ServerCore {
     /// (`None` if the message is of an older epoch and will be ignored).
     fn grid_tiles_after(&self, robot: Option<u32>, epoch: u64, grid: &GridTiles) -> Option<usize> {
         let Some(robot) = robot else { return Some(grid.tiles.len()) };
-        let current = self.robots[robot as usize].epoch;
-        if epoch < current {
+        let (current, forgotten) = (self.robots[robot as usize].epoch, self.robots[robot as usize].forgotten);
+        if epoch < current || (epoch == current && forgotten) {
             return None;
         }
         if epoch > current {
@@ -667,6 +682,7 @@ impl ServerCore {
             local_dirty: false,
             generation: 0,
             trajectory: TrajectoryLog::default(),
+            forgotten: false,
         });
         self.robot_index.insert(id.to_owned(), index);
         index
@@ -713,22 +729,19 @@ impl ServerCore {
             state.bytes += encoded_len as u64;
             state.last_message_s = now_s;
         }
-        let current_epoch = self.robots[robot as usize].epoch;
-        if envelope.epoch < current_epoch {
+        let (current_epoch, forgotten) = {
+            let state = &self.robots[robot as usize];
+            (state.epoch, state.forgotten)
+        };
+        if envelope.epoch < current_epoch || (envelope.epoch == current_epoch && forgotten) {
             return Outcome::OldEpoch;
         }
         let new_epoch = envelope.epoch > current_epoch;
         if new_epoch {
-            self.pending.reset(robot);
-            self.discard_robot_entries(robot);
-            self.aligner.reset_robot(robot, now_s);
-            self.grid.discard_robot(robot);
+            self.discard_robot_state(now_s, robot);
             let state = &mut self.robots[robot as usize];
             state.epoch = envelope.epoch;
-            state.newest = None;
-            (state.landmarks_total, state.landmarks_stamp) = (0, None);
-            (state.tiles_total, state.tiles_stamp) = (0, None);
-            state.trajectory.clear();
+            state.forgotten = false;
         }
 
         let changed_entries = match &envelope.body {
@@ -806,6 +819,37 @@ impl ServerCore {
             }
         }
         applied
+    }
+
+    /// Drops all of robot `robot_id`'s state of its current epoch — landmark contributions,
+    /// grid tiles, alignment candidates, totals and trajectory — as a new epoch would, and
+    /// ignores its further messages of that epoch ([`Outcome::OldEpoch`]); the robot's next
+    /// epoch (its agent restarted) is accepted as usual. Its status and counters stay. For an
+    /// operator removing a robot whose map went wrong, or one taken out of the fleet.
+    /// `None` if no valid message of the robot was ever accepted.
+    pub fn forget_robot(&mut self, now_s: f64, robot_id: &str) -> Option<Forgotten> {
+        let robot = *self.robot_index.get(robot_id)?;
+        let state = &self.robots[robot as usize];
+        let forgotten =
+            Forgotten { epoch: state.epoch, landmarks: state.live, tiles: self.grid.robot_tile_count(robot) };
+        self.discard_robot_state(now_s, robot);
+        self.robots[robot as usize].forgotten = true;
+        self.changed = true;
+        Some(forgotten)
+    }
+
+    /// Drops what robot `robot` holds of its current epoch (see [`Self::forget_robot`]).
+    fn discard_robot_state(&mut self, now_s: f64, robot: u32) {
+        // Its stored records go too (the durable store deletes them with the next commit).
+        self.pending.reset(robot);
+        self.discard_robot_entries(robot);
+        self.aligner.reset_robot(robot, now_s);
+        self.grid.discard_robot(robot);
+        let state = &mut self.robots[robot as usize];
+        state.newest = None;
+        (state.landmarks_total, state.landmarks_stamp) = (0, None);
+        (state.tiles_total, state.tiles_stamp) = (0, None);
+        state.trajectory.clear();
     }
 
     /// Removes every contribution (live or tombstone) of `robot`, marking the landmarks dirty.

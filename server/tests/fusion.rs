@@ -248,6 +248,47 @@ fn a_new_epoch_discards_the_old_one_in_any_order() {
 }
 
 #[test]
+fn a_forgotten_robot_is_dropped_until_its_next_epoch() {
+    let mut core = core();
+    let r1 = [
+        msg(&envelope("r1", 3, 0, vec![entry(1, 4.0, [1.0, 2.0]), entry(2, 4.0, [5.0, 5.0])])),
+        msg(&common::grid_envelope("r1", 3, 1, 50, vec![common::uniform_tile(0, 0, 1, 20)])),
+    ];
+    let r2 = msg(&envelope("r2", 1, 0, vec![entry(1, 4.0, [3.0, 2.0])]));
+    feed(&mut core, &[r1[0].clone(), r1[1].clone(), r2]);
+    assert_eq!(core.fused_landmarks()[0].1.mean_m, [2.0, 2.0]);
+    core.snapshot(1.0).unwrap();
+
+    assert_eq!(core.forget_robot(2.0, "r9"), None);
+    let forgotten = core.forget_robot(2.0, "r1").unwrap();
+    assert_eq!((forgotten.epoch, forgotten.landmarks, forgotten.tiles), (3, 2, 1));
+    assert!(core.has_changes());
+    let fused = core.fused_landmarks();
+    assert_eq!(fused.iter().map(|(id, _)| *id).collect::<Vec<_>>(), [1], "only r2's landmark is left");
+    assert_eq!((fused[0].1.mean_m, fused[0].1.contributors), ([3.0, 2.0], 1));
+    assert_eq!(core.merged_tile(0, 0), None);
+    let version = core.snapshot(3.0).unwrap();
+    assert_eq!(version.landmarks, 1);
+
+    // The forgotten epoch's messages, old and new, are ignored; the status stays.
+    let late = msg(&envelope("r1", 3, 7, vec![entry(2, 4.0, [5.0, 5.0])]));
+    for m in [&r1[0], &r1[1], &late] {
+        assert_eq!(core.handle_message(4.0, &m.robot, &m.bytes).unwrap(), Outcome::OldEpoch);
+    }
+    assert_eq!(core.fused_landmarks().len(), 1);
+    assert_eq!(core.merged_tile(0, 0), None);
+    assert_eq!(core.robot_status("r1").unwrap().landmarks_contributed, 0);
+
+    // A restarted agent (next epoch) contributes again.
+    let restarted = msg(&envelope("r1", 4, 0, vec![entry(2, 4.0, [6.0, 6.0])]));
+    assert!(matches!(
+        core.handle_message(5.0, &restarted.robot, &restarted.bytes).unwrap(),
+        Outcome::Applied { new_epoch: true, .. }
+    ));
+    assert_eq!(core.fused_landmarks().iter().map(|(id, _)| *id).collect::<Vec<_>>(), [1, 2]);
+}
+
+#[test]
 fn retractions_remove_a_contribution_and_stay_removed() {
     let messages: Vec<Msg> = [
         envelope("r1", 1, 0, vec![entry(7, 4.0, [1.0, 1.0]), entry(8, 4.0, [2.0, 2.0])]),
