@@ -126,7 +126,7 @@ fn cores_do_not_await() {
 #[test]
 fn every_module_has_a_doc_comment() {
     let mut missing = Vec::new();
-    for krate in ["proto", "slam", "sim", "agent", "server", "tests"] {
+    for krate in ["proto", "slam", "sim", "agent", "server", "tests", "fuzz"] {
         for file in rust_files(&workspace_root().join(krate)) {
             let text = std::fs::read_to_string(&file).unwrap();
             let first = text.lines().find(|l| !l.trim().is_empty()).unwrap_or("");
@@ -136,4 +136,25 @@ fn every_module_has_a_doc_comment() {
         }
     }
     assert!(missing.is_empty(), "files without a `//!` module doc:\n{}", missing.join("\n"));
+}
+
+#[test]
+fn fuzz_targets_are_outside_the_workspace_and_each_has_seeds() {
+    let root = workspace_root();
+    let workspace = std::fs::read_to_string(root.join("Cargo.toml")).unwrap();
+    assert!(workspace.contains("exclude = [\"fuzz\"]"), "the root workspace must exclude fuzz/");
+    let manifest = std::fs::read_to_string(root.join("fuzz/Cargo.toml")).unwrap();
+    let targets: Vec<&str> = manifest
+        .lines()
+        .filter_map(|l| l.strip_prefix("path = \"fuzz_targets/")?.strip_suffix(".rs\""))
+        .collect();
+    assert!(targets.len() >= 3, "fuzz targets: {targets:?}");
+    let mut problems = Vec::new();
+    for target in targets {
+        let seeds = std::fs::read_dir(root.join("fuzz/corpus").join(target)).map_or(0, |d| d.count());
+        if seeds == 0 {
+            problems.push(format!("fuzz target {target} has no seeds in fuzz/corpus/{target}/"));
+        }
+    }
+    assert!(problems.is_empty(), "{}", problems.join("\n"));
 }
