@@ -204,7 +204,16 @@ impl Server {
         let durability = match &config.store {
             Some(path) => {
                 match open_store(path, &config.fleet, &mut core, &acks, state.clock.now_s()).await {
-                    Ok(store) => Some((store, acks.clone())),
+                    Ok(store) => {
+                        // Serve the restored map from the moment `start` returns, not from the
+                        // fusion task's first publication.
+                        if let Some(version) = core.snapshot(state.clock.now_s()) {
+                            let number = version.version;
+                            state.map.store(Arc::new(version));
+                            state.events.published(number);
+                        }
+                        Some((store, acks.clone()))
+                    }
                     Err(e) => {
                         let _ = session.close().await;
                         return Err(e);
