@@ -272,9 +272,13 @@ pub async fn run(args: &BenchArgs) -> anyhow::Result<BenchReport> {
 }
 
 fn server_config(endpoint: &str) -> ServerConfig {
+    // The latency probe polls HTTP as fast as it can: no rate limit.
+    let http_security =
+        crate::http_security::HttpSecurityConfig { rate_limit_per_s: 0, ..Default::default() };
     ServerConfig {
         zenoh: vec![endpoint.to_owned()],
         http: "127.0.0.1:0".to_owned(),
+        http_security,
         ..ServerConfig::default()
     }
 }

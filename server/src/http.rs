@@ -20,11 +20,17 @@
 //! | `GET /api/v1/openapi.json` | the OpenAPI 3 document ([`crate::openapi`]) |
 //! | `GET /metrics`            | Prometheus text ([`crate::metrics`]) |
 //! | `GET /`, `/viewer/{name}`, `/api/docs` | the web viewer and the API docs page, embedded files from a fixed table (see [`crate::assets`]) |
+//! | `POST /api/v1/admin/robots/{id}/forget` | admin token: drop the robot's map until its next epoch ([`crate::admin`]) |
 //!
-//! [`routes`] is the table of all of them. Every route is wrapped by three layers: a content
-//! ETag for any `200` `GET` that has none (`If-None-Match` → 304 everywhere), the per-route
-//! duration histogram of `/metrics`, and gzip for clients that accept it (not PNG, SSE, or
-//! bodies under [`MIN_COMPRESSED_BYTES`]). Query parameters go through [`crate::query`]: an
+//! [`routes`] is the table of all of them. Every route is wrapped by these layers, innermost
+//! first: a content ETag for any `200` `GET` that has none (`If-None-Match` → 304
+//! everywhere), the per-route duration histogram of `/metrics`, the bearer-token check, a
+//! handler timeout (408), a request body limit (413), a per-client rate limit (429; see
+//! [`crate::http_security`] for all four), and gzip for clients that accept it (not PNG, SSE,
+//! or bodies under [`MIN_COMPRESSED_BYTES`]). Reads are open unless the server has a read
+//! token; admin and write requests always need the admin token (401 with
+//! `WWW-Authenticate: Bearer` without a valid token, 403 with the read token or when the
+//! server has no admin token). Query parameters go through [`crate::query`]: an
 //! unknown, repeated or malformed one is a 400 naming it.
 //!
 //! The three grid images take `?robot=ID` (that robot's own layer instead of the merged
@@ -53,7 +59,7 @@ use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{MethodRouter, get};
+use axum::routing::{MethodRouter, get, post};
 use bytes::Bytes;
 use serde::Serialize;
 use tower_http::compression::CompressionLayer;
@@ -63,6 +69,8 @@ use crate::delta::MapDelta;
 use crate::export;
 use crate::export::LandmarksInBox;
 use crate::grid_render::{self, Format, GridImageParams, GridMeta, GridQuery, Plan, QueryError, RenderError};
+use crate::http_security::HttpSecurity;
+use crate::ingest::AdminSender;
 use crate::map::{AlignmentView, MapVersion, MapView, RobotStatus};
 use crate::metrics::Metrics;
 use crate::query::Params;
@@ -148,6 +156,11 @@ pub struct AppState {
     pub metrics: Arc<Metrics>,
     /// Rendered grid images by ETag.
     pub renders: Arc<RenderCache>,
+    /// Tokens and limits (see [`crate::http_security`]).
+    pub security: Arc<HttpSecurity>,
+    /// The fusion task's command channel, for the admin endpoints (`None`: no fusion task,
+    /// they answer 503).
+    pub admin: Option<AdminSender>,
 }
 
 impl AppState {
@@ -161,7 +174,15 @@ impl AppState {
             events,
             metrics: Arc::default(),
             renders: Arc::default(),
+            security: Arc::default(),
+            admin: None,
         }
+    }
+
+    /// This state with `security` instead of the default (open reads, admin refused, no rate
+    /// limit).
+    pub fn with_security(self, security: HttpSecurity) -> Self {
+        Self { security: Arc::new(security), ..self }
     }
 }
 
@@ -188,18 +209,20 @@ pub fn routes() -> Vec<(&'static str, MethodRouter<AppState>)> {
         ("/", get(crate::assets::index)),
         ("/api/docs", get(crate::assets::api_docs)),
         ("/viewer/{name}", get(crate::assets::file)),
+        ("/api/v1/admin/robots/{id}/forget", post(crate::admin::forget_robot)),
     ]
 }
 
 /// The API router; serve it with `axum::serve`, or test it with `tower::ServiceExt::oneshot`.
 pub fn app(state: AppState) -> Router {
-    routes()
+    let router = routes()
         .into_iter()
         .fold(Router::new(), |router, (path, handlers)| router.route(path, handlers))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(axum::middleware::from_fn(content_etag))
-        .layer(axum::middleware::from_fn_with_state(state.clone(), time_request))
+        .layer(axum::middleware::from_fn_with_state(state.clone(), time_request));
+    crate::http_security::apply_layers(router, &state)
         .layer(CompressionLayer::new().gzip(true).compress_when(compressible()))
         .with_state(state)
 }
@@ -331,7 +354,7 @@ pub(crate) async fn trajectory(
 }
 
 /// The 400 for a path id that is not a robot id, or the 404 for an unknown robot.
-fn unknown_robot(id: &str) -> Response {
+pub(crate) fn unknown_robot(id: &str) -> Response {
     if !fleetmap_proto::keys::valid_robot_id(id) {
         let message = format!("{id:?} is not a robot id (1..=64 bytes of [A-Za-z0-9_-])");
         return parameter_error(&QueryError { parameter: "id".into(), message });

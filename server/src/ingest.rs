@@ -14,6 +14,10 @@
 //! publishes the version: what the ack queryable acknowledges, and what HTTP shows, is on disk.
 //! A failed commit is logged and retried with the next publication (the core keeps the
 //! changes until a commit succeeds).
+//!
+//! Operator commands ([`AdminCommand`], from the HTTP admin endpoints) reach the core through
+//! a second small channel into the same task, so the core keeps one writer; the task applies
+//! a command between two batches and publishes its effect at once, before it replies.
 
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -25,9 +29,28 @@ use tokio::time::Instant;
 use zenoh::sample::Sample;
 
 use crate::acks::AckTable;
-use crate::core::ServerCore;
+use crate::core::{Forgotten, ServerCore};
 use crate::http::{AppState, IngestCounters};
 use crate::store::Store;
+
+/// Commands waiting for the fusion task beyond this are refused (the sender sees a full
+/// channel): an operator's request, not traffic.
+const ADMIN_QUEUE_CAPACITY: usize = 16;
+
+/// An operator's request to the fusion task, the only writer of the [`ServerCore`].
+#[derive(Debug)]
+pub enum AdminCommand {
+    /// [`ServerCore::forget_robot`]; `reply` gets its result once applied.
+    ForgetRobot {
+        /// The robot id.
+        robot: String,
+        /// What was dropped, `None` for an unknown robot.
+        reply: tokio::sync::oneshot::Sender<Option<Forgotten>>,
+    },
+}
+
+/// Sends [`AdminCommand`]s to the fusion task.
+pub type AdminSender = mpsc::Sender<AdminCommand>;
 
 /// Tuning of the receive path.
 #[derive(Debug, Clone, PartialEq)]
@@ -66,6 +89,7 @@ pub enum IngestError {
 pub struct Ingest {
     subscriber: zenoh::pubsub::Subscriber<()>,
     task: JoinHandle<ServerCore>,
+    admin: AdminSender,
 }
 
 impl Ingest {
@@ -93,9 +117,15 @@ impl Ingest {
             })
             .await
             .map_err(|e| IngestError::Subscribe { key: key_expr.to_owned(), message: e.to_string() })?;
+        let (admin, admin_rx) = mpsc::channel(ADMIN_QUEUE_CAPACITY);
         let fusion = Fusion { core, state: state.clone(), counters, durability, commit_failures: 0 };
-        let task = tokio::spawn(fusion_loop(rx, fusion, config.clone()));
-        Ok(Self { subscriber, task })
+        let task = tokio::spawn(fusion_loop(rx, admin_rx, fusion, config.clone()));
+        Ok(Self { subscriber, task, admin })
+    }
+
+    /// The sender of operator commands to the fusion task (see [`AppState::admin`]).
+    pub fn admin(&self) -> AdminSender {
+        self.admin.clone()
     }
 
     /// Undeclares the subscriber, lets the task apply what is queued and publish a last
@@ -121,6 +151,7 @@ struct Fusion {
 /// Owns the core: applies samples in batches, publishes versions.
 async fn fusion_loop(
     mut rx: mpsc::Receiver<(Instant, Sample)>,
+    mut admin_rx: mpsc::Receiver<AdminCommand>,
     mut fusion: Fusion,
     config: IngestConfig,
 ) -> ServerCore {
@@ -132,18 +163,23 @@ async fn fusion_loop(
     let mut drops_reported = 0u64;
     let mut last_drop_warning: Option<Instant> = None;
     loop {
-        let received = if fusion.core.has_changes() || fusion.core.has_pending_durable() {
-            let deadline = last_publish + config.publish_interval;
-            match tokio::time::timeout_at(deadline, rx.recv_many(&mut batch, config.batch)).await {
-                Ok(n) => n,
-                Err(_elapsed) => {
-                    fusion.publish(&mut unpublished).await;
-                    last_publish = Instant::now();
-                    continue;
-                }
+        let pending = fusion.core.has_changes() || fusion.core.has_pending_durable();
+        let deadline = pending.then(|| last_publish + config.publish_interval);
+        let received = tokio::select! {
+            received = rx.recv_many(&mut batch, config.batch) => received,
+            Some(command) = admin_rx.recv() => {
+                let reply = apply_admin(&mut fusion.core, fusion.state.clock.now_s(), command);
+                // The version served when the operator hears back reflects the command.
+                fusion.publish(&mut unpublished).await;
+                reply.send();
+                last_publish = Instant::now();
+                continue;
             }
-        } else {
-            rx.recv_many(&mut batch, config.batch).await
+            () = sleep_until(deadline) => {
+                fusion.publish(&mut unpublished).await;
+                last_publish = Instant::now();
+                continue;
+            }
         };
         if received == 0 {
             break; // the subscriber (the only sender) is gone
@@ -252,6 +288,52 @@ impl Fusion {
             }
         }
         self.durability = Some((store, acks));
+    }
+}
+
+/// Waits until `deadline`, or forever without one.
+async fn sleep_until(deadline: Option<Instant>) {
+    match deadline {
+        Some(deadline) => tokio::time::sleep_until(deadline).await,
+        None => std::future::pending().await,
+    }
+}
+
+/// Applies an operator's command to the core and returns its answer, to be sent once the
+/// command's effect is published (so that the version served when the requester hears back
+/// already reflects it).
+pub fn apply_admin(core: &mut ServerCore, now_s: f64, command: AdminCommand) -> AdminReply {
+    match command {
+        AdminCommand::ForgetRobot { robot, reply } => {
+            let forgotten = core.forget_robot(now_s, &robot);
+            if let Some(f) = &forgotten {
+                tracing::info!(robot = %robot, epoch = f.epoch, landmarks = f.landmarks, tiles = f.tiles, "robot forgotten");
+            }
+            AdminReply::ForgetRobot { reply, forgotten }
+        }
+    }
+}
+
+/// The answer to an [`AdminCommand`], held until its effect is published.
+#[derive(Debug)]
+pub enum AdminReply {
+    /// To [`AdminCommand::ForgetRobot`].
+    ForgetRobot {
+        /// Where the requester waits.
+        reply: tokio::sync::oneshot::Sender<Option<Forgotten>>,
+        /// What was dropped.
+        forgotten: Option<Forgotten>,
+    },
+}
+
+impl AdminReply {
+    /// Sends the answer. A requester that went away is not an error: the command is applied.
+    pub fn send(self) {
+        match self {
+            AdminReply::ForgetRobot { reply, forgotten } => {
+                let _ = reply.send(forgotten);
+            }
+        }
     }
 }
 

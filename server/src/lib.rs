@@ -20,6 +20,9 @@
 //! - [`trajectory`]: each robot's recorded poses (bounded, chunked), sans-IO.
 //! - [`ingest`]: zenoh subscriber → bounded queue → fusion task → new version.
 //! - [`http`]: the axum API ([`app`]), reading only the latest version.
+//! - [`http_security`]: bearer tokens (read, admin), per-client rate limits, body and time
+//!   limits.
+//! - [`admin`]: admin endpoints (`/api/v1/admin/...`), applied through the fusion task.
 //! - [`events`]: `GET /api/v1/events`, Server-Sent Events of map versions and robots.
 //! - [`assets`]: the web viewer's embedded files, served at `/`.
 //! - [`http_client`]: a minimal keep-alive HTTP/1.1 GET client (benchmark, tests).
@@ -30,6 +33,7 @@
 //! - [`bench`](mod@bench): the end-to-end ingest benchmark (`fleetmap-server bench-ingest`).
 
 pub mod acks;
+pub mod admin;
 pub mod alignment;
 pub mod assets;
 pub mod bench;
@@ -44,6 +48,7 @@ pub mod grid;
 pub mod grid_render;
 pub mod http;
 pub mod http_client;
+pub mod http_security;
 pub mod ingest;
 pub mod map;
 pub mod metrics;

@@ -52,6 +52,14 @@ struct RunArgs {
     /// Default: the config file's `store`, else `fleetmap-server.redb` in the working directory.
     #[arg(long, value_name = "PATH|none")]
     store: Option<String>,
+    /// File whose first line is the bearer token HTTP reads need (`http_security.read_token`;
+    /// a file, not the token, so that it does not show in the process list).
+    #[arg(long)]
+    read_token_file: Option<PathBuf>,
+    /// File whose first line is the bearer token of the admin endpoints
+    /// (`http_security.admin_token`).
+    #[arg(long)]
+    admin_token_file: Option<PathBuf>,
 }
 
 /// The store `run` uses when neither `--store` nor the config file names one.
@@ -85,6 +93,16 @@ impl RunArgs {
             (None, Some(path)) => path.to_str().map_or(Some(path.clone()), store_path),
             (None, None) => Some(PathBuf::from(DEFAULT_STORE)),
         };
+        let token = |path: &PathBuf| {
+            fleetmap_server::http_security::read_token_file(path)
+                .with_context(|| format!("reading the token file {}", path.display()))
+        };
+        if let Some(path) = &self.read_token_file {
+            config.http_security.read_token = Some(token(path)?);
+        }
+        if let Some(path) = &self.admin_token_file {
+            config.http_security.admin_token = Some(token(path)?);
+        }
         config.validate()?;
         Ok(config)
     }

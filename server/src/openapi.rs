@@ -43,7 +43,9 @@ use utoipa::OpenApi;
         crate::assets::index,
         crate::assets::api_docs,
         crate::assets::file,
+        crate::admin::forget_robot,
     ),
+    modifiers(&BearerAuth),
     components(schemas(crate::delta::MapDelta, crate::map::RobotAlignmentView)),
     tags(
         (name = "map", description = "The fused map and its changes"),
@@ -52,9 +54,30 @@ use utoipa::OpenApi;
         (name = "export", description = "Files for other tools"),
         (name = "meta", description = "Health, counters, metrics, this document"),
         (name = "viewer", description = "Embedded pages"),
+        (name = "admin", description = "Operator actions; need the admin bearer token"),
     )
 )]
 pub struct ApiDoc;
+
+/// Declares the `bearer` security scheme the admin operations name (and that reads need
+/// when the server has a read token; see [`crate::http_security`]).
+struct BearerAuth;
+
+impl utoipa::Modify for BearerAuth {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+        let scheme = HttpBuilder::new()
+            .scheme(HttpAuthScheme::Bearer)
+            .description(Some(
+                "`http_security.admin_token` (admin), or `read_token` when the server sets one",
+            ))
+            .build();
+        openapi
+            .components
+            .get_or_insert_default()
+            .add_security_scheme("bearer", SecurityScheme::Http(scheme));
+    }
+}
 
 /// The document as JSON, built once.
 pub fn document_json() -> &'static Bytes {

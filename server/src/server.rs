@@ -23,6 +23,7 @@ use tokio::task::JoinHandle;
 use crate::acks::AckTable;
 use crate::core::{CoreConfig, RestoreError, ServerCore};
 use crate::http::{AppState, app};
+use crate::http_security::{HttpSecurity, HttpSecurityConfig};
 use crate::ingest::{Ingest, IngestConfig, IngestError};
 use crate::map::MapVersion;
 use crate::ros2::Ros2Config;
@@ -42,6 +43,9 @@ use crate::store::{Store, StoreError};
 ///
 /// [ros2]                    # optional: the merged grid as nav_msgs/OccupancyGrid
 /// enabled = true            # (see crate::ros2::Ros2Config for every field)
+///
+/// [http_security]            # tokens and limits, see `http_security::HttpSecurityConfig`
+/// admin_token = "…"          # optional: without it the admin endpoints are refused
 /// ```
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -64,6 +68,8 @@ pub struct ServerConfig {
     /// state lives in memory only and nothing is acknowledged. (`fleetmap-server run` stores in
     /// `fleetmap-server.redb` unless told otherwise.)
     pub store: Option<PathBuf>,
+    /// HTTP tokens and limits (`[http_security]`; see [`crate::http_security`]).
+    pub http_security: HttpSecurityConfig,
 }
 
 impl Default for ServerConfig {
@@ -77,6 +83,7 @@ impl Default for ServerConfig {
             grid_resolution_mm: None,
             ros2: Ros2Config::default(),
             store: None,
+            http_security: HttpSecurityConfig::default(),
         }
     }
 }
@@ -108,7 +115,7 @@ impl ServerConfig {
             )));
         }
         self.ros2.validate().map_err(ServerError::Config)?;
-        Ok(())
+        self.http_security.validate().map_err(ServerError::Config)
     }
 }
 
@@ -193,7 +200,8 @@ impl Server {
         let instance_id = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_nanos() as u64);
-        let state = AppState::new(Arc::new(ArcSwap::from_pointee(MapVersion::empty(instance_id))));
+        let mut state = AppState::new(Arc::new(ArcSwap::from_pointee(MapVersion::empty(instance_id))))
+            .with_security(HttpSecurity::new(&config.http_security));
         let mut core = ServerCore::new(CoreConfig {
             fleet: config.fleet.clone(),
             instance_id,
@@ -246,6 +254,8 @@ impl Server {
             }
         };
 
+        state.admin = Some(ingest.admin());
+
         let ros2 = if config.ros2.enabled {
             match Ros2Publisher::start(&session, state.clone(), config.ros2.clone()).await {
                 Ok(publisher) => Some(publisher),
@@ -260,7 +270,8 @@ impl Server {
         };
 
         let (http_shutdown, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
-        let router = app(state.clone());
+        // The peer address is the rate limiter's key.
+        let router = app(state.clone()).into_make_service_with_connect_info::<SocketAddr>();
         let http_task = tokio::spawn(async move {
             let serve = axum::serve(listener, router).with_graceful_shutdown(async {
                 let _ = shutdown_rx.await;
@@ -386,6 +397,16 @@ mod tests {
         grid.validate().unwrap();
         let bad = ServerConfig { grid_resolution_mm: Some(5), ..ServerConfig::default() };
         assert!(bad.validate().unwrap_err().to_string().contains("grid_resolution_mm 5"));
+        let secured = ServerConfig::from_toml_str(
+            "[http_security]\nadmin_token = \"0123456789abcdef0123456789abcdef\"\nrate_limit_per_s = 5\n",
+        )
+        .unwrap();
+        assert_eq!(secured.http_security.admin_token.as_deref(), Some("0123456789abcdef0123456789abcdef"));
+        assert_eq!(secured.http_security.rate_limit_per_s, 5);
+        secured.validate().unwrap();
+        let weak = ServerConfig::from_toml_str("[http_security]\nadmin_token = \"secret\"").unwrap();
+        assert!(weak.validate().unwrap_err().to_string().contains("admin_token"));
+        assert!(ServerConfig::from_toml_str("[http_security]\ntoken = \"x\"").is_err());
     }
 
     #[test]

@@ -391,9 +391,14 @@ async fn openapi_document_lists_exactly_the_routes_and_the_docs_page_renders_it(
         fleetmap_server::http::routes().iter().map(|(p, _)| (*p).to_owned()).collect();
     assert_eq!(documented, routed, "the router and the document disagree");
     for (path, item) in doc["paths"].as_object().unwrap() {
-        let get_op = &item["get"];
-        assert!(get_op["summary"].as_str().is_some_and(|s| !s.is_empty()), "{path}: no summary");
-        assert!(get_op["responses"]["200"].is_object(), "{path}: no 200 response");
+        let operations = item.as_object().unwrap();
+        assert_eq!(operations.len(), 1, "{path}: one method per path");
+        let (method, op) = operations.iter().next().unwrap();
+        assert!(["get", "post"].contains(&method.as_str()), "{path}: {method}");
+        assert!(op["summary"].as_str().is_some_and(|s| !s.is_empty()), "{path}: no summary");
+        assert!(op["responses"]["200"].is_object(), "{path}: no 200 response");
+        // Admin operations declare the bearer scheme.
+        assert_eq!(path.starts_with("/api/v1/admin/"), op["security"][0]["bearer"].is_array(), "{path}");
         // Each documented path is served by a route, not the fallback (the event stream
         // never ends, so its body cannot be read to the end here; the events tests cover it).
         if path == "/api/v1/events" {
@@ -411,7 +416,10 @@ async fn openapi_document_lists_exactly_the_routes_and_the_docs_page_renders_it(
         let name = r.strip_prefix("#/components/schemas/").unwrap_or_else(|| panic!("non-local $ref {r}"));
         assert!(doc["components"]["schemas"][name].is_object(), "$ref {r} does not resolve");
     }
-    for schema in ["MapView", "MapDelta", "LandmarksInBox", "TrajectoryView", "ErrorView", "GridMeta"] {
+    assert_eq!(doc["components"]["securitySchemes"]["bearer"]["scheme"], "bearer");
+    for schema in
+        ["MapView", "MapDelta", "LandmarksInBox", "TrajectoryView", "ErrorView", "GridMeta", "ForgetView"]
+    {
         assert!(doc["components"]["schemas"][schema].is_object(), "{schema} missing");
     }
 

@@ -131,7 +131,20 @@ async fn unknown_routes_and_methods_are_json_errors() {
         assert_eq!(status, StatusCode::NOT_FOUND, "{uri}");
         assert!(json(&body)["error"].as_str().unwrap().contains("no route"), "{uri}");
     }
-    let request = Request::builder().method("POST").uri("/api/v1/map").body(Body::empty()).unwrap();
+    // A write is an admin request (see `http_security`): with the admin token it reaches the
+    // router, which has no POST on this path.
+    let admin = "0123456789abcdef0123456789abcdef";
+    let security = fleetmap_server::http_security::HttpSecurityConfig {
+        admin_token: Some(admin.into()),
+        ..Default::default()
+    };
+    let state = state.with_security(fleetmap_server::http_security::HttpSecurity::new(&security));
+    let request = Request::builder()
+        .method("POST")
+        .uri("/api/v1/map")
+        .header(header::AUTHORIZATION, format!("Bearer {admin}"))
+        .body(Body::empty())
+        .unwrap();
     let response = app(state).oneshot(request).await.unwrap();
     assert_eq!(response.status(), StatusCode::METHOD_NOT_ALLOWED);
     let body = axum::body::to_bytes(response.into_body(), 1 << 16).await.unwrap();

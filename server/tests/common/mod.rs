@@ -196,22 +196,27 @@ pub fn uniform_tile(x: i32, y: i32, version: u32, q: i8) -> proto::TileEntry {
     proto::TileEntry::from_cells(x, y, version, &[q; proto::GRID_TILE_CELL_COUNT])
 }
 
-/// One request through the router (no socket): status, headers and the whole body (at most
+/// One `GET` through the router (no socket): status, headers and the whole body (at most
 /// 16 MiB).
 pub async fn get(
     state: &fleetmap_server::AppState,
     uri: &str,
     headers: &[(axum::http::header::HeaderName, &str)],
 ) -> (axum::http::StatusCode, axum::http::HeaderMap, Vec<u8>) {
-    use tower::ServiceExt;
     let mut request = axum::http::Request::builder().uri(uri);
     for (name, value) in headers {
         request = request.header(name, *value);
     }
-    let response = fleetmap_server::app(state.clone())
-        .oneshot(request.body(axum::body::Body::empty()).unwrap())
-        .await
-        .unwrap();
+    send(state, request.body(axum::body::Body::empty()).unwrap()).await
+}
+
+/// Any request through the router (no socket), answered as by [`get`].
+pub async fn send(
+    state: &fleetmap_server::AppState,
+    request: axum::http::Request<axum::body::Body>,
+) -> (axum::http::StatusCode, axum::http::HeaderMap, Vec<u8>) {
+    use tower::ServiceExt;
+    let response = fleetmap_server::app(state.clone()).oneshot(request).await.unwrap();
     let status = response.status();
     let headers = response.headers().clone();
     let body = axum::body::to_bytes(response.into_body(), 1 << 24).await.unwrap().to_vec();
