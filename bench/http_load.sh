@@ -40,7 +40,7 @@ SERVER=
 trap '[ -n "$SERVER" ] && kill "$SERVER" 2>/dev/null; rm -f "$BIN"' EXIT
 
 start_demo() { # scenario robots filter
-  "$BIN" demo --scenario "$1" --robots "$2" --filter "$3" --http "$HTTP" --zenoh "$ZENOH" \
+  "$BIN" demo --scenario "$1" --robots "$2" --filter "$3" --http "$HTTP" --zenoh "$ZENOH" --http-rate-limit 0 \
     --duration $((WARMUP + 2 * DURATION + 30)) >>"$LOG" 2>&1 &
   SERVER=$!
   echo "== demo $1 with $2 robots (pid $SERVER); warming up ${WARMUP}s" >&2

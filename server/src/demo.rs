@@ -53,6 +53,10 @@ pub struct DemoArgs {
     /// domain id, topic `/map`.
     #[arg(long, value_name = "DOMAIN_ID")]
     pub ros2_domain: Option<u32>,
+    /// HTTP requests per second allowed per client IP (`0`: no limit, e.g. for load tests
+    /// from one machine).
+    #[arg(long, default_value_t = crate::http_security::HttpSecurityConfig::default().rate_limit_per_s)]
+    pub http_rate_limit: u32,
 }
 
 /// The JSON line `demo --duration` prints.
@@ -147,6 +151,10 @@ pub async fn run(args: &DemoArgs) -> anyhow::Result<Option<DemoReport>> {
             enabled: args.ros2_domain.is_some(),
             domain_id: args.ros2_domain.unwrap_or(0),
             ..crate::ros2::Ros2Config::default()
+        },
+        http_security: crate::http_security::HttpSecurityConfig {
+            rate_limit_per_s: args.http_rate_limit,
+            ..crate::http_security::HttpSecurityConfig::default()
         },
         ..ServerConfig::default()
     };
