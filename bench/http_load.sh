@@ -4,7 +4,11 @@
 #
 #   1. GET /api/v1/map with 100 robots (fleet_4_200 regenerated for 100: landmarks, no lidar);
 #   2. one grid tile as a PNG (grid.png over tile (0, 0)'s 32 × 32 cells) with the warehouse
-#      scenario's 3 lidar robots mapping with grid-rbpf (no shipped scenario has 100 lidars).
+#      scenario's 3 lidar robots mapping with grid-rbpf (no shipped scenario has 100 lidars)
+#      and, so that 100 robots feed the server here too, 97 more landmark robots (r4..r100 of
+#      fleet_4_200 regenerated for 100, SEIF) as separate `fleetmap-agent run` processes at
+#      nice 10, like the demo's own robots (server/src/demo.rs: on a fleet their filters run
+#      on their own computers).
 #
 # Each URL is loaded paced (bench/wrk_paced.lua: CONNECTIONS × PACE_MS ≈ the offered rate;
 # 24 × 10 ms ≈ 2,000 req/s with the server's latency) and then closed-loop (as fast as wrk can).
@@ -12,11 +16,13 @@
 #   bench/http_load.sh
 #   ROBOTS=50 CONNECTIONS=40 PACE_MS=10 DURATION=30 bench/http_load.sh
 #
-# Needs wrk (`apt-get install -y wrk`). The servers' stderr goes to $LOG. FLEETMAP_BIN=path
-# skips the build and uses that binary.
+# Needs wrk (`apt-get install -y wrk`). The servers' and agents' stderr goes to $LOG.
+# FLEETMAP_BIN=path and FLEETMAP_AGENT_BIN=path skip the build and use those binaries.
+# BACKGROUND_ROBOTS=0 leaves the tile phase to the 3 lidar robots.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROBOTS=${ROBOTS:-100}
+BACKGROUND_ROBOTS=${BACKGROUND_ROBOTS:-97}
 CONNECTIONS=${CONNECTIONS:-24}
 THREADS=${THREADS:-2}
 PACE_MS=${PACE_MS:-10}
@@ -29,15 +35,28 @@ command -v wrk >/dev/null || { echo "wrk not found: apt-get install -y wrk" >&2;
 
 # A private copy: another build into a shared target directory cannot swap the binary mid-run.
 BIN=$(mktemp /tmp/fleetmap-server.XXXXXX)
-if [ -n "${FLEETMAP_BIN:-}" ]; then
-  cp "$FLEETMAP_BIN" "$BIN" # an already built binary of this checkout
+AGENT_BIN=$(mktemp /tmp/fleetmap-agent.XXXXXX)
+FLEET_TOML=$(mktemp /tmp/fleetmap-fleet100.XXXXXX.toml)
+if [ -n "${FLEETMAP_BIN:-}" ] && [ -n "${FLEETMAP_AGENT_BIN:-}" ]; then
+  cp "$FLEETMAP_BIN" "$BIN" # already built binaries of this checkout
+  cp "$FLEETMAP_AGENT_BIN" "$AGENT_BIN"
 else
-  cargo build --release -p fleetmap-server >&2
+  cargo build --release -p fleetmap-server -p fleetmap-agent >&2
   cp "${CARGO_TARGET_DIR:-target}/release/fleetmap-server" "$BIN"
+  cp "${CARGO_TARGET_DIR:-target}/release/fleetmap-agent" "$AGENT_BIN"
 fi
-chmod +x "$BIN"
+chmod +x "$BIN" "$AGENT_BIN"
+# fleet_4_200 with 100 robots: the background robots' scenario (`count = 4` is the fleet size).
+sed 's/^count = 4$/count = 100/' sim/scenarios/fleet_4_200.toml >"$FLEET_TOML"
+grep -q '^count = 100$' "$FLEET_TOML" || { echo "could not set the fleet size in $FLEET_TOML" >&2; exit 1; }
 SERVER=
-trap '[ -n "$SERVER" ] && kill "$SERVER" 2>/dev/null; rm -f "$BIN"' EXIT
+AGENTS=()
+cleanup() {
+  [ -n "$SERVER" ] && kill "$SERVER" 2>/dev/null
+  [ ${#AGENTS[@]} -gt 0 ] && kill "${AGENTS[@]}" 2>/dev/null
+  rm -f "$BIN" "$AGENT_BIN" "$FLEET_TOML"
+}
+trap cleanup EXIT
 
 start_demo() { # scenario robots filter
   "$BIN" demo --scenario "$1" --robots "$2" --filter "$3" --http "$HTTP" --zenoh "$ZENOH" --http-rate-limit 0 \
@@ -54,6 +73,21 @@ stop_demo() {
   SERVER=
 }
 
+start_background_robots() { # first last: robots rFIRST..rLAST of $FLEET_TOML, SEIF, nice 10
+  for k in $(seq "$1" "$2"); do
+    nice -n 10 "$AGENT_BIN" run --connect "$ZENOH" --robot-id "r$k" --scenario "$FLEET_TOML" \
+      --filter seif >>"$LOG" 2>&1 &
+    AGENTS+=($!)
+  done
+  echo "== $(($2 - $1 + 1)) background robots r$1..r$2 started" >&2
+}
+
+stop_background_robots() {
+  [ ${#AGENTS[@]} -gt 0 ] && kill "${AGENTS[@]}" 2>/dev/null
+  wait "${AGENTS[@]}" 2>/dev/null || true
+  AGENTS=()
+}
+
 load() { # url
   echo "== $1: paced, $CONNECTIONS connections x ${PACE_MS} ms"
   PACE_MS=$PACE_MS wrk -t"$THREADS" -c"$CONNECTIONS" -d"${DURATION}s" --latency -s bench/wrk_paced.lua "$1"
@@ -63,12 +97,21 @@ load() { # url
 
 start_demo fleet_4_200 "$ROBOTS" seif
 load "http://$HTTP/api/v1/map"
+echo "== after the load"; curl -sf "http://$HTTP/api/v1/stats"; echo
 curl -sf "http://$HTTP/metrics" | grep -E '^fleetmap_(map_version|fusion_latency_seconds_(count|sum)) ' || true
 stop_demo
 
 start_demo warehouse 3 grid-rbpf
+if [ "$BACKGROUND_ROBOTS" -gt 0 ]; then
+  start_background_robots 4 $((3 + BACKGROUND_ROBOTS))
+  sleep 10
+  echo "== with the background robots"; curl -sf "http://$HTTP/api/v1/stats"; echo
+fi
 TILE_M=$(curl -sf "http://$HTTP/api/v1/grid/meta" | sed -n 's/.*"tile_size_m":\([0-9.]*\).*/\1/p')
 TILE_URL="http://$HTTP/api/v1/grid.png?x0=0&y0=0&x1=${TILE_M:-1.6}&y1=${TILE_M:-1.6}"
 curl -s -o /dev/null -w "tile: HTTP %{http_code}, %{size_download} bytes\n" "$TILE_URL"
 load "$TILE_URL"
+# The robots kept mapping under the load: compare with the counts printed after the warm-up.
+echo "== after the load"; curl -sf "http://$HTTP/api/v1/stats"; echo
+stop_background_robots
 stop_demo

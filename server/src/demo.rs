@@ -7,6 +7,15 @@
 //! Ctrl-C. With `--duration` the demo stops once that much simulated time is done, the
 //! server has every robot's last message (or 5 s have passed) and prints one JSON line
 //! ([`DemoReport`]) on stdout.
+//!
+//! # The robots' CPU
+//! On a fleet each robot's filter runs on its own computer; here the robots share the server's
+//! cores. Their threads (their tokio runtime and rayon's pool, which only their grid filters
+//! use in this process) therefore run at nice [`ROBOT_THREAD_NICE`]: the kernel's fair
+//! scheduler then gives the server's fusion and HTTP threads the CPU whenever they are
+//! runnable, and the robots the rest, as if they were elsewhere. Without it, three grid-RBPF
+//! robots kept both cores busy and a cached tile PNG's p99 was 5.2 ms at 2,000 requests/s
+//! (`bench/http_load.sh`, `docs/BENCHMARKS.md`).
 
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
@@ -18,6 +27,25 @@ use fleetmap_proto as proto;
 use fleetmap_sim::Scenario;
 
 use crate::server::{Server, ServerConfig};
+
+/// Nice value of the simulated robots' threads (module docs): 10 of the range 0–19, so
+/// the robots still get about a tenth of the CPU a server thread gets when both are runnable
+/// (CFS weights 110 vs 1024) and keep real time whenever the server is idle.
+pub const ROBOT_THREAD_NICE: i32 = 10;
+
+/// Lowers the calling thread's CPU priority to [`ROBOT_THREAD_NICE`]. Linux keeps a nice value
+/// per thread (`setpriority(2)`, NOTES), so the process's other threads keep theirs. A failure
+/// (a platform where `nice` is per process, a sandbox that forbids it) is logged and changes
+/// nothing else: the demo still runs, only less fairly.
+pub fn lower_robot_thread_priority() {
+    let current = rustix::process::getpriority_process(None).unwrap_or(0);
+    if current >= ROBOT_THREAD_NICE {
+        return;
+    }
+    if let Err(error) = rustix::process::nice(ROBOT_THREAD_NICE - current) {
+        tracing::warn!(%error, "could not lower a robot thread's priority");
+    }
+}
 
 /// Arguments of `fleetmap-server demo`.
 #[derive(Debug, Clone, clap::Args)]
@@ -174,12 +202,22 @@ pub async fn run(args: &DemoArgs) -> anyhow::Result<Option<DemoReport>> {
     }
     tracing::info!(robots = names.len(), scenario = %scenario.name, seed, speed = args.speed, "robots starting");
 
-    // The robots get their own runtime (as if on their own hosts), so CPU-bound filters
-    // cannot starve the server's fusion task and HTTP handlers.
+    // The robots get their own runtime and lower-priority threads (as if on their own hosts,
+    // module docs), so CPU-bound filters cannot starve the server's fusion task and HTTP
+    // handlers. Rayon's global pool is built here, before any filter uses it; in a process
+    // that already built it (tests running several demos) the first pool stays.
+    if let Err(error) = rayon::ThreadPoolBuilder::new()
+        .thread_name(|i| format!("fleetmap-robots-rayon-{i}"))
+        .start_handler(|_| lower_robot_thread_priority())
+        .build_global()
+    {
+        tracing::debug!(%error, "rayon's global pool was already built");
+    }
     let robots_runtime = RobotsRuntime(Some(
         tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
             .thread_name("fleetmap-robots")
+            .on_thread_start(lower_robot_thread_priority)
             .enable_all()
             .build()
             .context("starting the robots' runtime")?,
@@ -320,6 +358,25 @@ mod tests {
         assert_eq!(loopback_endpoint("tcp/0.0.0.0:7447"), "tcp/127.0.0.1:7447");
         assert_eq!(loopback_endpoint("tcp/[::]:7447"), "tcp/[::1]:7447");
         assert_eq!(loopback_endpoint("tcp/10.0.0.2:7447"), "tcp/10.0.0.2:7447");
+    }
+
+    /// Linux keeps nice values per thread: a robot thread's lowering leaves the thread that
+    /// spawned it (standing in for the server's threads) where it was.
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn robot_threads_run_at_lower_priority_and_only_they_do() {
+        let before = rustix::process::getpriority_process(None).unwrap();
+        let robot = std::thread::spawn(|| {
+            lower_robot_thread_priority();
+            let lowered = rustix::process::getpriority_process(None).unwrap();
+            // A second call does not lower it further.
+            lower_robot_thread_priority();
+            (lowered, rustix::process::getpriority_process(None).unwrap())
+        })
+        .join()
+        .unwrap();
+        assert_eq!(robot, (ROBOT_THREAD_NICE.max(before), ROBOT_THREAD_NICE.max(before)));
+        assert_eq!(rustix::process::getpriority_process(None).unwrap(), before);
     }
 
     #[test]
