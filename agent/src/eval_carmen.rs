@@ -32,7 +32,9 @@ use crate::datasets::carmen::{
     CarmenLog, DEFAULT_ODOMETRY_ALPHA, LaserScan, NO_RETURN_MARGIN_M, OdometryNoise, dead_reckon,
     noisy_odometry,
 };
-use crate::eval_dataset::{DatasetEvalArgs, DatasetEvalReport, DatasetKind, DroppedCounts};
+use crate::eval_dataset::{
+    DatasetEvalArgs, DatasetEvalReport, DatasetKind, DroppedCounts, rigid_alignment_2d,
+};
 use crate::grid_core::{GridCore, GridCoreConfig};
 use crate::progress::Progress;
 use crate::report::{AteSample, GrayImage, PlotData};
@@ -77,6 +79,17 @@ pub struct GridEvalStats {
     pub message_bytes_total: u64,
     /// Tile entries in all publisher messages.
     pub tiles_sent: u64,
+    /// ATE RMSE after the best rigid 2-D fit of the estimated positions onto the corrected
+    /// ones ([`rigid_alignment_2d`]) [m]: the error left once a rotation of the whole map
+    /// (which the no-alignment ATE counts in full) is taken out.
+    pub ate_rigid_fit_rmse_m: Option<f64>,
+    /// Relative pose error between consecutive scans, translation RMSE [m]: of
+    /// `(ref_k⁻¹ ⊕ ref_{k+1})⁻¹ ⊕ (est_k⁻¹ ⊕ est_{k+1})`, the local accuracy measure of
+    /// Kümmerle et al., "On measuring the accuracy of SLAM algorithms", Autonomous Robots
+    /// 27(4), 2009, with the corrected poses' consecutive displacements as the relations.
+    pub rpe_translation_rmse_m: Option<f64>,
+    /// The same relative errors' rotation RMSE [rad].
+    pub rpe_rotation_rmse_rad: Option<f64>,
 }
 
 /// A CARMEN scan as the grid filter's [`Scan`] (see the module docs).
@@ -116,7 +129,12 @@ pub fn evaluate_carmen(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalRepo
     let log = CarmenLog::load(&args.path)
         .with_context(|| format!("loading the CARMEN log {}", args.path.display()))?;
     let first = log.scans.first().with_context(|| format!("{}: no laser scans", args.path.display()))?;
-    let noise = OdometryNoise { alpha: DEFAULT_ODOMETRY_ALPHA };
+    let scale = args.odometry_noise_scale;
+    if !(scale.is_finite() && scale >= 0.0) {
+        anyhow::bail!("--odometry-noise-scale {scale} must be finite and >= 0");
+    }
+    // α are variances per unit: the std scales by `scale`, α by its square.
+    let noise = OdometryNoise { alpha: DEFAULT_ODOMETRY_ALPHA.map(|a| a * scale * scale) };
     let increments = noisy_odometry(&log.scans, &noise, args.seed)?;
     let load_s = load_started.elapsed().as_secs_f64();
 
@@ -159,6 +177,7 @@ pub fn evaluate_carmen(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalRepo
     let (mut messages, mut max_message_bytes) = (0u64, 0usize);
     let (mut scans, mut events_after_end, mut duration_s) = (0u64, 0u64, 0.0);
     let mut last_epoch = core.slam().best_epoch();
+    let (mut estimates, mut references) = (Vec::new(), Vec::new());
     for (index, scan) in log.scans.iter().enumerate() {
         let now_s = time_of(index, scan);
         if args.max_seconds.is_some_and(|limit| now_s > limit) {
@@ -190,6 +209,8 @@ pub fn evaluate_carmen(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalRepo
         }
         let estimate = core.pose();
         let reference = scan.world_from_laser;
+        estimates.push(estimate);
+        references.push(reference);
         let reckoned = dead_reckoning[index];
         ate.add((estimate.translation() - reference.translation()).norm());
         dead_reckoning_ate.add((reckoned.translation() - reference.translation()).norm());
@@ -211,6 +232,8 @@ pub fn evaluate_carmen(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalRepo
     grid.ms_per_update_max = update_ms.iter().copied().fold(0.0, f64::max);
     grid.scans_per_s = scans as f64 / wall_s.max(1e-9);
     grid.tiles = core.map().tile_count();
+    grid.ate_rigid_fit_rmse_m = rigid_fit_ate(&estimates, &references);
+    (grid.rpe_translation_rmse_m, grid.rpe_rotation_rmse_rad) = relative_pose_error(&estimates, &references);
     plot.title = format!(
         "CARMEN {}, grid-rbpf {} particles: ATE {} m (dead reckoning {} m)",
         log.name(),
@@ -252,6 +275,32 @@ pub fn evaluate_carmen(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalRepo
     })
 }
 
+/// ATE RMSE after the best rigid fit of `estimates`' positions onto `references`'.
+fn rigid_fit_ate(estimates: &[Pose2], references: &[Pose2]) -> Option<f64> {
+    let from: Vec<_> = estimates.iter().map(Pose2::translation).collect();
+    let to: Vec<_> = references.iter().map(Pose2::translation).collect();
+    let fit = rigid_alignment_2d(&from, &to)?;
+    let mut rmse = Rmse::default();
+    for (f, t) in from.iter().zip(&to) {
+        rmse.add((fit.transform_point(f) - t).norm());
+    }
+    rmse.value()
+}
+
+/// Translation and rotation RMSE of the relative pose errors between consecutive poses (see
+/// [`GridEvalStats::rpe_translation_rmse_m`]).
+fn relative_pose_error(estimates: &[Pose2], references: &[Pose2]) -> (Option<f64>, Option<f64>) {
+    let (mut translation, mut rotation) = (Rmse::default(), Rmse::default());
+    for (e, r) in estimates.windows(2).zip(references.windows(2)) {
+        let estimated = e[0].inverse().compose(&e[1]);
+        let reference = r[0].inverse().compose(&r[1]);
+        let error = reference.inverse().compose(&estimated);
+        translation.add(error.x.hypot(error.y));
+        rotation.add(error.theta.abs());
+    }
+    (translation.value(), rotation.value())
+}
+
 fn xy(pose: &Pose2) -> [f64; 2] {
     [pose.x, pose.y]
 }
@@ -272,5 +321,34 @@ mod tests {
         assert_eq!(quantile(&values, 0.0), 1.0);
         assert_eq!(quantile(&[], 0.5), 0.0);
         assert_eq!(quantile(&[3.0], 0.99), 3.0);
+    }
+
+    /// A path that is the reference rotated and shifted as a whole has a large ATE, none after
+    /// the rigid fit, and no relative error; a single step's slip shows in the relative error
+    /// as that slip.
+    #[test]
+    fn rigid_fit_and_relative_errors_separate_global_from_local_error() {
+        let references: Vec<Pose2> =
+            (0..40).map(|k| Pose2::new(0.3 * k as f64, (0.2 * k as f64).sin(), 0.1 * k as f64)).collect();
+        let world_offset = Pose2::new(1.0, -2.0, 0.3);
+        let moved: Vec<Pose2> = references.iter().map(|r| world_offset.compose(r)).collect();
+        assert!(rigid_fit_ate(&moved, &references).unwrap() < 1e-9);
+        let (t, r) = relative_pose_error(&moved, &references);
+        assert!(t.unwrap() < 1e-9 && r.unwrap() < 1e-9, "{t:?} {r:?}");
+
+        // Slip of 0.1 m forward and 0.05 rad at the end of step 10 → 11, carried on by the
+        // rest of the path.
+        let slip = Pose2::new(0.1, 0.0, 0.05);
+        let mut slipped = references.clone();
+        let after_slip = references[11].compose(&slip);
+        for k in 11..slipped.len() {
+            slipped[k] = after_slip.compose(&references[11].inverse().compose(&references[k]));
+        }
+        let (t, r) = relative_pose_error(&slipped, &references);
+        let steps = (references.len() - 1) as f64;
+        assert!((t.unwrap() - (0.1f64.powi(2) / steps).sqrt()).abs() < 1e-9, "{t:?}");
+        assert!((r.unwrap() - (0.05f64.powi(2) / steps).sqrt()).abs() < 1e-9, "{r:?}");
+        // A bent path is not a rigid motion of the reference: the fit cannot take it out.
+        assert!(rigid_fit_ate(&slipped, &references).unwrap() > 1e-3);
     }
 }

@@ -117,6 +117,11 @@ pub struct DatasetEvalArgs {
     /// Seed of the filter's random number generator (particle filters).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// CARMEN: scale of the synthetic odometry noise's standard deviations (1 = the default
+    /// `DEFAULT_ODOMETRY_ALPHA`; 0 = the corrected poses' exact increments, which isolates
+    /// the scan matcher's own drift).
+    #[arg(long, default_value_t = 1.0, value_name = "K")]
+    pub odometry_noise_scale: f64,
 }
 
 impl DatasetEvalArgs {
@@ -133,6 +138,7 @@ impl DatasetEvalArgs {
             report: None,
             max_seconds: None,
             seed: 0,
+            odometry_noise_scale: 1.0,
         }
     }
 }
@@ -813,6 +819,12 @@ fn print_table(r: &DatasetEvalReport) {
             g.tiles, g.best_epoch_changes, g.resamplings, g.tiles_sent, g.message_bytes_total
         );
         println!("scans/s             {:.1}", g.scans_per_s);
+        println!(
+            "ATE after rigid fit {} m; relative pose error per scan {} m, {} rad (RMSE)",
+            fmt_opt(g.ate_rigid_fit_rmse_m, 4),
+            fmt_opt(g.rpe_translation_rmse_m, 4),
+            fmt_opt(g.rpe_rotation_rmse_rad, 5)
+        );
     }
     let d = &r.dropped;
     println!(

@@ -77,14 +77,18 @@ struct EvalCli {
     /// Datasets: replay at most this many seconds from the start.
     #[arg(long, value_name = "S")]
     max_seconds: Option<f64>,
+    /// CARMEN: scale of the synthetic odometry noise's standard deviations (default 1; 0 feeds
+    /// the corrected poses' exact increments).
+    #[arg(long, value_name = "K")]
+    odometry_noise_scale: Option<f64>,
 }
 
 impl EvalCli {
     fn run(self) -> anyhow::Result<()> {
         if let Some(scenario) = self.scenario {
             anyhow::ensure!(
-                self.report.is_none() && self.max_seconds.is_none(),
-                "--report and --max-seconds apply to --dataset runs"
+                self.report.is_none() && self.max_seconds.is_none() && self.odometry_noise_scale.is_none(),
+                "--report, --max-seconds and --odometry-noise-scale apply to --dataset runs"
             );
             let args = fleetmap_agent::eval::EvalArgs {
                 scenario,
@@ -122,6 +126,7 @@ impl EvalCli {
             report: self.report,
             max_seconds: self.max_seconds,
             seed: self.seed.unwrap_or(0),
+            odometry_noise_scale: self.odometry_noise_scale.unwrap_or(1.0),
             ..DatasetEvalArgs::new(dataset, path)
         };
         fleetmap_agent::eval_dataset::run(&args)

@@ -88,4 +88,27 @@ fn bad_paths_and_filters_are_clear_errors() {
 
     let no_particles = DatasetEvalArgs { particles: 0, ..args(fixture()) };
     assert!(evaluate_dataset(&no_particles).is_err());
+
+    for scale in [-1.0, f64::NAN, f64::INFINITY] {
+        let bad_noise = DatasetEvalArgs { odometry_noise_scale: scale, ..args(fixture()) };
+        let message = format!("{:#}", evaluate_dataset(&bad_noise).unwrap_err());
+        assert!(message.contains("--odometry-noise-scale"), "{scale}: {message}");
+    }
+}
+
+/// `--odometry-noise-scale 0` feeds the corrected poses' own increments: dead reckoning then
+/// reproduces the reference, so its ATE is zero up to rounding, while the default noise's is not.
+#[test]
+fn zero_odometry_noise_makes_dead_reckoning_exact() {
+    let exact = evaluate_dataset(&DatasetEvalArgs {
+        odometry_noise_scale: 0.0,
+        max_seconds: Some(60.0),
+        ..args(fixture())
+    })
+    .unwrap();
+    let noisy = evaluate_dataset(&DatasetEvalArgs { max_seconds: Some(60.0), ..args(fixture()) }).unwrap();
+    let dead_reckoning =
+        |r: &fleetmap_agent::eval_dataset::DatasetEvalReport| r.dead_reckoning_ate_rmse_m.unwrap();
+    assert!(dead_reckoning(&exact) < 1e-9, "{}", dead_reckoning(&exact));
+    assert!(dead_reckoning(&noisy) > 1e-3, "{}", dead_reckoning(&noisy));
 }
