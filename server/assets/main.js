@@ -34,6 +34,37 @@ const state = {
   frames: 0,
 };
 
+/** Where this tab keeps the read token (see `readToken`). */
+const TOKEN_KEY = "fleetmap-read-token";
+
+/** The read token of a server that needs one (`[http_security] read_token`): taken from the
+ * page's fragment, `/#token=…` (a fragment is never sent to the server, so the token stays out
+ * of its logs), removed from the address bar, and kept in this tab's sessionStorage. */
+function readToken() {
+  const fromFragment = new URLSearchParams(location.hash.slice(1)).get("token");
+  if (fromFragment) {
+    sessionStorage.setItem(TOKEN_KEY, fromFragment);
+    history.replaceState(null, "", location.pathname + location.search);
+  }
+  return sessionStorage.getItem(TOKEN_KEY);
+}
+const token = readToken();
+
+/** `fetch` of an API URL, uncached, with the read token's `Authorization` header if there is
+ * one. */
+function api(url, options = {}) {
+  const headers = { ...(options.headers ?? {}) };
+  if (token) headers.Authorization = `Bearer ${token}`;
+  return fetch(url, { cache: "no-store", ...options, headers });
+}
+
+/** Shows that the server refused the viewer's token (or its lack of one). */
+function showUnauthorized() {
+  const stream = $("stream");
+  stream.textContent = token ? "read token refused" : "this server needs a read token: open /#token=…";
+  stream.className = "bad";
+}
+
 function colourOf(id) {
   if (!state.colours.has(id)) state.colours.set(id, ROBOT_PALETTE[state.colours.size % ROBOT_PALETTE.length]);
   return state.colours.get(id);
@@ -79,8 +110,12 @@ function coalesced(fn, intervalMs) {
 
 async function fetchMap() {
   const headers = state.mapEtag ? { "If-None-Match": state.mapEtag } : {};
-  const response = await fetch("/api/v1/map", { headers, cache: "no-store" });
+  const response = await api("/api/v1/map", { headers });
   if (response.status === 304) return;
+  if (response.status === 401) {
+    showUnauthorized();
+    return;
+  }
   if (!response.ok) throw new Error(`/api/v1/map: ${response.status}`);
   const map = await response.json();
   state.mapEtag = response.headers.get("ETag");
@@ -107,7 +142,7 @@ async function fetchMap() {
 /** The grid image for the bounds `/api/v1/grid/meta` reports, requested as exactly that
  * region so that image and placement always agree; revalidated with its ETag. */
 async function fetchGrid() {
-  const response = await fetch("/api/v1/grid/meta", { cache: "no-store" });
+  const response = await api("/api/v1/grid/meta");
   if (!response.ok) throw new Error(`/api/v1/grid/meta: ${response.status}`);
   const meta = await response.json();
   const info = $("grid-info");
@@ -123,7 +158,7 @@ async function fetchGrid() {
   const url = `/api/v1/grid.png?x0=${b.x0}&y0=${b.y0}&x1=${b.x1}&y1=${b.y1}`;
   const sameRegion = state.grid && ["x0", "y0", "x1", "y1"].every((k) => state.grid.bounds[k] === b[k]);
   const headers = sameRegion && state.grid.etag ? { "If-None-Match": state.grid.etag } : {};
-  const image = await fetch(url, { headers, cache: "no-store" });
+  const image = await api(url, { headers });
   if (image.status === 304) {
     state.grid.version = meta.version;
     return;
@@ -142,9 +177,8 @@ async function fetchStatuses() {
   if (!state.map) return;
   const ids = state.map.robots.map((r) => r.id);
   const [stats, ...statuses] = await Promise.all([
-    fetch("/api/v1/stats", { cache: "no-store" }).then((r) => (r.ok ? r.json() : null)),
-    ...ids.map((id) =>
-      fetch(`/api/v1/robots/${encodeURIComponent(id)}`, { cache: "no-store" }).then((r) => (r.ok ? r.json() : null))),
+    api("/api/v1/stats").then((r) => (r.ok ? r.json() : null)),
+    ...ids.map((id) => api(`/api/v1/robots/${encodeURIComponent(id)}`).then((r) => (r.ok ? r.json() : null))),
   ]);
   const fetched = performance.now();
   state.stats = stats;
@@ -157,7 +191,7 @@ async function fetchStatuses() {
 async function fetchHealth() {
   const health = $("health");
   try {
-    const response = await fetch("/api/v1/health", { cache: "no-store" });
+    const response = await api("/api/v1/health");
     const body = await response.json();
     health.textContent = body.status;
     health.className = body.status === "ok" ? "ok" : "bad";
@@ -172,7 +206,8 @@ const refreshStatuses = coalesced(fetchStatuses, STATUS_INTERVAL_MS);
 
 function subscribe() {
   const stream = $("stream");
-  const events = new EventSource("/api/v1/events");
+  // EventSource cannot send headers: the event stream alone takes the token as a parameter.
+  const events = new EventSource(token ? `/api/v1/events?access_token=${encodeURIComponent(token)}` : "/api/v1/events");
   events.onopen = () => {
     stream.textContent = "connected";
     stream.className = "ok";
@@ -182,6 +217,8 @@ function subscribe() {
     stream.textContent = events.readyState === EventSource.CLOSED ? "closed" : "reconnecting";
     stream.className = "bad";
     fetchHealth();
+    // A refused stream is closed for good (EventSource does not retry a 401): say why.
+    if (events.readyState === EventSource.CLOSED) api("/api/v1/stats").then((r) => r.status === 401 && showUnauthorized());
   };
   events.onmessage = (message) => {
     const event = JSON.parse(message.data);

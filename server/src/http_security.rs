@@ -26,7 +26,12 @@
 //!   token was sent); the read token on an admin request is `403` with
 //!   `error="insufficient_scope"`. Tokens are compared in constant time (`subtle`).
 //!
-//! With `read_token` set the embedded viewer's data requests are refused: it sends no token.
+//! The event stream alone also takes the read token as an `access_token` query parameter
+//! (RFC 6750 §2.3, [`QUERY_TOKEN_PATHS`]): a browser's `EventSource` cannot set headers. Query
+//! strings end up in proxies' and browsers' histories, so every other path, and every admin
+//! request, takes the header only. The embedded viewer takes its token from the page's
+//! fragment (`/#token=…`, never sent to the server), keeps it in the tab's `sessionStorage`
+//! and sends it as the header, or on the event stream as the parameter.
 
 use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::num::NonZeroU32;
@@ -49,6 +54,9 @@ pub const ADMIN_PREFIX: &str = "/api/v1/admin/";
 /// Paths served without a token even when `read_token` is set: liveness probes, the API
 /// document and the viewer's static files (no fleet data).
 pub const OPEN_PATHS: [&str; 4] = ["/api/v1/health", "/api/v1/openapi.json", "/", "/api/docs"];
+
+/// Read paths that also take the token as an `access_token` query parameter (module docs).
+pub const QUERY_TOKEN_PATHS: [&str; 1] = ["/api/v1/events"];
 
 /// Prefix of the viewer's static files (open, like [`OPEN_PATHS`]).
 const OPEN_PREFIX: &str = "/viewer/";
@@ -244,9 +252,25 @@ fn bearer_token(request: &Request) -> Option<&[u8]> {
     scheme.eq_ignore_ascii_case(b"bearer ").then_some(token).filter(|t| !t.is_empty())
 }
 
+/// The `access_token` query parameter of a `GET`/`HEAD` on one of [`QUERY_TOKEN_PATHS`]
+/// (percent-decoded), if it has one. The parameter anywhere else is ignored, not an error, so
+/// that it never authorizes what the header alone may.
+fn query_token(request: &Request) -> Option<Vec<u8>> {
+    let uri = request.uri();
+    if !matches!(*request.method(), Method::GET | Method::HEAD) || !QUERY_TOKEN_PATHS.contains(&uri.path()) {
+        return None;
+    }
+    form_urlencoded::parse(uri.query()?.as_bytes())
+        .find(|(name, _)| name == "access_token")
+        .map(|(_, value)| value.into_owned().into_bytes())
+        .filter(|t| !t.is_empty())
+}
+
 /// Checks the request's bearer token (see the [module docs](self)).
 pub async fn authorize(State(state): State<AppState>, request: Request, next: Next) -> Response {
-    let decision = state.security.decide(request.method(), request.uri().path(), bearer_token(&request));
+    let from_query = query_token(&request);
+    let presented = bearer_token(&request).or(from_query.as_deref());
+    let decision = state.security.decide(request.method(), request.uri().path(), presented);
     let (status, message, challenge) = match decision {
         Decision::Allow => return next.run(request).await,
         Decision::Unauthenticated { token_sent: false } => {
@@ -353,6 +377,26 @@ mod tests {
         let open = security(None, None);
         assert_eq!(open.decide(&get, "/api/v1/map", None), Allow);
         assert_eq!(open.decide(&post, forget, a), Disabled);
+    }
+
+    fn get(uri: &str) -> Request {
+        Request::builder().uri(uri).body(axum::body::Body::empty()).unwrap()
+    }
+
+    /// The query parameter counts on the event stream's reads only, percent-decoded.
+    #[test]
+    fn query_tokens_only_on_the_event_stream() {
+        assert_eq!(query_token(&get(&format!("/api/v1/events?access_token={READ}"))), Some(READ.into()));
+        assert_eq!(query_token(&get("/api/v1/events?x=1&access_token=a%2Db")), Some(b"a-b".to_vec()));
+        assert_eq!(query_token(&get("/api/v1/events?access_token=")), None);
+        assert_eq!(query_token(&get("/api/v1/events")), None);
+        assert_eq!(query_token(&get(&format!("/api/v1/map?access_token={READ}"))), None);
+        let post = Request::builder()
+            .method(Method::POST)
+            .uri(format!("/api/v1/events?access_token={ADMIN}"))
+            .body(axum::body::Body::empty())
+            .unwrap();
+        assert_eq!(query_token(&post), None);
     }
 
     #[test]

@@ -99,6 +99,40 @@ async fn reads_need_the_read_token_when_one_is_configured() {
     }
 }
 
+/// The status of a `GET` on `uri` without reading the body (an event stream never ends).
+async fn status_only(state: &AppState, uri: &str) -> StatusCode {
+    use tower::ServiceExt;
+    let request = Request::builder().uri(uri).body(Body::empty()).unwrap();
+    fleetmap_server::app(state.clone()).oneshot(request).await.unwrap().status()
+}
+
+/// `EventSource` cannot send headers: the event stream also takes `?access_token=`, and no
+/// other path does (the viewer sends the header there).
+#[tokio::test]
+async fn the_event_stream_takes_the_read_token_as_a_query_parameter_and_nothing_else_does() {
+    let (state, _) = setup(tokens());
+    assert_eq!(status_only(&state, "/api/v1/events").await, StatusCode::UNAUTHORIZED);
+    assert_eq!(status_only(&state, &format!("/api/v1/events?access_token={READ}")).await, StatusCode::OK);
+    assert_eq!(
+        status_only(&state, &format!("/api/v1/events?access_token={READ}x")).await,
+        StatusCode::UNAUTHORIZED
+    );
+    assert_eq!(
+        status_only(&state, &format!("/api/v1/map?access_token={READ}")).await,
+        StatusCode::UNAUTHORIZED
+    );
+    assert_eq!(
+        status_only(&state, &format!("/api/v1/stats?access_token={ADMIN}")).await,
+        StatusCode::UNAUTHORIZED
+    );
+    let forget = Request::builder()
+        .method(Method::POST)
+        .uri(format!("{FORGET_R1}?access_token={ADMIN}"))
+        .body(Body::empty())
+        .unwrap();
+    assert_eq!(send(&state, forget).await.0, StatusCode::UNAUTHORIZED);
+}
+
 #[tokio::test]
 async fn forgetting_a_robot_needs_the_admin_token_and_drops_its_map() {
     let (mut state, core) = setup(tokens());

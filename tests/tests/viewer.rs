@@ -323,3 +323,95 @@ async fn the_viewer_shows_three_live_robots_and_their_map() {
     }
     server.shutdown().await.unwrap();
 }
+
+/// A server with a read token: the viewer opened at `/#token=…` loads the map and keeps the
+/// event stream connected (the stream takes the token as `?access_token=`, every other
+/// request as the header), the token leaves the address bar, and a tab without it says why
+/// it shows nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_viewer_passes_a_read_token_from_the_page_fragment() {
+    let Some(chromium) = find_on_path(&["chromium", "chromium-browser"]) else {
+        println!("SKIPPED: chromium not installed (apt-get install chromium; .ci/run does it as root)");
+        return;
+    };
+    const READ: &str = "viewer-read-token-0123456789abcdef0123";
+    let zenoh_port = free_port();
+    let config = ServerConfig {
+        zenoh: vec![format!("tcp/127.0.0.1:{zenoh_port}")],
+        http: "127.0.0.1:0".into(),
+        http_security: fleetmap_server::http_security::HttpSecurityConfig {
+            read_token: Some(READ.into()),
+            ..Default::default()
+        },
+        ..ServerConfig::default()
+    };
+    let server = Server::start(&config).await.unwrap();
+    let addr = server.http_addr();
+
+    let mut scenario = fleetmap_sim::scenarios::load("fleet_4_200").unwrap();
+    scenario.robots.count = Some(1);
+    scenario.duration_s = 20.0;
+    scenario.validate().unwrap();
+    let connect = [format!("tcp/127.0.0.1:{zenoh_port}")];
+    let mut agent = RobotAgent::new(&scenario, scenario.seed, "r1", FilterKind::Ekf, 1).unwrap();
+    let session = shell::open_client(shell::client_config(&connect).unwrap());
+    let link = Link::spawn(session, proto::keys::DEFAULT_FLEET, "r1", Link::DEFAULT_CAPACITY);
+    let robot = tokio::spawn(async move {
+        let options = DriveOptions { speed: 20.0, ..DriveOptions::default() };
+        shell::drive(&mut agent, &link, &options).await.unwrap();
+        let _ = shell::heartbeat(&mut agent, &link).await;
+    });
+
+    let mut http = HttpClient::connect(addr).await.unwrap();
+    assert_eq!(http.get("/api/v1/map", &[]).await.unwrap().status, 401);
+    let authorization = format!("Bearer {READ}");
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let map =
+            http.get("/api/v1/map", &[("Authorization", &authorization)]).await.unwrap().json().unwrap();
+        if map["robots"].as_array().unwrap().len() == 1 && !map["landmarks"].as_array().unwrap().is_empty() {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the map never had its robot: {map}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+
+    let base = format!("http://{addr}/");
+    let (with_token, address_bar, without_token) = tokio::task::spawn_blocking(move || {
+        let mut browser = Browser::launch(&chromium, Instant::now() + BROWSER_TIMEOUT);
+        browser.open(&format!("{base}#token={READ}"));
+        browser.wait_for("a frame with the robot", STATUS, |s| {
+            status_field(s, "drawn") > 0 && status_field(s, "robots") == 1 && status_field(s, "landmarks") > 0
+        });
+        browser.wait_for(
+            "the event stream connected",
+            "document.getElementById('stream').textContent",
+            |s| s.as_str() == Some("connected"),
+        );
+        let with_token = browser.evaluate("document.documentElement.outerHTML");
+        let address_bar = browser.evaluate("location.href");
+        // A new browser (fresh profile: no sessionStorage) without the fragment.
+        drop(browser);
+        let mut browser = Browser::launch(&chromium, Instant::now() + BROWSER_TIMEOUT);
+        browser.open(&base);
+        let without_token = browser.wait_for(
+            "the page saying it needs a token",
+            "document.getElementById('stream').textContent",
+            |s| s.as_str().is_some_and(|t| t.contains("needs a read token")),
+        );
+        (with_token.as_str().unwrap_or_default().to_owned(), address_bar, without_token)
+    })
+    .await
+    .unwrap();
+    assert!(with_token.contains("data-robot-id=\"r1\""), "{with_token}");
+    assert!(with_token.contains("<dd id=\"stream\" class=\"ok\">connected</dd>"), "{with_token}");
+    assert_eq!(
+        address_bar.as_str(),
+        Some(format!("http://{addr}/").as_str()),
+        "the token left the address bar"
+    );
+    println!("without the token the page says: {without_token}");
+
+    robot.abort();
+    server.shutdown().await.unwrap();
+}
