@@ -2,6 +2,7 @@
 //!
 //! - [`core`]: the sans-IO agent core (local SLAM + what to send), no `.await`, no clock.
 //! - [`grid_core`]: the sans-IO occupancy-grid core (grid RBPF + which tiles to send).
+//! - [`faults`]: seeded drops, duplicates and reordering on a link's send path (tests).
 //! - [`filters`]: builds the configured estimator (EKF-SLAM, SEIF, FastSLAM 1.0/2.0).
 //! - [`source`]: the simulator as a robot data source.
 //! - [`datasets`]: loaders for real datasets (UTIAS MR.CLAM, Victoria Park, CARMEN).
@@ -16,6 +17,7 @@ pub mod datasets;
 pub mod eval;
 pub mod eval_carmen;
 pub mod eval_dataset;
+pub mod faults;
 pub mod filters;
 pub mod grid_core;
 pub mod progress;

@@ -665,6 +665,8 @@ pub struct Link {
     connected: Arc<AtomicBool>,
     published: Arc<AtomicU64>,
     ack: AckSlot,
+    /// Seeded send-path faults (tests only, see [`crate::faults`]).
+    faults: Option<crate::faults::SharedFaults>,
 }
 
 /// How often the link checks which routers its session is connected to.
@@ -811,7 +813,12 @@ impl Link {
             }
             Ok(summary)
         });
-        Self { tx, task, connected, published, ack }
+        Self { tx, task, connected, published, ack, faults: None }
+    }
+
+    /// Routes every message of this link through `faults` (fault-injection tests).
+    pub fn with_faults(self, faults: crate::faults::SharedFaults) -> Self {
+        Self { faults: Some(faults), ..self }
     }
 
     /// The server's latest ack answer since the last call (`Some(stored)`), if one arrived.
@@ -827,6 +834,9 @@ impl Link {
     /// Queues one encoded message for the topic of `kind` (the kind of its body); `false`
     /// (message dropped) if the queue is full.
     pub fn try_send_kind(&self, kind: proto::keys::TopicKind, bytes: Vec<u8>) -> bool {
+        if let Some(faults) = &self.faults {
+            return crate::faults::offer_to_queue(faults, kind, bytes, &self.tx);
+        }
         self.tx.try_send((kind, bytes)).is_ok()
     }
 
