@@ -419,6 +419,63 @@ struct RobotState {
     trajectory: TrajectoryLog,
     /// [`ServerCore::forget_robot`] dropped the current epoch: its messages are ignored.
     forgotten: bool,
+    /// The seqs of its recent messages, to count duplicates.
+    recent: RecentSeqs,
+    /// Messages whose `(epoch, seq)` had been received already (within [`RecentSeqs::WINDOW`]).
+    duplicates: u64,
+    /// Of those, messages that still changed something (never, if fusion is idempotent).
+    duplicates_applied: u64,
+}
+
+/// Which of a robot's last [`Self::WINDOW`] seqs (of its newest epoch) were received, so a
+/// message received twice is counted as a duplicate. Fusion does not need this (an equal
+/// `(epoch, seq)` never replaces anything); it makes "no duplicate is applied" observable.
+/// Older seqs, and those before a restart of the server, are not remembered.
+#[derive(Debug, Clone, Default)]
+struct RecentSeqs {
+    epoch: u64,
+    /// One past the largest seq seen in `epoch`.
+    end: u64,
+    /// Bit `seq % WINDOW` is set when `seq` (in `end - WINDOW..end`) was seen.
+    seen: [u64; RecentSeqs::WINDOW as usize / 64],
+}
+
+impl RecentSeqs {
+    /// Seqs remembered per robot (128 bytes of bits).
+    const WINDOW: u64 = 1024;
+
+    /// Records `(epoch, seq)`; returns whether it was seen before.
+    fn insert(&mut self, epoch: u64, seq: u64) -> bool {
+        if epoch < self.epoch {
+            return false;
+        }
+        if epoch > self.epoch {
+            *self = Self { epoch, ..Self::default() };
+        }
+        let bit = |seq: u64| ((seq % Self::WINDOW / 64) as usize, 1u64 << (seq % 64));
+        if seq >= self.end {
+            // Forget the seqs that slide out of the window.
+            if seq - self.end >= Self::WINDOW {
+                self.seen = [0; Self::WINDOW as usize / 64];
+            } else {
+                for old in self.end..seq {
+                    let (word, mask) = bit(old);
+                    self.seen[word] &= !mask;
+                }
+            }
+            self.end = seq + 1;
+            let (word, mask) = bit(seq);
+            self.seen[word] |= mask;
+            return false;
+        }
+        if self.end - seq > Self::WINDOW {
+            return false;
+        }
+        let (word, mask) = bit(seq);
+        let seen = self.seen[word] & mask != 0;
+        self.seen[word] |= mask;
+        seen
+    }
 }
 
 /// Rejection counter of one key robot id.
@@ -619,6 +676,11 @@ impl ServerCore {
         self.stats.received += 1;
         self.stats.accepted += 1;
         let outcome = self.apply(now_s, robot, envelope, encoded_len, cells);
+        let state = &mut self.robots[robot as usize];
+        if state.recent.insert(envelope.epoch, envelope.seq) {
+            state.duplicates += 1;
+            state.duplicates_applied += u64::from(matches!(outcome, Outcome::Applied { .. }));
+        }
         match outcome {
             Outcome::Applied { .. } => {
                 self.stats.applied += 1;
@@ -683,6 +745,9 @@ impl ServerCore {
             generation: 0,
             trajectory: TrajectoryLog::default(),
             forgotten: false,
+            recent: RecentSeqs::default(),
+            duplicates: 0,
+            duplicates_applied: 0,
         });
         self.robot_index.insert(id.to_owned(), index);
         index
@@ -1028,6 +1093,8 @@ impl ServerCore {
             grid_tiles: self.grid.robot_tile_count(index),
             grid_tiles_total: state.tiles_total,
             stale_tiles: state.stale_tiles,
+            duplicates: state.duplicates,
+            duplicates_applied: state.duplicates_applied,
         }
     }
 

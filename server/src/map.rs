@@ -281,6 +281,11 @@ pub struct RobotStatus {
     pub grid_tiles_total: u32,
     /// Grid tiles ignored because the server's copy was as new or newer.
     pub stale_tiles: u64,
+    /// Messages received again with an `(epoch, seq)` already seen (among the robot's last
+    /// 1,024 seqs since the server started).
+    pub duplicates: u64,
+    /// Of those, messages that changed something (0 unless fusion double-applies).
+    pub duplicates_applied: u64,
 }
 
 impl RobotStatus {
@@ -305,6 +310,8 @@ impl RobotStatus {
             grid_tiles: 0,
             grid_tiles_total: 0,
             stale_tiles: 0,
+            duplicates: 0,
+            duplicates_applied: 0,
         }
     }
 }

@@ -6,6 +6,8 @@
 //! | `fleetmap_robot_messages_received_total` | counter | `robot` | messages the core handled for the robot (valid + rejected) |
 //! | `fleetmap_robot_messages_applied_total` | counter | `robot` | valid messages that changed something |
 //! | `fleetmap_robot_messages_rejected_total` | counter | `robot` | messages rejected (counted by the key's robot id) |
+//! | `fleetmap_robot_messages_duplicate_total` | counter | `robot` | messages whose `(epoch, seq)` was received already (within the core's window) |
+//! | `fleetmap_robot_duplicates_applied_total` | counter | `robot` | of those, messages that changed something (0 unless fusion double-applies) |
 //! | `fleetmap_map_version` | gauge | | the published map version |
 //! | `fleetmap_ingest_samples_received_total`, `…_dropped_total` | counter | | zenoh samples received, dropped on a full queue |
 //! | `fleetmap_fusion_latency_seconds` | histogram | | per sample: from the zenoh callback to the publication of the map version that includes it |
@@ -113,6 +115,8 @@ fn scrape_registry(version: &MapVersion, ingest: IngestStats) -> Registry {
     let received = Family::<RobotLabels, Counter>::default();
     let applied = Family::<RobotLabels, Counter>::default();
     let rejected = Family::<RobotLabels, Counter>::default();
+    let duplicates = Family::<RobotLabels, Counter>::default();
+    let duplicates_applied = Family::<RobotLabels, Counter>::default();
     let mut robots: Vec<_> = version.robots.values().collect();
     robots.sort_unstable_by(|a, b| a.id.cmp(&b.id));
     for status in robots {
@@ -120,6 +124,8 @@ fn scrape_registry(version: &MapVersion, ingest: IngestStats) -> Registry {
         received.get_or_create(&labels).inc_by(status.messages + status.rejected);
         applied.get_or_create(&labels).inc_by(status.messages.saturating_sub(status.stale));
         rejected.get_or_create(&labels).inc_by(status.rejected);
+        duplicates.get_or_create(&labels).inc_by(status.duplicates);
+        duplicates_applied.get_or_create(&labels).inc_by(status.duplicates_applied);
     }
     let map_version = Gauge::<i64>::default();
     map_version.set(i64::try_from(version.version).unwrap_or(i64::MAX));
@@ -140,6 +146,16 @@ fn scrape_registry(version: &MapVersion, ingest: IngestStats) -> Registry {
         applied,
     );
     registry.register("fleetmap_robot_messages_rejected", "Messages rejected, per key robot id", rejected);
+    registry.register(
+        "fleetmap_robot_messages_duplicate",
+        "Messages received again with an (epoch, seq) already seen, per robot",
+        duplicates,
+    );
+    registry.register(
+        "fleetmap_robot_duplicates_applied",
+        "Duplicate messages that changed the map, per robot (0 unless fusion double-applies)",
+        duplicates_applied,
+    );
     registry.register("fleetmap_map_version", "The published map version", map_version);
     registry.register("fleetmap_ingest_samples_received", "Zenoh samples received", samples_received);
     registry.register(

@@ -85,6 +85,37 @@ fn order_duplicates_and_loss_give_bit_identical_maps() {
 }
 
 #[test]
+fn duplicates_are_counted_and_never_applied() {
+    let (_, run, flush) = fleet_messages();
+    let all: Vec<Msg> = run.iter().chain(&flush).cloned().collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    // Every message 1–3 times, shuffled within windows of 50 (so every copy is within the
+    // 1,024 seqs the core remembers).
+    let mut copies: Vec<Msg> =
+        all.iter().flat_map(|m| std::iter::repeat_n(m.clone(), rng.random_range(1..=3))).collect();
+    let extra = copies.len() - all.len();
+    for window in copies.chunks_mut(50) {
+        window.shuffle(&mut rng);
+    }
+    let mut fused = core();
+    feed(&mut fused, &copies);
+    let (duplicates, applied): (u64, u64) = ["r1", "r2", "r3"]
+        .iter()
+        .map(|r| fused.robot_status(r).unwrap())
+        .map(|s| (s.duplicates, s.duplicates_applied))
+        .fold((0, 0), |(d, a), (ds, as_)| (d + ds, a + as_));
+    assert_eq!(duplicates, extra as u64);
+    assert_eq!(applied, 0);
+    // A message of a new epoch is not a duplicate of the old epoch's seq; its duplicate is.
+    let mut epochs = core();
+    let first = msg(&envelope("r1", 1, 5, vec![entry(1, 2.0, [1.0, 1.0])]));
+    let next_epoch = msg(&envelope("r1", 2, 5, vec![entry(1, 3.0, [1.0, 1.0])]));
+    feed(&mut epochs, &[first.clone(), next_epoch.clone(), first, next_epoch]);
+    let status = epochs.robot_status("r1").unwrap();
+    assert_eq!((status.duplicates, status.duplicates_applied, status.stale), (1, 0, 2));
+}
+
+#[test]
 fn anti_entropy_converges_despite_20_percent_loss_everywhere() {
     let mut fleet = Fleet::new(3, 30.0);
     let run = fleet.run();
