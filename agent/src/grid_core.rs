@@ -49,6 +49,18 @@
 //! grows only when the tile's content changes.) A lineage's `(best_epoch, tile.version)`
 //! names its content exactly, because epochs are never reused.
 //!
+//! # Acknowledgements
+//! Like [`AgentCore::handle_ack`](crate::AgentCore::handle_ack) for landmarks, the core
+//! remembers per tile the seq of the last message that carried it, and
+//! [`GridCore::handle_ack`] (the server's durably stored `(epoch, seq)` of this robot, asked on
+//! every (re)connection) queues again every tile last sent after it — all of them if the server
+//! holds nothing of this epoch — so the tail lost while the link or the server was down goes
+//! out at once instead of waiting up to `tiles_total` messages for the round-robin. A tile the
+//! best map no longer has goes again as all-unknown (it is in the retracted set already). The
+//! queue holds tiles, not messages, so the resend is bounded by the map. Losses below the
+//! watermark, and ack-queued tiles whose content a best-lineage switch shows unchanged, are
+//! left to the round-robin.
+//!
 //! # Sequence numbers
 //! The core numbers its messages from its own counter. `seq` orders all of a robot's
 //! messages, so an agent that also publishes landmark messages must not run a second counter:
@@ -172,6 +184,26 @@ pub struct GridCore {
     published: BTreeMap<TileIndex, Published>,
     /// Published tiles the best map does not have (sent as all-unknown).
     retracted: BTreeSet<TileIndex>,
+    /// Per published tile, the `seq` of the last message that carried it.
+    last_sent_seq: BTreeMap<TileIndex, u64>,
+}
+
+/// What [`GridCore::handle_ack`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GridAckOutcome {
+    /// Tiles last sent after the acknowledged message were queued to be sent again.
+    Resend {
+        /// Tiles of the best map queued again.
+        tiles: usize,
+        /// Tiles it no longer has, queued again as all-unknown.
+        retractions: usize,
+    },
+    /// The server holds a *newer* epoch of this robot: it ignores this agent's messages as
+    /// stale (another agent with this robot id, or a restart without the state file).
+    NewerEpochOnServer {
+        /// The server's epoch.
+        server_epoch: u64,
+    },
 }
 
 impl GridCore {
@@ -216,6 +248,7 @@ impl GridCore {
             round_robin_from: TileIndex::new(i32::MIN, i32::MIN),
             published: BTreeMap::new(),
             retracted: BTreeSet::new(),
+            last_sent_seq: BTreeMap::new(),
         })
     }
 
@@ -375,6 +408,37 @@ impl GridCore {
         Some(self.build_message(now_s))
     }
 
+    /// Takes the server's acknowledgement: `stored` is the highest `(epoch, seq)` of this robot
+    /// it has durably stored (`None`: nothing). Every tile last sent in a later message of this
+    /// epoch (all of them, if the server holds nothing of this epoch) is queued again; see the
+    /// [module docs](self).
+    pub fn handle_ack(&mut self, stored: Option<proto::StoredSeq>) -> GridAckOutcome {
+        let acked_seq = match stored {
+            Some(s) if s.epoch > self.config.epoch => {
+                return GridAckOutcome::NewerEpochOnServer { server_epoch: s.epoch };
+            }
+            Some(s) if s.epoch == self.config.epoch => Some(s.seq),
+            _ => None,
+        };
+        let (mut tiles, mut retractions) = (0, 0);
+        for (&index, &seq) in &self.last_sent_seq {
+            if acked_seq.is_some_and(|acked| seq <= acked) {
+                continue;
+            }
+            if self.slam.map().tile(index).is_some() {
+                tiles += 1;
+            } else {
+                // Published and gone from the best map: `entry` sends it as all-unknown.
+                self.retracted.insert(index);
+                retractions += 1;
+            }
+            if self.dirty_set.insert(index) {
+                self.dirty_queue.push_back(index);
+            }
+        }
+        GridAckOutcome::Resend { tiles, retractions }
+    }
+
     /// Builds a message now with the core's own sequence counter, regardless of the period.
     pub fn build_message(&mut self, now_s: f64) -> proto::Envelope {
         let seq = self.next_seq;
@@ -449,6 +513,9 @@ impl GridCore {
         debug_assert_eq!(proto::grid::tiles_fitting(&entries), entries.len());
         // `tiles_fitting` is the wire's own rule; never send more than it allows.
         entries.truncate(proto::grid::tiles_fitting(&entries));
+        for entry in &entries {
+            self.last_sent_seq.insert(TileIndex::new(entry.tile_x, entry.tile_y), seq);
+        }
 
         let pose = self.slam.pose();
         proto::Envelope::new(

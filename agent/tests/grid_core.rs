@@ -5,7 +5,7 @@
 
 use fleetmap_agent::datasets::carmen::{CarmenLog, OdometryNoise, noisy_odometry};
 use fleetmap_agent::eval_carmen::carmen_scan;
-use fleetmap_agent::grid_core::{GridCore, GridCoreConfig, quantized_cells};
+use fleetmap_agent::grid_core::{GridAckOutcome, GridCore, GridCoreConfig, quantized_cells};
 use fleetmap_proto as proto;
 use fleetmap_slam::gridslam::GridSlamConfig;
 use fleetmap_slam::{OdometryMotionModel, Pose2};
@@ -148,4 +148,75 @@ fn bad_configuration_and_input_are_rejected() {
     let nan = Pose2::new(f64::NAN, 0.0, 0.0);
     assert!(core.handle_scan(10.0, &nan, &scan).is_err());
     assert!(core.handle_scan(0.0, &id, &scan).is_err(), "time went backwards");
+}
+
+/// Whether `store` holds the core's current best map: every tile's cells, and all-unknown for
+/// the tiles the map no longer has.
+fn store_holds_the_map(store: &TileStore, core: &GridCore) -> bool {
+    let map = core.map();
+    map.tiles().all(|(index, tile)| {
+        store.tiles.get(&(index.x, index.y)).is_some_and(|s| s.2 == quantized_cells(tile.log_odds()))
+    }) && store.tiles.iter().all(|(key, (_, _, cells))| {
+        map.tile(fleetmap_slam::grid::TileIndex::new(key.0, key.1)).is_some() || cells.iter().all(|&c| c == 0)
+    })
+}
+
+#[test]
+fn an_ack_queues_again_exactly_the_tiles_last_sent_after_it() {
+    let (mut core, mut messages) = core_on_fixture(40, 2);
+    // Drain the changed queue, so that only the ack fills it again.
+    while core.dirty_count() > 0 {
+        messages.push(core.build_message(50.0));
+        assert!(messages.len() < 10_000);
+    }
+    let mut last_sent: BTreeMap<(i32, i32), u64> = BTreeMap::new();
+    for envelope in &messages {
+        for tile in &envelope.body.as_grid_tiles().unwrap().tiles {
+            last_sent.insert((tile.tile_x, tile.tile_y), envelope.seq);
+        }
+    }
+    // The server stored everything up to the middle message, and lost everything after it.
+    let acked = messages[messages.len() / 2].seq;
+    let mut store = TileStore::default();
+    messages.iter().filter(|m| m.seq <= acked).for_each(|m| store.apply(m));
+    assert!(!store_holds_the_map(&store, &core), "the lost tail matters");
+    let expected: std::collections::BTreeSet<(i32, i32)> =
+        last_sent.iter().filter(|&(_, &seq)| seq > acked).map(|(&key, _)| key).collect();
+    assert!(
+        !expected.is_empty() && expected.len() < last_sent.len(),
+        "{} of {}",
+        expected.len(),
+        last_sent.len()
+    );
+
+    let epoch = core.config().epoch;
+    match core.handle_ack(Some(proto::StoredSeq { epoch, seq: acked })) {
+        GridAckOutcome::Resend { tiles, retractions } => assert_eq!(tiles + retractions, expected.len()),
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(core.dirty_count(), expected.len());
+    // The changed share carries them at once: when the queue is drained the server holds the map.
+    let mut resent = std::collections::BTreeSet::new();
+    while core.dirty_count() > 0 {
+        let envelope = core.build_message(60.0);
+        resent.extend(envelope.body.as_grid_tiles().unwrap().tiles.iter().map(|t| (t.tile_x, t.tile_y)));
+        store.apply(&envelope);
+    }
+    assert!(expected.is_subset(&resent));
+    assert!(store_holds_the_map(&store, &core));
+
+    // Everything acknowledged: nothing to resend. Nothing of this epoch stored: every tile.
+    let newest = core.next_seq() - 1;
+    assert_eq!(
+        core.handle_ack(Some(proto::StoredSeq { epoch, seq: newest })),
+        GridAckOutcome::Resend { tiles: 0, retractions: 0 }
+    );
+    match core.handle_ack(None) {
+        GridAckOutcome::Resend { tiles, retractions } => assert_eq!(tiles + retractions, last_sent.len()),
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(
+        core.handle_ack(Some(proto::StoredSeq { epoch: epoch + 1, seq: 0 })),
+        GridAckOutcome::NewerEpochOnServer { server_epoch: epoch + 1 }
+    );
 }
