@@ -10,6 +10,8 @@
 //! - [`progress`]: the progress bar of long offline runs (stderr, hidden for short runs).
 //! - [`shell`]: the thin tokio + zenoh shell that runs a core online.
 //! - [`state`]: the persisted `(robot id, epoch, seq)` of `run --state-dir`.
+//! - [`outbox`]: the on-disk outbox of `run --state-dir`: what the server has not acknowledged
+//!   yet, sent again first after a restart.
 
 pub mod core;
 pub mod datasets;
@@ -18,6 +20,7 @@ pub mod eval_carmen;
 pub mod eval_dataset;
 pub mod filters;
 pub mod grid_core;
+pub mod outbox;
 pub mod progress;
 pub mod report;
 pub mod shell;

@@ -163,17 +163,23 @@ impl AgentState {
 }
 
 fn write_atomically(path: &Path, content: &StateContent) -> Result<(), StateError> {
-    let io = |source| StateError::Io { path: path.to_owned(), source };
-    let temporary = path.with_extension("json.tmp");
     let bytes = serde_json::to_vec(content).expect("the state serializes");
-    let mut file = std::fs::File::create(&temporary).map_err(io)?;
-    file.write_all(&bytes).map_err(io)?;
-    file.sync_all().map_err(io)?;
+    write_file_atomically(path, &path.with_extension("json.tmp"), &bytes)
+        .map_err(|source| StateError::Io { path: path.to_owned(), source })
+}
+
+/// Replaces `path` with `bytes` so that a crash leaves the old or the new content, never a
+/// torn file: write `temporary`, fsync it, rename it over `path`, fsync the directory. Shared
+/// with the outbox (`outbox.rs`).
+pub(crate) fn write_file_atomically(path: &Path, temporary: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let mut file = std::fs::File::create(temporary)?;
+    file.write_all(bytes)?;
+    file.sync_all()?;
     drop(file);
-    std::fs::rename(&temporary, path).map_err(io)?;
+    std::fs::rename(temporary, path)?;
     if let Some(dir) = path.parent() {
         // The rename is durable once the directory is.
-        std::fs::File::open(dir).and_then(|d| d.sync_all()).map_err(io)?;
+        std::fs::File::open(dir).and_then(|d| d.sync_all())?;
     }
     Ok(())
 }
