@@ -31,10 +31,18 @@
 //! stored one) are left to the round-robin, as before. The pending state is the core's own
 //! changed set: latest state per landmark, so however long the outage, what is resent is
 //! bounded by the map, not by the number of messages missed.
+//!
+//! # A restarted agent's outbox
+//! An agent restarted into the same epoch hands the core what its outbox held
+//! ([`AgentCore::queue_replay`]): entries it built before the crash that the server had not
+//! acknowledged. They go first, in the changed share of the next messages, and the core's own
+//! entry of a landmark supersedes them (`replay.rs`).
 
 use fleetmap_proto as proto;
 use fleetmap_slam::{Estimator, LandmarkId, Observation, SlamError, UpdateReport, VelocityControl};
 use std::collections::{BTreeMap, BTreeSet, HashSet, VecDeque};
+
+use crate::replay::Replay;
 
 /// The merge of sorted, disjoint live ids and tombstone ids, each tagged `true` if a tombstone.
 fn merge_sorted(
@@ -151,6 +159,8 @@ pub struct AgentCore {
     /// Per landmark the server may hold an entry for (live or tombstone), the `seq` of the
     /// last message that carried it.
     last_sent_seq: BTreeMap<LandmarkId, u64>,
+    /// An earlier run's entries to send again ([`AgentCore::queue_replay`]).
+    replay: Replay,
 }
 
 /// What [`AgentCore::handle_ack`] did.
@@ -187,6 +197,7 @@ impl AgentCore {
             sent: BTreeSet::new(),
             tombstones: BTreeMap::new(),
             last_sent_seq: BTreeMap::new(),
+            replay: Replay::default(),
         })
     }
 
@@ -286,6 +297,7 @@ impl AgentCore {
             Some(s) if s.epoch == self.config.epoch => Some(s.seq),
             _ => None,
         };
+        self.replay.handle_ack(acked_seq);
         let live: BTreeSet<LandmarkId> = self.estimator.landmark_ids().into_iter().collect();
         let (mut landmarks, mut retractions) = (0, 0);
         for (&id, &seq) in &self.last_sent_seq {
@@ -308,6 +320,18 @@ impl AgentCore {
         AckOutcome::Resend { landmarks, retractions }
     }
 
+    /// Queues `entries` of an earlier run of this robot in this epoch (its outbox) to be sent
+    /// before the core's own changes; the core's own entry of a landmark supersedes them (see
+    /// the [module docs](self)). Returns how many are queued.
+    pub fn queue_replay(&mut self, entries: Vec<proto::LandmarkEntry>) -> usize {
+        self.replay.queue(entries)
+    }
+
+    /// An earlier run's entries still queued to be sent.
+    pub fn replay_queued(&self) -> usize {
+        self.replay.queued()
+    }
+
     /// Retracted landmarks whose tombstones are still being repeated.
     pub fn tombstone_count(&self) -> usize {
         self.tombstones.len()
@@ -315,8 +339,10 @@ impl AgentCore {
 
     /// Builds a message now, regardless of the publish period.
     pub fn build_message(&mut self, now_s: f64) -> proto::Envelope {
-        let budget = self.config.max_entries;
-        let changed_budget = budget - self.config.anti_entropy_entries;
+        // An earlier run's entries (`queue_replay`) take the changed share first.
+        let replayed = self.replay.take((self.config.max_entries - self.config.anti_entropy_entries).max(1));
+        let budget = self.config.max_entries - replayed.len();
+        let changed_budget = budget.saturating_sub(self.config.anti_entropy_entries);
         // Tentative landmarks stay local until confirmed (the confirming sighting marks them
         // changed again), so they never take a slot.
         let mut chosen: Vec<LandmarkId> = Vec::with_capacity(budget);
@@ -387,6 +413,7 @@ impl AgentCore {
         // Tombstones forgotten after their last resend are not tracked any more.
         let (sent, tombstones) = (&self.sent, &self.tombstones);
         self.last_sent_seq.retain(|id, _| sent.contains(id) || tombstones.contains_key(id));
+        let entries = self.replay.merge(replayed, entries, seq);
         let pose = self.estimator.pose();
         let c = self.estimator.pose_covariance();
         proto::Envelope::new(
@@ -682,6 +709,55 @@ mod tests {
         assert!(matches!(outcome, AckOutcome::Resend { retractions: 1, .. }), "{outcome:?}");
         assert_eq!(retractions(&agent.build_message(2.0)), vec![3], "retracted again at once");
         assert_eq!(agent.tombstone_count(), 1);
+    }
+
+    #[test]
+    fn an_earlier_runs_entries_go_first_are_never_retracted_and_come_back_after_a_low_ack() {
+        let map = std::sync::Arc::new(std::sync::Mutex::new(std::collections::BTreeMap::new()));
+        for id in 0..4 {
+            map.lock().unwrap().insert(id, Vector2::new(id as f64, 0.0));
+        }
+        // A restarted core: its own map has landmarks 0..4, the outbox held 100..120.
+        let mut agent = AgentCore::new(AgentConfig::default(), Box::new(ScriptedMap(map.clone()))).unwrap();
+        agent.skip_to_seq(2048);
+        let earlier: Vec<proto::LandmarkEntry> = (100..120)
+            .map(|id| proto::LandmarkEntry {
+                landmark: id,
+                scope: proto::IdScope::Global,
+                information: [2.0, 0.0, 0.0, 2.0],
+                information_vector: [f64::from(id), 1.0],
+            })
+            .collect();
+        assert_eq!(agent.queue_replay(earlier.clone()), 20);
+        let changed_share = proto::MAX_LANDMARK_ENTRIES - agent.config().anti_entropy_entries;
+        let first = agent.build_message(0.0);
+        proto::validate(&first).unwrap();
+        let info = first.body.as_landmark_info().unwrap();
+        assert_eq!(info.entries[..changed_share], earlier[..changed_share], "replayed first, unchanged");
+        assert_eq!(info.entries.len(), changed_share + 4, "the round-robin share stays");
+        let second = agent.build_message(1.0);
+        let info = second.body.as_landmark_info().unwrap();
+        assert_eq!(info.entries[..20 - changed_share], earlier[changed_share..]);
+        assert_eq!(agent.replay_queued(), 0);
+        // The core does not know these landmarks: it never retracts them.
+        for k in 0..10 {
+            assert!(retractions(&agent.build_message(2.0 + k as f64)).is_empty());
+        }
+        // The server stored the first message only: the second's replayed entries go again.
+        agent.handle_ack(Some(proto::StoredSeq { epoch: 0, seq: first.seq }));
+        assert_eq!(agent.replay_queued(), 20 - changed_share);
+        // The core's own entry supersedes a queued one: landmark 119 comes back in its map.
+        map.lock().unwrap().insert(119, Vector2::new(5.0, 5.0));
+        let mut sent_119 = Vec::new();
+        for k in 0..12 {
+            let envelope = agent.build_message(20.0 + k as f64);
+            proto::validate(&envelope).unwrap();
+            let info = envelope.body.as_landmark_info().unwrap();
+            sent_119.extend(info.entries.iter().filter(|e| e.landmark == 119).map(|e| e.information_vector));
+        }
+        let own = *sent_119.last().expect("119 was sent");
+        assert_ne!(own, earlier[19].information_vector, "the newest entry of 119 is the core's own");
+        assert!(sent_119[1..].iter().all(|v| *v == own), "nothing older after the core's own: {sent_119:?}");
     }
 
     #[test]

@@ -12,6 +12,7 @@
 //! - [`state`]: the persisted `(robot id, epoch, seq)` of `run --state-dir`.
 //! - [`outbox`]: the on-disk outbox of `run --state-dir`: what the server has not acknowledged
 //!   yet, sent again first after a restart.
+//! - `replay` (private, sans-IO): how the core sends a restarted agent's outbox.
 
 pub mod core;
 pub mod datasets;
@@ -22,6 +23,7 @@ pub mod filters;
 pub mod grid_core;
 pub mod outbox;
 pub mod progress;
+mod replay;
 pub mod report;
 pub mod shell;
 pub mod source;

@@ -99,6 +99,7 @@ fn cores_do_not_await() {
     for core in [
         "agent/src/core.rs",
         "agent/src/grid_core.rs",
+        "agent/src/replay.rs",
         "server/src/core.rs",
         "server/src/alignment.rs",
         "server/src/grid.rs",
