@@ -25,7 +25,14 @@
 //!   (We do not use zenoh-ext's advanced publisher/subscriber for this: its subscriber drops
 //!   samples whose source sequence number restarts, and a restarted agent's does; our own
 //!   `(epoch, seq)` and the ack query cover recovery instead.) A malformed or foreign ack
-//!   reply is logged and ignored.
+//!   reply is logged and ignored. Between reconnections the link asks again every
+//!   [`ACK_REFRESH_PERIOD`]; those answers only trim the outbox ([`Link::take_watermark`]),
+//!   they do not make the core resend (what is in flight would look lost).
+//! - The outbox (`--state-dir`, [`crate::outbox`]): a [`RobotAgent`] whose epoch continues
+//!   across restarts records every message it builds in its outbox and saves it *before*
+//!   returning the message, so nothing reaches the link that a crash could lose; acks trim it,
+//!   a message the link refuses stays pending, and a restarted agent's core sends what the
+//!   outbox held first ([`AgentCore::queue_replay`]).
 //! - [`drive`]: the agent loop. It steps a [`RobotAgent`] (an [`AgentCore`] for landmark
 //!   filters or a [`GridCore`] for `grid-rbpf`, and its [`SimRobotSource`]) through the
 //!   scenario paced at `speed` simulated seconds per wall second, hands every due message to
@@ -46,8 +53,9 @@ use tokio::task::JoinHandle;
 
 use crate::core::{AckOutcome, AgentConfig, AgentCore};
 use crate::filters::{FilterKind, build_estimator, params_for_scenario};
-use crate::grid_core::{GridCore, GridCoreConfig};
-use crate::source::{SimRobotSource, grid_scan, load_scenario};
+use crate::grid_core::{GridAckOutcome, GridCore, GridCoreConfig};
+use crate::outbox::{Outbox, OutboxStats};
+use crate::source::{RobotSample, SimRobotSource, grid_scan, load_scenario};
 use crate::state::AgentState;
 use fleetmap_slam::gridslam::GridSlamConfig;
 use rand::SeedableRng;
@@ -85,7 +93,9 @@ pub struct RunArgs {
     pub epoch: Option<u64>,
     /// Directory of this robot's persisted `(robot id, epoch, seq)` (created if missing): a
     /// restarted agent continues its sequence numbers, and its epoch where its map allows it
-    /// (see `state.rs`). Without it every start is a new epoch.
+    /// (see `state.rs`); such an agent also keeps its outbox there (what the server has not
+    /// acknowledged yet, sent first after a restart; see `outbox.rs`). Without it every start
+    /// is a new epoch.
     #[arg(long, value_name = "DIR")]
     pub state_dir: Option<PathBuf>,
     /// Exit once the scenario is done and the final map is flushed, instead of re-sending
@@ -111,23 +121,7 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
             RobotAgent::with_particles(&scenario, seed, &args.robot_id, args.filter, epoch, args.particles)?
         }
         Some(dir) => {
-            let (state, start) = AgentState::open(
-                dir,
-                &args.robot_id,
-                RobotAgent::may_continue_epoch(&scenario, args.filter),
-                default_epoch(),
-            )?;
-            tracing::info!(path = %state.path().display(), ?start, "agent state loaded");
-            let mut agent = RobotAgent::with_particles(
-                &scenario,
-                seed,
-                &args.robot_id,
-                args.filter,
-                start.epoch,
-                args.particles,
-            )?;
-            agent.persist_state(state, start.first_seq);
-            agent
+            RobotAgent::with_state_dir(&scenario, seed, &args.robot_id, args.filter, args.particles, dir)?
         }
     };
     let epoch = agent.epoch();
@@ -152,7 +146,8 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
         }
     }
     let summary = link.finish(Duration::from_secs(2)).await?;
-    tracing::info!(?summary, "agent stopped");
+    agent.save_outbox()?;
+    tracing::info!(?summary, outbox = ?agent.outbox().map(|o| (o.len(), o.stats())), "agent stopped");
     Ok(())
 }
 
@@ -251,11 +246,14 @@ enum Mapper {
 }
 
 /// One simulated robot: its agent core (landmark or grid), its data source and, with
-/// `--state-dir`, its persisted state.
+/// `--state-dir`, its persisted state and (if its epoch continues) its outbox.
 pub struct RobotAgent {
     mapper: Mapper,
     source: SimRobotSource,
     state: Option<AgentState>,
+    outbox: Option<Outbox>,
+    /// Whether the last outbox write failed (logged once until one succeeds).
+    outbox_failing: bool,
 }
 
 impl RobotAgent {
@@ -300,7 +298,13 @@ impl RobotAgent {
             };
             let rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
             let core = GridCore::new(config, slam, params.initial_pose, robot_from_sensor, rng)?;
-            return Ok(Self { mapper: Mapper::Grid(Box::new(core)), source, state: None });
+            return Ok(Self {
+                mapper: Mapper::Grid(Box::new(core)),
+                source,
+                state: None,
+                outbox: None,
+                outbox_failing: false,
+            });
         }
         if let Some(particles) = particles {
             params.particles = particles;
@@ -317,17 +321,78 @@ impl RobotAgent {
             mapper: Mapper::Landmarks(Box::new(AgentCore::new(config, estimator)?)),
             source,
             state: None,
+            outbox: None,
+            outbox_failing: false,
         })
     }
 
     /// Wraps an existing core and source.
     pub fn from_parts(core: AgentCore, source: SimRobotSource) -> Self {
-        Self { mapper: Mapper::Landmarks(Box::new(core)), source, state: None }
+        Self {
+            mapper: Mapper::Landmarks(Box::new(core)),
+            source,
+            state: None,
+            outbox: None,
+            outbox_failing: false,
+        }
     }
 
     /// Wraps an existing grid core and source.
     pub fn from_grid_parts(core: GridCore, source: SimRobotSource) -> Self {
-        Self { mapper: Mapper::Grid(Box::new(core)), source, state: None }
+        Self {
+            mapper: Mapper::Grid(Box::new(core)),
+            source,
+            state: None,
+            outbox: None,
+            outbox_failing: false,
+        }
+    }
+
+    /// [`RobotAgent::with_particles`] with its state in `dir` (`run --state-dir`): the epoch and
+    /// first seq come from the [`AgentState`] there, and a robot that continues its epoch
+    /// ([`RobotAgent::may_continue_epoch`]) opens its [`Outbox`] there, whose entries its core
+    /// sends before its own. A robot that takes a new epoch keeps no outbox (the server drops
+    /// every entry of the old epoch): an outbox file left in `dir` is removed. Errors name the
+    /// directory and the file.
+    pub fn with_state_dir(
+        scenario: &Scenario,
+        seed: u64,
+        robot_id: &str,
+        filter: FilterKind,
+        particles: Option<usize>,
+        dir: &std::path::Path,
+    ) -> anyhow::Result<Self> {
+        let context = || format!("state directory {}", dir.display());
+        let continue_epoch = Self::may_continue_epoch(scenario, filter);
+        let (state, start) =
+            AgentState::open(dir, robot_id, continue_epoch, default_epoch()).with_context(context)?;
+        tracing::info!(path = %state.path().display(), ?start, "agent state loaded");
+        let mut agent = Self::with_particles(scenario, seed, robot_id, filter, start.epoch, particles)?;
+        agent.persist_state(state, start.first_seq);
+        if !continue_epoch {
+            if Outbox::discard(dir).with_context(context)? {
+                tracing::info!(dir = %dir.display(), epoch = start.epoch, "removed the outbox of an earlier epoch: this robot takes a new epoch on every start");
+            }
+            return Ok(agent);
+        }
+        let (outbox, opened) = Outbox::open(dir, robot_id, start.epoch).with_context(context)?;
+        if let Some(discarded) = opened.discarded {
+            tracing::warn!(
+                path = %outbox.path().display(),
+                outbox_epoch = discarded.epoch,
+                entries = discarded.entries,
+                epoch = start.epoch,
+                "not replaying an outbox of another epoch: the server drops that epoch's entries"
+            );
+        }
+        if let Mapper::Landmarks(core) = &mut agent.mapper {
+            let queued = core.queue_replay(outbox.entries());
+            if queued > 0 {
+                tracing::info!(path = %outbox.path().display(), queued, "outbox loaded: sending what the server had not acknowledged first");
+            }
+        }
+        agent.outbox = Some(outbox);
+        Ok(agent)
     }
 
     /// Whether a restarted `filter` agent of `scenario` may continue its stored epoch: its
@@ -374,25 +439,98 @@ impl RobotAgent {
         Ok(())
     }
 
-    /// Hands the server's acknowledgement to the core (see [`AgentCore::handle_ack`]). A grid
-    /// robot's tiles are repaired by its round-robin share alone.
+    /// Hands the server's acknowledgement after a (re)connection to the core (see
+    /// [`AgentCore::handle_ack`], [`GridCore::handle_ack`]), which resends what was sent after
+    /// it, and to the outbox ([`RobotAgent::handle_watermark`]).
     pub fn handle_ack(&mut self, stored: Option<proto::StoredSeq>) {
         let robot = self.robot_id().to_owned();
-        match &mut self.mapper {
+        let newer_epoch = match &mut self.mapper {
             Mapper::Landmarks(core) => match core.handle_ack(stored) {
                 AckOutcome::Resend { landmarks, retractions } => {
-                    tracing::info!(%robot, ?stored, landmarks, retractions, "server ack: resending what it lacks");
+                    let replays = core.replay_queued();
+                    tracing::info!(%robot, ?stored, landmarks, retractions, replays, "server ack: resending what it lacks");
+                    None
                 }
-                AckOutcome::NewerEpochOnServer { server_epoch } => tracing::warn!(
-                    %robot,
-                    epoch = core.config().epoch,
-                    server_epoch,
-                    "the server holds a newer epoch of this robot: it will ignore these messages"
-                ),
+                AckOutcome::NewerEpochOnServer { server_epoch } => Some((core.config().epoch, server_epoch)),
             },
-            Mapper::Grid(_) => {
-                tracing::debug!(%robot, ?stored, "server ack (grid tiles resend by round-robin)")
+            Mapper::Grid(core) => match core.handle_ack(stored) {
+                GridAckOutcome::Resend { tiles, retractions } => {
+                    tracing::info!(%robot, ?stored, tiles, retractions, "server ack: resending the tiles it lacks");
+                    None
+                }
+                GridAckOutcome::NewerEpochOnServer { server_epoch } => {
+                    Some((core.config().epoch, server_epoch))
+                }
+            },
+        };
+        if let Some((epoch, server_epoch)) = newer_epoch {
+            tracing::warn!(
+                %robot,
+                epoch,
+                server_epoch,
+                "the server holds a newer epoch of this robot: it will ignore these messages"
+            );
+        }
+        self.handle_watermark(stored);
+    }
+
+    /// Trims the outbox by an ack (any answer, also the link's periodic ones): entries last
+    /// sent at or below it are stored by the server. Without an outbox, nothing.
+    pub fn handle_watermark(&mut self, stored: Option<proto::StoredSeq>) {
+        if let Some(outbox) = &mut self.outbox {
+            let trimmed = outbox.acknowledged(stored);
+            tracing::debug!(?stored, trimmed, pending = outbox.len(), "outbox trimmed by the server's ack");
+        }
+    }
+
+    /// The link refused `envelope` (its queue was full): the outbox keeps its entries as
+    /// never sent, so no ack removes them before a later message carries them.
+    pub fn refused(&mut self, envelope: &proto::Envelope) {
+        if let Some(outbox) = &mut self.outbox {
+            outbox.refused(envelope.seq);
+        }
+    }
+
+    /// The outbox (`None` without `--state-dir`, or for a robot that takes a new epoch on every
+    /// start).
+    pub fn outbox(&self) -> Option<&Outbox> {
+        self.outbox.as_ref()
+    }
+
+    /// Writes the outbox if it changed since it was last written (the trims of acks are
+    /// otherwise written with the next message).
+    pub fn save_outbox(&mut self) -> anyhow::Result<()> {
+        if let Some(outbox) = &mut self.outbox {
+            outbox.save()?;
+        }
+        Ok(())
+    }
+
+    /// An earlier run's entries the core has still to send (0 without an outbox).
+    pub fn replay_queued(&self) -> usize {
+        match &self.mapper {
+            Mapper::Landmarks(core) => core.replay_queued(),
+            Mapper::Grid(_) => 0,
+        }
+    }
+
+    /// Records `envelope` in the outbox and writes it, before the message is handed out. A
+    /// failed write (disk full, read-only) is logged once and the message still goes: mapping
+    /// goes on without the crash protection, and the next write retries with everything.
+    fn record_outbound(&mut self, envelope: &proto::Envelope) {
+        let Some(outbox) = &mut self.outbox else { return };
+        outbox.record(envelope);
+        match outbox.save() {
+            Ok(_) if self.outbox_failing => {
+                tracing::info!(path = %outbox.path().display(), "outbox written again");
+                self.outbox_failing = false;
             }
+            Ok(_) => {}
+            Err(e) if !self.outbox_failing => {
+                tracing::warn!("{e}: sending without a saved outbox until a write succeeds");
+                self.outbox_failing = true;
+            }
+            Err(_) => {}
         }
     }
 
@@ -433,9 +571,25 @@ impl RobotAgent {
         }
     }
 
-    /// Feeds one simulated step to the core; returns the message due, if any.
-    fn step(&mut self, sample: &crate::source::RobotSample) -> anyhow::Result<Option<proto::Envelope>> {
+    /// The source's next sample (`None` once the scenario is done).
+    pub fn next_sample(&mut self) -> Option<RobotSample> {
+        self.source.next_sample()
+    }
+
+    /// Feeds one simulated step to the core; returns the message due, if any. With an outbox
+    /// the message is recorded and the outbox written before it is returned (a failed write is
+    /// logged, not returned): hand it to the link afterwards, and call [`RobotAgent::refused`]
+    /// if the link refuses it.
+    pub fn step(&mut self, sample: &RobotSample) -> anyhow::Result<Option<proto::Envelope>> {
         self.reserve_next_seq()?;
+        let envelope = self.step_core(sample)?;
+        if let Some(envelope) = &envelope {
+            self.record_outbound(envelope);
+        }
+        Ok(envelope)
+    }
+
+    fn step_core(&mut self, sample: &RobotSample) -> anyhow::Result<Option<proto::Envelope>> {
         match &mut self.mapper {
             Mapper::Landmarks(core) => {
                 core.handle_control(sample.t_s, &sample.control, sample.dt_s)?;
@@ -457,13 +611,16 @@ impl RobotAgent {
         }
     }
 
-    /// A message now, regardless of the publish period (the final flush and the heartbeat).
-    fn build_message(&mut self, now_s: f64) -> anyhow::Result<proto::Envelope> {
+    /// A message now, regardless of the publish period (the final flush and the heartbeat);
+    /// recorded in the outbox like [`RobotAgent::step`]'s.
+    pub fn build_message(&mut self, now_s: f64) -> anyhow::Result<proto::Envelope> {
         self.reserve_next_seq()?;
-        Ok(match &mut self.mapper {
+        let envelope = match &mut self.mapper {
             Mapper::Landmarks(core) => core.build_message(now_s),
             Mapper::Grid(core) => core.build_message(now_s),
-        })
+        };
+        self.record_outbound(&envelope);
+        Ok(envelope)
     }
 
     /// Messages after which the whole final map has been sent once more.
@@ -531,6 +688,8 @@ pub struct DriveReport {
     pub landmarks: usize,
     /// Occupancy-grid tiles in the robot's final map (grid robots).
     pub tiles: usize,
+    /// The outbox's counters (`None` without one).
+    pub outbox: Option<OutboxStats>,
     /// Wall-clock time \[s\].
     pub wall_s: f64,
 }
@@ -562,11 +721,9 @@ pub async fn drive(
             // yield until tokio's cooperative budget runs out, ~128 steps later).
             tokio::task::yield_now().await;
         }
-        if let Some(stored) = link.take_ack() {
-            agent.handle_ack(stored);
-        }
+        take_acks(agent, link);
         if let Some(envelope) = agent.step(&sample)? {
-            send(link, &envelope, &mut report)?;
+            send(agent, link, &envelope, &mut report)?;
         }
         report.steps += 1;
         report.t_s = sample.t_s;
@@ -586,13 +743,14 @@ pub async fn drive(
     if options.final_flush {
         for _ in 0..agent.flush_message_count() {
             let envelope = agent.build_message(report.t_s)?;
-            send(link, &envelope, &mut report)?;
+            send(agent, link, &envelope, &mut report)?;
             // Let the publisher task drain the queue between messages.
             tokio::task::yield_now().await;
         }
     }
     report.landmarks = agent.landmark_count();
     report.tiles = agent.tile_count();
+    report.outbox = agent.outbox().map(Outbox::stats);
     report.wall_s = started.elapsed().as_secs_f64();
     Ok(report)
 }
@@ -607,22 +765,28 @@ pub async fn heartbeat(agent: &mut RobotAgent, link: &Link) -> anyhow::Result<()
     loop {
         ticker.tick().await;
         t_s += period.as_secs_f64();
-        if let Some(stored) = link.take_ack() {
-            agent.handle_ack(stored);
-        }
+        take_acks(agent, link);
         let envelope = agent.build_message(t_s)?;
-        send(link, &envelope, &mut report)?;
+        send(agent, link, &envelope, &mut report)?;
     }
 }
 
-/// Messages after which the round-robin share has passed over every landmark once: each
-/// message carries at least [`AgentConfig::anti_entropy_entries`] round-robin entries.
+/// Messages after which the round-robin share has passed over every landmark once (each
+/// message carries at least [`AgentConfig::anti_entropy_entries`] round-robin entries) and
+/// an earlier run's entries still queued have gone (in the changed share).
 fn flush_message_count(core: &AgentCore) -> usize {
-    let share = core.config().anti_entropy_entries.max(1);
-    core.estimator().landmark_count().div_ceil(share) + 1
+    let config = core.config();
+    let share = config.anti_entropy_entries.max(1);
+    let changed_share = (config.max_entries - config.anti_entropy_entries).max(1);
+    core.estimator().landmark_count().div_ceil(share) + core.replay_queued().div_ceil(changed_share) + 1
 }
 
-fn send(link: &Link, envelope: &proto::Envelope, report: &mut DriveReport) -> anyhow::Result<()> {
+fn send(
+    agent: &mut RobotAgent,
+    link: &Link,
+    envelope: &proto::Envelope,
+    report: &mut DriveReport,
+) -> anyhow::Result<()> {
     let bytes = proto::encode(envelope).context("encoding an outbound message")?;
     report.max_message_bytes = report.max_message_bytes.max(bytes.len());
     report.bytes_total += bytes.len() as u64;
@@ -630,8 +794,20 @@ fn send(link: &Link, envelope: &proto::Envelope, report: &mut DriveReport) -> an
     report.last_seq = Some(envelope.seq);
     if !link.try_send_kind(proto::keys::TopicKind::of_body(&envelope.body), bytes) {
         report.dropped += 1;
+        agent.refused(envelope);
     }
     Ok(())
+}
+
+/// Hands the link's latest ack answers to `agent`: after a (re)connection to the core and
+/// the outbox, the periodic ones to the outbox.
+fn take_acks(agent: &mut RobotAgent, link: &Link) {
+    if let Some(stored) = link.take_ack() {
+        agent.handle_ack(stored);
+    }
+    if let Some(stored) = link.take_watermark() {
+        agent.handle_watermark(stored);
+    }
 }
 
 /// What a [`Link`] did.
@@ -665,6 +841,7 @@ pub struct Link {
     connected: Arc<AtomicBool>,
     published: Arc<AtomicU64>,
     ack: AckSlot,
+    watermark: AckSlot,
 }
 
 /// How often the link checks which routers its session is connected to.
@@ -673,15 +850,31 @@ const ROUTER_CHECK_PERIOD: Duration = Duration::from_millis(500);
 /// How often a router that did not answer the ack query is asked again.
 const ACK_RETRY_PERIOD: Duration = Duration::from_secs(2);
 
+/// How often a router that answered is asked again, to trim the outbox while connected
+/// (about 100 bytes each way per robot; the answer costs the server one table read).
+pub const ACK_REFRESH_PERIOD: Duration = Duration::from_secs(2);
+
 /// How long an ack query waits for the server's reply.
 const ACK_QUERY_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// Asks the server's ack queryable whenever the session is connected to a set of routers it
 /// has no answer from yet (the first connection, a reconnection to a restarted server), and
-/// puts each valid answer in `slot`. A router that does not answer (not up yet, or a server
-/// without a store) is asked again every [`ACK_RETRY_PERIOD`]. Runs until aborted.
-async fn watch_acks(session: zenoh::Session, key: String, robot_id: String, slot: AckSlot) {
+/// puts each valid answer in `slot` and in `watermark`. A router that does not answer (not up
+/// yet, or a server without a store) is asked again every [`ACK_RETRY_PERIOD`]; one that
+/// answered is asked again every [`ACK_REFRESH_PERIOD`], and those answers go to `watermark`
+/// only (they trim the outbox; they are no reconnection for the core). Runs until aborted.
+async fn watch_acks(
+    session: zenoh::Session,
+    key: String,
+    robot_id: String,
+    slot: AckSlot,
+    watermark: AckSlot,
+) {
+    let put = |slot: &AckSlot, stored| {
+        *slot.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = Some(stored);
+    };
     let mut answered: Vec<zenoh::session::ZenohId> = Vec::new();
+    let mut answered_at = Instant::now();
     let mut unanswered: Option<(Vec<zenoh::session::ZenohId>, Instant)> = None;
     let mut ticker = tokio::time::interval(ROUTER_CHECK_PERIOD);
     loop {
@@ -689,15 +882,36 @@ async fn watch_acks(session: zenoh::Session, key: String, robot_id: String, slot
         let info = session.info();
         let mut routers: Vec<zenoh::session::ZenohId> = info.routers_zid().await.collect();
         routers.sort_unstable();
+        if routers.is_empty() {
+            // Disconnected (a partition, a server restart): the next connection is a
+            // reconnection even to the same router, whose answer the core resends after.
+            answered.clear();
+            continue;
+        }
+        let refresh = routers == answered;
+        if refresh {
+            if answered_at.elapsed() < ACK_REFRESH_PERIOD {
+                continue;
+            }
+            match query_ack(&session, &key, &robot_id).await {
+                Ok(Some(stored)) => put(&watermark, stored),
+                Ok(None) => tracing::debug!(%key, "no answer to the periodic ack query"),
+                Err(reason) => tracing::warn!(%key, "ignoring the ack reply: {reason}"),
+            }
+            answered_at = Instant::now();
+            continue;
+        }
         let retry_later =
             unanswered.as_ref().is_some_and(|(r, at)| *r == routers && at.elapsed() < ACK_RETRY_PERIOD);
-        if routers.is_empty() || routers == answered || retry_later {
+        if retry_later {
             continue;
         }
         match query_ack(&session, &key, &robot_id).await {
             Ok(Some(stored)) => {
-                *slot.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = Some(stored);
+                put(&slot, stored);
+                put(&watermark, stored);
                 answered = routers;
+                answered_at = Instant::now();
                 unanswered = None;
             }
             Ok(None) => {
@@ -765,12 +979,14 @@ impl Link {
         let connected = Arc::new(AtomicBool::new(false));
         let published = Arc::new(AtomicU64::new(0));
         let ack: AckSlot = Arc::default();
-        let (connected2, published2, ack2) = (connected.clone(), published.clone(), ack.clone());
+        let watermark: AckSlot = Arc::default();
+        let (connected2, published2, ack2, watermark2) =
+            (connected.clone(), published.clone(), ack.clone(), watermark.clone());
         let ack_key = proto::keys::robot_ack_key(fleet, robot_id);
         let robot_id = robot_id.to_owned();
         let task = tokio::spawn(async move {
             let session = session.await?;
-            let ack_watch = tokio::spawn(watch_acks(session.clone(), ack_key, robot_id, ack2));
+            let ack_watch = tokio::spawn(watch_acks(session.clone(), ack_key, robot_id, ack2, watermark2));
             let mut publishers = Vec::with_capacity(keys.len());
             for (kind, key) in &keys {
                 let publisher = session
@@ -811,12 +1027,19 @@ impl Link {
             }
             Ok(summary)
         });
-        Self { tx, task, connected, published, ack }
+        Self { tx, task, connected, published, ack, watermark }
     }
 
-    /// The server's latest ack answer since the last call (`Some(stored)`), if one arrived.
+    /// The server's latest ack answer after a (re)connection since the last call
+    /// (`Some(stored)`), if one arrived.
     pub fn take_ack(&self) -> Option<Option<proto::StoredSeq>> {
         self.ack.lock().unwrap_or_else(std::sync::PoisonError::into_inner).take()
+    }
+
+    /// The server's latest ack answer of any kind (after a reconnection or periodic, every
+    /// [`ACK_REFRESH_PERIOD`]) since the last call, if one arrived: what trims the outbox.
+    pub fn take_watermark(&self) -> Option<Option<proto::StoredSeq>> {
+        self.watermark.lock().unwrap_or_else(std::sync::PoisonError::into_inner).take()
     }
 
     /// Queues one encoded landmark message; `false` (message dropped) if the queue is full.

@@ -1,6 +1,6 @@
 //! Live durability: a server with a store, agents over real zenoh, a restart of the server on
-//! the same store: the map is unchanged, the ack queryable answers the stored watermarks, and
-//! the agents' links ask it again after reconnecting.
+//! the same store: the map is unchanged, the ack queryable answers the stored watermarks, the
+//! agents' links refresh their answer while connected and ask again after reconnecting.
 
 use std::time::{Duration, Instant};
 
@@ -102,6 +102,16 @@ async fn a_restarted_server_serves_the_same_map_from_its_store_and_acks_what_it_
         let stored = query_ack(zenoh_port, &report.robot_id).await;
         assert_eq!(stored, server.acks().stored(&report.robot_id));
         assert_eq!(stored, Some(StoredSeq { epoch: *epoch, seq: report.last_seq.unwrap() }));
+    }
+    // Between reconnections each link asks again every ACK_REFRESH_PERIOD (what trims an
+    // outbox): its latest answer reaches the stored watermark without any reconnection.
+    for (report, link, epoch) in &agents {
+        let want = Some(StoredSeq { epoch: *epoch, seq: report.last_seq.unwrap() });
+        let deadline = Instant::now() + 3 * shell::ACK_REFRESH_PERIOD + Duration::from_secs(5);
+        while link.take_watermark() != Some(want) {
+            assert!(Instant::now() < deadline, "{}: no periodic ack reached {want:?}", report.robot_id);
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
     }
     let before = map_json(&server).await;
     assert!(before["landmarks"].as_array().unwrap().len() > 10, "{before}");
