@@ -11,6 +11,9 @@
 //! - [`progress`]: the progress bar of long offline runs (stderr, hidden for short runs).
 //! - [`shell`]: the thin tokio + zenoh shell that runs a core online.
 //! - [`state`]: the persisted `(robot id, epoch, seq)` of `run --state-dir`.
+//! - [`outbox`]: the on-disk outbox of `run --state-dir`: what the server has not acknowledged
+//!   yet, sent again first after a restart.
+//! - `replay` (private, sans-IO): how the core sends a restarted agent's outbox.
 
 pub mod core;
 pub mod datasets;
@@ -20,7 +23,9 @@ pub mod eval_dataset;
 pub mod faults;
 pub mod filters;
 pub mod grid_core;
+pub mod outbox;
 pub mod progress;
+mod replay;
 pub mod report;
 pub mod shell;
 pub mod source;
