@@ -35,7 +35,7 @@ fuzz_target!(|data: &[u8]| {
                             assert_tile_round_trips(cells);
                         }
                     }
-                    Body::LandmarkInfo(_) => assert!(cells.is_empty()),
+                    Body::LandmarkInfo(_) | Body::RobotSightings(_) => assert!(cells.is_empty()),
                 }
             }
         }

@@ -8,7 +8,8 @@
 //!   [`keys::valid_robot_id`](crate::keys::valid_robot_id) is a semantic check of
 //!   [`validate`](crate::validate()));
 //! - at most [`MAX_LANDMARK_ENTRIES`] landmark entries, or at most [`MAX_GRID_TILES`] grid
-//!   tiles each with at most [`GRID_TILE_CELL_COUNT`] bytes of data;
+//!   tiles each with at most [`GRID_TILE_CELL_COUNT`] bytes of data, or at most
+//!   [`MAX_SIGHTING_ENTRIES`] sightings each naming a robot id of 1..=[`MAX_ROBOT_ID_LEN`] bytes;
 //! - at most [`MAX_MESSAGE_BYTES`] encoded bytes.
 //!
 //! [`decode`] is written for hostile input: it never panics, it refuses input longer than
@@ -27,7 +28,7 @@ use bincode::error::{DecodeError as BincodeDecodeError, EncodeError as BincodeEn
 
 use crate::types::{
     Ack, Body, Envelope, GRID_TILE_CELL_COUNT, MAX_GRID_TILES, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES,
-    MAX_ROBOT_ID_LEN, WIRE_VERSION,
+    MAX_ROBOT_ID_LEN, MAX_SIGHTING_ENTRIES, WIRE_VERSION,
 };
 
 /// Most bytes bincode may claim while decoding one message (see the [module docs](self)).
@@ -64,6 +65,21 @@ pub const MAX_ENVELOPE_BYTES_WORST_CASE: usize = {
 };
 
 const _: () = assert!(MAX_ENVELOPE_BYTES_WORST_CASE <= MAX_MESSAGE_BYTES);
+
+/// The exact encoded size of the largest [`RobotSightings`](crate::RobotSightings) envelope
+/// [`encode`] accepts \[bytes\]: a [`MAX_ROBOT_ID_LEN`]-byte robot id, `u64::MAX` epoch and
+/// seq, and [`MAX_SIGHTING_ENTRIES`] entries each naming a [`MAX_ROBOT_ID_LEN`]-byte robot.
+pub const MAX_SIGHTINGS_ENVELOPE_BYTES_WORST_CASE: usize = {
+    let entry = F64 // t_s
+        + varint_len(MAX_ROBOT_ID_LEN as u64)
+        + MAX_ROBOT_ID_LEN
+        + 2 * F64 // range_m, bearing_rad
+        + POSE;
+    let sightings = POSE + varint_len(MAX_SIGHTING_ENTRIES as u64) + MAX_SIGHTING_ENTRIES * entry;
+    HEADER_WORST_CASE + TAG + sightings
+};
+
+const _: () = assert!(MAX_SIGHTINGS_ENVELOPE_BYTES_WORST_CASE <= MAX_MESSAGE_BYTES);
 
 /// Encoded size of a [`GridTiles`](crate::GridTiles) envelope *without* its tile entries
 /// (the tile count included), at its largest: longest robot id, largest epoch, seq,
@@ -272,6 +288,24 @@ pub enum BoundsError {
         /// [`MAX_GRID_TILES`].
         max: usize,
     },
+    /// More than [`MAX_SIGHTING_ENTRIES`] sightings.
+    #[error("{count} robot sightings, at most {max} are allowed")]
+    TooManySightings {
+        /// Number of sightings.
+        count: usize,
+        /// [`MAX_SIGHTING_ENTRIES`].
+        max: usize,
+    },
+    /// A sighting's observed robot id is empty or longer than [`MAX_ROBOT_ID_LEN`] bytes.
+    #[error("sighting {index}: observed robot id is {len} bytes long, 1..={max} are allowed")]
+    SightingRobotIdLength {
+        /// Index of the sighting in the message.
+        index: usize,
+        /// Its length \[bytes\].
+        len: usize,
+        /// [`MAX_ROBOT_ID_LEN`].
+        max: usize,
+    },
     /// A tile's data is longer than [`GRID_TILE_CELL_COUNT`] bytes.
     #[error("tile {index}: {len} bytes of data, at most {max} are allowed")]
     TileDataTooLong {
@@ -293,7 +327,8 @@ fn check_robot_id_len(robot_id: &str) -> Result<(), BoundsError> {
     }
 }
 
-/// Checks the robot id length, the entry or tile count and the tile data lengths.
+/// Checks the robot id length, the entry, tile or sighting count, the tile data lengths and
+/// the observed robot ids' lengths.
 fn check_bounds(envelope: &Envelope) -> Result<(), BoundsError> {
     check_robot_id_len(&envelope.robot_id)?;
     match &envelope.body {
@@ -315,13 +350,28 @@ fn check_bounds(envelope: &Envelope) -> Result<(), BoundsError> {
                 return Err(BoundsError::TileDataTooLong { index, len, max });
             }
         }
+        Body::RobotSightings(sightings) => {
+            let count = sightings.entries.len();
+            if count > MAX_SIGHTING_ENTRIES {
+                return Err(BoundsError::TooManySightings { count, max: MAX_SIGHTING_ENTRIES });
+            }
+            if let Some((index, entry)) = sightings
+                .entries
+                .iter()
+                .enumerate()
+                .find(|(_, e)| e.observed.is_empty() || e.observed.len() > MAX_ROBOT_ID_LEN)
+            {
+                let (len, max) = (entry.observed.len(), MAX_ROBOT_ID_LEN);
+                return Err(BoundsError::SightingRobotIdLength { index, len, max });
+            }
+        }
     }
     Ok(())
 }
 
 /// Encodes `envelope` for the wire, refusing one that breaks the structural bounds (see the
 /// [module docs](self)). A landmark envelope is at most [`MAX_ENVELOPE_BYTES_WORST_CASE`]
-/// bytes; a grid envelope is refused beyond [`MAX_MESSAGE_BYTES`]
+/// bytes, a sightings envelope at most [`MAX_SIGHTINGS_ENVELOPE_BYTES_WORST_CASE`]; a grid envelope is refused beyond [`MAX_MESSAGE_BYTES`]
 /// ([`EncodeError::TooLarge`]).
 pub fn encode(envelope: &Envelope) -> Result<Vec<u8>, EncodeError> {
     if envelope.version != WIRE_VERSION {

@@ -5,6 +5,7 @@
 //!
 //! fleetmap/<fleet>/robots/<robot_id>/landmarks   Envelope with Body::LandmarkInfo
 //! fleetmap/<fleet>/robots/<robot_id>/grid        Envelope with Body::GridTiles
+//! fleetmap/<fleet>/robots/<robot_id>/sightings   Envelope with Body::RobotSightings
 //! fleetmap/<fleet>/robots/<robot_id>/ack         the server's queryable: an Ack reply
 //! ```
 //!
@@ -46,17 +47,22 @@ pub enum TopicKind {
     Landmarks,
     /// Occupancy-grid tiles: [`Body::GridTiles`].
     Grid,
+    /// Robot-robot sightings: [`Body::RobotSightings`]. A kind of its own (not the landmark
+    /// key): the server keeps one rule, one key per body kind, and a publisher can give these
+    /// small, short-lived events their own priority.
+    Sightings,
 }
 
 impl TopicKind {
     /// Every kind.
-    pub const ALL: &[TopicKind] = &[TopicKind::Landmarks, TopicKind::Grid];
+    pub const ALL: &[TopicKind] = &[TopicKind::Landmarks, TopicKind::Grid, TopicKind::Sightings];
 
     /// The key chunk of this kind.
     pub const fn as_str(self) -> &'static str {
         match self {
             TopicKind::Landmarks => "landmarks",
             TopicKind::Grid => "grid",
+            TopicKind::Sightings => "sightings",
         }
     }
 
@@ -65,6 +71,7 @@ impl TopicKind {
         match body {
             Body::LandmarkInfo(_) => TopicKind::Landmarks,
             Body::GridTiles(_) => TopicKind::Grid,
+            Body::RobotSightings(_) => TopicKind::Sightings,
         }
     }
 
@@ -150,6 +157,7 @@ mod tests {
             "fleetmap/default/robots/r-1/landmarks"
         );
         assert_eq!(robot_topic("lab", "r-1", TopicKind::Grid), "fleetmap/lab/robots/r-1/grid");
+        assert_eq!(robot_topic("lab", "r-1", TopicKind::Sightings), "fleetmap/lab/robots/r-1/sightings");
         assert_eq!(robots_wildcard("lab"), "fleetmap/lab/robots/*/*");
     }
 

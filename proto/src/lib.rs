@@ -51,6 +51,15 @@
 //!             ├─ version             u32 varint          1..=5
 //!             ├─ encoding: TileEncoding  variant varint  1   (0 = Raw, 1 = Deflate)
 //!             └─ data           len varint + bytes       1..=3 + 0..=1024
+//!    └─ 2 = RobotSightings
+//!       ├─ pose: PoseEstimate                            72
+//!       └─ entries      len varint (0..=8)               1
+//!          └─ SightingEntry × len
+//!             ├─ t_s                 f64                 8
+//!             ├─ observed            len varint + UTF-8  1 + 1..=64
+//!             ├─ range_m             f64                 8
+//!             ├─ bearing_rad         f64                 8
+//!             └─ pose: PoseEstimate                      72
 //! ```
 //!
 //! The server's reply to an ack query is not an envelope:
@@ -66,7 +75,8 @@
 //! Fixed-size arrays carry no length prefix. The largest landmark envelope [`encode`] accepts
 //! is [`MAX_ENVELOPE_BYTES_WORST_CASE`] bytes, well inside [`MAX_MESSAGE_BYTES`]. A grid
 //! envelope is packed up to [`MAX_MESSAGE_BYTES`] ([`grid::tiles_fitting`]); one carrying a
-//! single incompressible tile is at most [`MAX_GRID_ENVELOPE_BYTES_ONE_TILE`] bytes.
+//! single incompressible tile is at most [`MAX_GRID_ENVELOPE_BYTES_ONE_TILE`] bytes. The largest
+//! sightings envelope is [`MAX_SIGHTINGS_ENVELOPE_BYTES_WORST_CASE`] bytes.
 //!
 //! Compatibility rules live in [`types`]; the encoding is frozen by the golden fixtures in
 //! `proto/tests/data/v1/`.
@@ -79,7 +89,8 @@ pub mod validate;
 
 pub use codec::{
     BoundsError, DecodeError, EncodeError, MAX_ACK_BYTES, MAX_ENVELOPE_BYTES_WORST_CASE,
-    MAX_GRID_ENVELOPE_BYTES_ONE_TILE, decode, decode_ack, encode, encode_ack,
+    MAX_GRID_ENVELOPE_BYTES_ONE_TILE, MAX_SIGHTINGS_ENVELOPE_BYTES_WORST_CASE, decode, decode_ack, encode,
+    encode_ack,
 };
 pub use types::*;
 pub use validate::{ValidationError, validate, validate_decoding_tiles};

@@ -17,6 +17,10 @@ pub const MAX_LANDMARK_ENTRIES: usize = 16;
 /// Longest robot id [bytes of UTF-8].
 pub const MAX_ROBOT_ID_LEN: usize = 64;
 
+/// Most robot-robot sightings one [`RobotSightings`] message may carry (its constant size
+/// budget; see [`MAX_SIGHTINGS_ENVELOPE_BYTES_WORST_CASE`](crate::MAX_SIGHTINGS_ENVELOPE_BYTES_WORST_CASE)).
+pub const MAX_SIGHTING_ENTRIES: usize = 8;
+
 /// Edge of an occupancy-grid tile \[cells\]: a tile is `GRID_TILE_CELLS × GRID_TILE_CELLS`
 /// cells. Fixed by the wire format: [`GridTiles::tile_cells`] must equal it.
 pub const GRID_TILE_CELLS: usize = 32;
@@ -75,6 +79,9 @@ pub enum Body {
     LandmarkInfo(LandmarkInfo),
     /// The robot's latest state of some occupancy-grid tiles, plus its pose.
     GridTiles(GridTiles),
+    /// Other robots this robot saw recently, plus its pose (appended in v1: older variants
+    /// keep their indices, so this is not a new wire version).
+    RobotSightings(RobotSightings),
 }
 
 impl Body {
@@ -82,7 +89,7 @@ impl Body {
     pub fn as_landmark_info(&self) -> Option<&LandmarkInfo> {
         match self {
             Body::LandmarkInfo(info) => Some(info),
-            Body::GridTiles(_) => None,
+            Body::GridTiles(_) | Body::RobotSightings(_) => None,
         }
     }
 
@@ -90,7 +97,24 @@ impl Body {
     pub fn as_grid_tiles(&self) -> Option<&GridTiles> {
         match self {
             Body::GridTiles(tiles) => Some(tiles),
-            Body::LandmarkInfo(_) => None,
+            Body::LandmarkInfo(_) | Body::RobotSightings(_) => None,
+        }
+    }
+
+    /// The sightings payload, if this is one.
+    pub fn as_robot_sightings(&self) -> Option<&RobotSightings> {
+        match self {
+            Body::RobotSightings(sightings) => Some(sightings),
+            Body::LandmarkInfo(_) | Body::GridTiles(_) => None,
+        }
+    }
+
+    /// The sender's pose carried by every body.
+    pub fn pose(&self) -> &PoseEstimate {
+        match self {
+            Body::LandmarkInfo(info) => &info.pose,
+            Body::GridTiles(grid) => &grid.pose,
+            Body::RobotSightings(sightings) => &sightings.pose,
         }
     }
 }
@@ -179,6 +203,35 @@ pub struct TileEntry {
     pub encoding: TileEncoding,
     /// The [`TileCells`], encoded (see [`grid::encode_tile`](crate::grid::encode_tile)).
     pub data: Vec<u8>,
+}
+
+/// Up to [`MAX_SIGHTING_ENTRIES`] recent sightings of other robots by this robot. Unlike
+/// landmark entries and tiles these are *events*, not state: each is identified by
+/// `(sender, observed, t_s)`, so a receiver keeps one copy however often it is repeated, and a
+/// sender repeats each one in a few messages to survive losses.
+#[derive(Debug, Clone, PartialEq, Encode, Decode)]
+pub struct RobotSightings {
+    /// The robot's pose now.
+    pub pose: PoseEstimate,
+    /// The sightings, at most one per `(observed, t_s)`.
+    pub entries: Vec<SightingEntry>,
+}
+
+/// One range-bearing measurement of another robot, with the observer's pose estimate when it
+/// was taken.
+#[derive(Debug, Clone, PartialEq, Encode, Decode)]
+pub struct SightingEntry {
+    /// The observer's clock when the measurement was taken \[s\] (the fleet's clocks must
+    /// agree well within the pairing gap of the server).
+    pub t_s: f64,
+    /// The fleet id of the robot seen (as in its own [`Envelope::robot_id`]).
+    pub observed: String,
+    /// Distance to the robot seen, `> 0` \[m\].
+    pub range_m: f64,
+    /// Direction to it in the observer's body frame, counter-clockwise, 0 = forward \[rad\].
+    pub bearing_rad: f64,
+    /// The observer's pose estimate in its own map frame at `t_s`.
+    pub pose: PoseEstimate,
 }
 
 /// How a [`TileEntry`]'s data encodes its [`TileCells`].

@@ -27,15 +27,24 @@
 //!   (an unknown encoding never gets this far: [`decode`](crate::decode) refuses it);
 //! - no two tiles share a `(tile_x, tile_y)`.
 //!
-//! Errors name the entry or tile index and the field.
+//! For a [`RobotSightings`] body, besides the pose:
+//!
+//! - at most [`MAX_SIGHTING_ENTRIES`] sightings;
+//! - each sighting's `t_s` is finite, its observed robot id passes [`valid_robot_id`] and is
+//!   not the sender's own, `range_m` is finite and in `(0,` [`MAX_SIGHTING_RANGE_M`]`]`,
+//!   `bearing_rad` is finite with `|bearing| ≤` [`MAX_ABS_THETA_RAD`], and its pose passes the
+//!   pose checks above (finite, in range, covariance diagonal `≥ 0`);
+//! - no two sightings share an `(observed, t_s)`.
+//!
+//! Errors name the entry, tile or sighting index and the field.
 
 use crate::codec::encoded_len;
 use crate::grid::{TileDataError, decode_tile};
 use crate::keys::valid_robot_id;
 use crate::types::{
     Body, Envelope, GRID_MAX_RESOLUTION_MM, GRID_MAX_TILE_INDEX, GRID_MIN_RESOLUTION_MM, GRID_TILE_CELLS,
-    GridTiles, IdScope, LandmarkEntry, MAX_GRID_TILES, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES, PoseEstimate,
-    TileCells, TileEntry, WIRE_VERSION,
+    GridTiles, IdScope, LandmarkEntry, MAX_GRID_TILES, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES,
+    MAX_SIGHTING_ENTRIES, PoseEstimate, RobotSightings, SightingEntry, TileCells, TileEntry, WIRE_VERSION,
 };
 
 /// Largest accepted distance of a pose or landmark mean from the map origin \[m\].
@@ -53,6 +62,10 @@ pub const MAX_INFORMATION: f64 = 1e12;
 /// [`MAX_INFORMATION`] and [`MAX_COORDINATE_M`] (`|η| ≤ √2 · 1e12 · 1e6`); checked directly
 /// so a singular `Λ` cannot carry an absurd `η` either.
 pub const MAX_INFORMATION_VECTOR: f64 = 2.0 * MAX_INFORMATION * MAX_COORDINATE_M;
+
+/// Longest accepted robot-robot sighting range \[m\]: far beyond any camera or lidar that
+/// identifies a robot, so a larger value is a corrupt message, not a measurement.
+pub const MAX_SIGHTING_RANGE_M: f64 = 1e3;
 
 /// Relative tolerance of the symmetry and semidefiniteness checks (of `Λ / scale`).
 const TOLERANCE: f64 = 1e-9;
@@ -153,6 +166,34 @@ pub enum ValidationError {
         /// What is wrong.
         error: TileError,
     },
+    /// More than [`MAX_SIGHTING_ENTRIES`] sightings.
+    #[error("{count} robot sightings, at most {MAX_SIGHTING_ENTRIES} are allowed")]
+    TooManySightings {
+        /// Number of sightings.
+        count: usize,
+    },
+    /// A robot sighting is invalid.
+    #[error("sighting {index} (of {observed:?}): {error}")]
+    Sighting {
+        /// Index of the sighting in the message.
+        index: usize,
+        /// The robot id it names.
+        observed: String,
+        /// What is wrong.
+        error: SightingError,
+    },
+    /// Two sightings name the same robot at the same time.
+    #[error("sighting {index} (of {observed:?} at {t_s} s): duplicates sighting {first}")]
+    DuplicateSighting {
+        /// Index of the later sighting.
+        index: usize,
+        /// Index of the earlier one.
+        first: usize,
+        /// The robot id both name.
+        observed: String,
+        /// Their time \[s\].
+        t_s: f64,
+    },
     /// Two tiles have the same coordinates.
     #[error("tile {index} ({tile_x}, {tile_y}): duplicates tile {first}")]
     DuplicateTile {
@@ -190,6 +231,45 @@ pub enum TileError {
         /// What is wrong.
         error: TileDataError,
     },
+}
+
+/// What is wrong with a [`SightingEntry`].
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum SightingError {
+    /// `t_s` is NaN or infinite.
+    #[error("t_s is not finite: {value:?}")]
+    NonFiniteStamp {
+        /// The value.
+        value: f64,
+    },
+    /// The observed robot id fails [`valid_robot_id`].
+    #[error("observed robot id is not 1..=64 bytes of [A-Za-z0-9_-]")]
+    InvalidObservedId,
+    /// The robot claims to have seen itself.
+    #[error("a robot cannot sight itself")]
+    SelfSighting,
+    /// `range_m` is NaN or infinite.
+    #[error("range_m is not finite: {value:?}")]
+    NonFiniteRange {
+        /// The value.
+        value: f64,
+    },
+    /// `range_m` is `≤ 0` or beyond [`MAX_SIGHTING_RANGE_M`].
+    #[error("range_m {value:?} is outside (0, {MAX_SIGHTING_RANGE_M}] m")]
+    RangeOutOfRange {
+        /// The value.
+        value: f64,
+    },
+    /// `bearing_rad` is NaN, infinite, or `|bearing| >` [`MAX_ABS_THETA_RAD`].
+    #[error("bearing_rad {value:?} is not finite or outside [-2π, 2π]")]
+    BearingOutOfRange {
+        /// The value.
+        value: f64,
+    },
+    /// The observer's pose is invalid.
+    #[error("pose: {0}")]
+    Pose(PoseError),
 }
 
 /// What is wrong with a [`PoseEstimate`].
@@ -354,7 +434,60 @@ pub fn validate_decoding_tiles(envelope: &Envelope) -> Result<Vec<TileCells>, Va
             validate_pose(&grid.pose).map_err(ValidationError::Pose)?;
             validate_grid(envelope, grid)
         }
+        Body::RobotSightings(sightings) => {
+            validate_pose(&sightings.pose).map_err(ValidationError::Pose)?;
+            validate_sightings(&envelope.robot_id, sightings)?;
+            Ok(Vec::new())
+        }
     }
+}
+
+fn validate_sightings(sender: &str, sightings: &RobotSightings) -> Result<(), ValidationError> {
+    let entries = &sightings.entries;
+    if entries.len() > MAX_SIGHTING_ENTRIES {
+        return Err(ValidationError::TooManySightings { count: entries.len() });
+    }
+    for (index, entry) in entries.iter().enumerate() {
+        validate_sighting(sender, entry).map_err(|error| ValidationError::Sighting {
+            index,
+            observed: entry.observed.clone(),
+            error,
+        })?;
+        // `t_s` is finite here, so `==` is the identity of the stamp (and `0.0 == -0.0`).
+        if let Some(first) =
+            entries[..index].iter().position(|e| e.observed == entry.observed && e.t_s == entry.t_s)
+        {
+            return Err(ValidationError::DuplicateSighting {
+                index,
+                first,
+                observed: entry.observed.clone(),
+                t_s: entry.t_s,
+            });
+        }
+    }
+    Ok(())
+}
+
+fn validate_sighting(sender: &str, entry: &SightingEntry) -> Result<(), SightingError> {
+    if !entry.t_s.is_finite() {
+        return Err(SightingError::NonFiniteStamp { value: entry.t_s });
+    }
+    if !valid_robot_id(&entry.observed) {
+        return Err(SightingError::InvalidObservedId);
+    }
+    if entry.observed == sender {
+        return Err(SightingError::SelfSighting);
+    }
+    if !entry.range_m.is_finite() {
+        return Err(SightingError::NonFiniteRange { value: entry.range_m });
+    }
+    if !(entry.range_m > 0.0 && entry.range_m <= MAX_SIGHTING_RANGE_M) {
+        return Err(SightingError::RangeOutOfRange { value: entry.range_m });
+    }
+    if !(entry.bearing_rad.is_finite() && entry.bearing_rad.abs() <= MAX_ABS_THETA_RAD) {
+        return Err(SightingError::BearingOutOfRange { value: entry.bearing_rad });
+    }
+    validate_pose(&entry.pose).map_err(SightingError::Pose)
 }
 
 fn validate_grid(envelope: &Envelope, grid: &GridTiles) -> Result<Vec<TileCells>, ValidationError> {
@@ -504,6 +637,7 @@ mod tests {
         match &mut env.body {
             Body::LandmarkInfo(info) => &mut info.pose,
             Body::GridTiles(grid) => &mut grid.pose,
+            Body::RobotSightings(sightings) => &mut sightings.pose,
         }
     }
 
@@ -648,7 +782,7 @@ mod tests {
     fn grid_mut(env: &mut Envelope) -> &mut GridTiles {
         match &mut env.body {
             Body::GridTiles(grid) => grid,
-            Body::LandmarkInfo(_) => unreachable!("a grid envelope"),
+            Body::LandmarkInfo(_) | Body::RobotSightings(_) => unreachable!("a grid envelope"),
         }
     }
 
@@ -735,5 +869,108 @@ mod tests {
         assert!(
             matches!(validate(&two_raw), Err(ValidationError::TooLarge { len }) if len > MAX_MESSAGE_BYTES)
         );
+    }
+
+    fn sighting(observed: &str, t_s: f64, range_m: f64, bearing_rad: f64) -> SightingEntry {
+        SightingEntry {
+            t_s,
+            observed: observed.into(),
+            range_m,
+            bearing_rad,
+            pose: PoseEstimate { pose: [0.5, 1.0, -0.2], cov: [0.01, 0.0, 0.0, 0.01, 0.0, 0.001] },
+        }
+    }
+
+    fn sightings(entries: Vec<SightingEntry>) -> Envelope {
+        Envelope {
+            body: Body::RobotSightings(RobotSightings {
+                pose: PoseEstimate { pose: [1.0, -2.0, 0.5], cov: [0.1, 0.01, 0.0, 0.2, 0.0, 0.05] },
+                entries,
+            }),
+            ..envelope(vec![])
+        }
+    }
+
+    fn sighting_error(e: SightingEntry) -> SightingError {
+        match validate(&sightings(vec![sighting("r2", 0.0, 1.0, 0.0), e])) {
+            Err(ValidationError::Sighting { index: 1, error, .. }) => error,
+            other => panic!("expected a sighting error, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn accepts_sighting_messages() {
+        let entries = vec![
+            sighting("r2", 10.0, 3.5, 0.4),
+            sighting("r3", 10.0, 0.8, -0.6),
+            // The same robot at another time, and the bounds themselves.
+            sighting("r2", 10.25, MAX_SIGHTING_RANGE_M, -MAX_ABS_THETA_RAD),
+        ];
+        assert_eq!(validate(&sightings(entries)), Ok(()));
+        assert_eq!(validate(&sightings(vec![])), Ok(()));
+        assert_eq!(validate_decoding_tiles(&sightings(vec![sighting("r2", 0.0, 1.0, 0.0)])), Ok(vec![]));
+    }
+
+    #[test]
+    fn sighting_errors_name_the_sighting_and_the_field() {
+        assert_eq!(
+            sighting_error(sighting("r2", 1.0, f64::NAN, 0.0)).to_string(),
+            "range_m is not finite: NaN"
+        );
+        assert!(matches!(
+            sighting_error(sighting("r2", 1.0, 0.0, 0.0)),
+            SightingError::RangeOutOfRange { value } if value == 0.0
+        ));
+        assert!(matches!(
+            sighting_error(sighting("r2", 1.0, -1.0, 0.0)),
+            SightingError::RangeOutOfRange { .. }
+        ));
+        assert!(matches!(
+            sighting_error(sighting("r2", 1.0, 1e4, 0.0)),
+            SightingError::RangeOutOfRange { .. }
+        ));
+        assert!(matches!(
+            sighting_error(sighting("r2", 1.0, 1.0, f64::INFINITY)),
+            SightingError::BearingOutOfRange { .. }
+        ));
+        assert!(matches!(
+            sighting_error(sighting("r2", 1.0, 1.0, 7.0)),
+            SightingError::BearingOutOfRange { .. }
+        ));
+        assert!(matches!(
+            sighting_error(sighting("r2", f64::NAN, 1.0, 0.0)),
+            SightingError::NonFiniteStamp { .. }
+        ));
+        assert_eq!(sighting_error(sighting("a/b", 1.0, 1.0, 0.0)), SightingError::InvalidObservedId);
+        // The envelope's robot is "r1".
+        assert_eq!(sighting_error(sighting("r1", 1.0, 1.0, 0.0)), SightingError::SelfSighting);
+        let mut bad_pose = sighting("r2", 1.0, 1.0, 0.0);
+        bad_pose.pose.cov[3] = -0.1;
+        assert!(matches!(
+            sighting_error(bad_pose),
+            SightingError::Pose(PoseError::NegativeVariance { index: 3, .. })
+        ));
+        let err = validate(&sightings(vec![sighting("r2", 0.0, 1.0, 0.0), sighting("r3", 2.0, -1.0, 0.0)]));
+        assert_eq!(
+            err.unwrap_err().to_string(),
+            "sighting 1 (of \"r3\"): range_m -1.0 is outside (0, 1000] m"
+        );
+        assert_eq!(
+            validate(&sightings(vec![
+                sighting("r2", 1.0, 1.0, 0.0),
+                sighting("r3", 1.0, 2.0, 0.0),
+                sighting("r2", 1.0, 3.0, 0.1),
+            ])),
+            Err(ValidationError::DuplicateSighting { index: 2, first: 0, observed: "r2".into(), t_s: 1.0 })
+        );
+        let count = MAX_SIGHTING_ENTRIES + 1;
+        let many = (0..count).map(|i| sighting("r2", i as f64, 1.0, 0.0)).collect();
+        assert_eq!(validate(&sightings(many)), Err(ValidationError::TooManySightings { count }));
+        let mut env = sightings(vec![]);
+        pose_mut(&mut env).pose[2] = f64::NAN;
+        assert!(matches!(
+            validate(&env),
+            Err(ValidationError::Pose(PoseError::NonFinitePose { index: 2, .. }))
+        ));
     }
 }

@@ -7,7 +7,8 @@ use fleetmap_proto::grid::tiles_fitting;
 use fleetmap_proto::{
     Body, BoundsError, DecodeError, EncodeError, Envelope, GRID_TILE_CELL_COUNT, GridTiles, IdScope,
     LandmarkEntry, LandmarkInfo, MAX_ENVELOPE_BYTES_WORST_CASE, MAX_GRID_ENVELOPE_BYTES_ONE_TILE,
-    MAX_GRID_TILES, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES, MAX_ROBOT_ID_LEN, PoseEstimate, TileEncoding,
+    MAX_GRID_TILES, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES, MAX_ROBOT_ID_LEN, MAX_SIGHTING_ENTRIES,
+    MAX_SIGHTINGS_ENVELOPE_BYTES_WORST_CASE, PoseEstimate, RobotSightings, SightingEntry, TileEncoding,
     TileEntry, WIRE_VERSION, decode, encode, validate,
 };
 use proptest::prelude::*;
@@ -53,7 +54,7 @@ fn sample_bytes() -> Vec<u8> {
 fn with_entries(mut envelope: Envelope, entries: Vec<LandmarkEntry>) -> Envelope {
     match &mut envelope.body {
         Body::LandmarkInfo(info) => info.entries = entries,
-        Body::GridTiles(_) => unreachable!("a landmark envelope"),
+        Body::GridTiles(_) | Body::RobotSightings(_) => unreachable!("a landmark envelope"),
     }
     envelope
 }
@@ -105,7 +106,7 @@ fn worst_case_size_is_exact_and_within_the_limit() {
     envelope.seq = u64::MAX;
     match &mut envelope.body {
         Body::LandmarkInfo(info) => info.landmarks_total = u32::MAX,
-        Body::GridTiles(_) => unreachable!("a landmark envelope"),
+        Body::GridTiles(_) | Body::RobotSightings(_) => unreachable!("a landmark envelope"),
     }
     let bytes = encode(&envelope).unwrap();
     println!(
@@ -136,7 +137,7 @@ fn a_worst_case_tile_fits_in_a_message_on_its_own() {
         Body::GridTiles(grid) => {
             (grid.resolution_mm, grid.tile_cells, grid.tiles_total) = (u16::MAX, u16::MAX, u32::MAX);
         }
-        Body::LandmarkInfo(_) => unreachable!("a grid envelope"),
+        Body::LandmarkInfo(_) | Body::RobotSightings(_) => unreachable!("a grid envelope"),
     }
     let bytes = encode(&envelope).unwrap();
     println!(
@@ -198,6 +199,61 @@ fn unknown_tile_encodings_are_unknown_variants() {
     assert_eq!(decode(&bytes), Err(DecodeError::UnknownVariant { type_name: "TileEncoding", found: 2 }));
 }
 
+/// `sample`'s header with a sightings body of `entries`.
+fn sightings_sample(entries: Vec<SightingEntry>) -> Envelope {
+    Envelope {
+        body: Body::RobotSightings(RobotSightings {
+            pose: PoseEstimate { pose: [1.0, 2.0, 0.5], cov: [0.1, 0.0, 0.0, 0.1, 0.0, 0.01] },
+            entries,
+        }),
+        ..sample(vec![])
+    }
+}
+
+fn sighting_entry(observed: &str, t_s: f64) -> SightingEntry {
+    SightingEntry {
+        t_s,
+        observed: observed.into(),
+        range_m: 2.5,
+        bearing_rad: -0.25,
+        pose: PoseEstimate { pose: [3.0, -1.0, 0.1], cov: [0.02, 0.0, 0.0, 0.02, 0.0, 0.003] },
+    }
+}
+
+#[test]
+fn worst_case_sightings_envelope_size_is_exact() {
+    let id = "y".repeat(MAX_ROBOT_ID_LEN);
+    let entries = (0..MAX_SIGHTING_ENTRIES).map(|i| sighting_entry(&id, i as f64)).collect();
+    let mut envelope = sightings_sample(entries);
+    envelope.robot_id = "x".repeat(MAX_ROBOT_ID_LEN);
+    envelope.epoch = u64::MAX;
+    envelope.seq = u64::MAX;
+    let bytes = encode(&envelope).unwrap();
+    assert_eq!(bytes.len(), MAX_SIGHTINGS_ENVELOPE_BYTES_WORST_CASE);
+    assert_eq!(MAX_SIGHTINGS_ENVELOPE_BYTES_WORST_CASE, 1454);
+    assert_eq!(encoded_len(&envelope), bytes.len());
+    assert_eq!(decode(&bytes), Ok(envelope));
+}
+
+#[test]
+fn sightings_bounds_are_enforced_on_both_sides() {
+    let many = sightings_sample((0..=MAX_SIGHTING_ENTRIES).map(|i| sighting_entry("r2", i as f64)).collect());
+    let bound = BoundsError::TooManySightings { count: 9, max: 8 };
+    assert_eq!(encode(&many), Err(EncodeError::Bounds(bound.clone())));
+    assert_eq!(decode(&raw_encode(&many)), Err(DecodeError::Bounds(bound)));
+    for (id, len) in [(String::new(), 0), ("z".repeat(MAX_ROBOT_ID_LEN + 1), 65)] {
+        let bad = sightings_sample(vec![sighting_entry("r2", 0.0), sighting_entry(&id, 1.0)]);
+        let bound = BoundsError::SightingRobotIdLength { index: 1, len, max: MAX_ROBOT_ID_LEN };
+        assert_eq!(encode(&bad), Err(EncodeError::Bounds(bound.clone())));
+        assert_eq!(decode(&raw_encode(&bad)), Err(DecodeError::Bounds(bound)));
+    }
+    // Body tag 2 is RobotSightings; 3 is unknown.
+    let mut bytes = encode(&sightings_sample(vec![sighting_entry("r2", 0.0)])).unwrap();
+    assert_eq!(bytes[at::BODY_TAG], 2);
+    bytes[at::BODY_TAG] = 3;
+    assert_eq!(decode(&bytes), Err(DecodeError::UnknownVariant { type_name: "Body", found: 3 }));
+}
+
 #[test]
 fn encode_refuses_out_of_bounds_envelopes() {
     let mut e = sample(vec![]);
@@ -255,10 +311,10 @@ fn huge_length_prefixes_fail_fast_without_allocating() {
 
 #[test]
 fn bad_enum_tags_are_unknown_variants() {
-    // 0 and 1 are LandmarkInfo and GridTiles.
+    // 0, 1 and 2 are LandmarkInfo, GridTiles and RobotSightings.
     let mut bytes = sample_bytes();
-    bytes[at::BODY_TAG] = 2;
-    assert_eq!(decode(&bytes), Err(DecodeError::UnknownVariant { type_name: "Body", found: 2 }));
+    bytes[at::BODY_TAG] = 3;
+    assert_eq!(decode(&bytes), Err(DecodeError::UnknownVariant { type_name: "Body", found: 3 }));
     let mut bytes = sample_bytes();
     bytes[at::FIRST_SCOPE] = 2;
     assert_eq!(decode(&bytes), Err(DecodeError::UnknownVariant { type_name: "IdScope", found: 2 }));
@@ -436,8 +492,42 @@ fn grid_envelope_with(float: impl Strategy<Value = f64> + Clone) -> impl Strateg
     )
 }
 
+fn sightings_envelope_with(float: impl Strategy<Value = f64> + Clone) -> impl Strategy<Value = Envelope> {
+    let pose = ([float.clone(), float.clone(), float.clone()], prop::array::uniform6(float.clone()))
+        .prop_map(|(pose, cov)| PoseEstimate { pose, cov });
+    let entry = (float.clone(), robot_id(), float.clone(), float.clone(), pose.clone()).prop_map(
+        |(t_s, observed, range_m, bearing_rad, pose)| SightingEntry {
+            t_s,
+            observed,
+            range_m,
+            bearing_rad,
+            pose,
+        },
+    );
+    let body = (pose, prop::collection::vec(entry, 0..=MAX_SIGHTING_ENTRIES))
+        .prop_map(|(pose, entries)| RobotSightings { pose, entries });
+    (robot_id(), small_or_any_u64(), small_or_any_u64(), float, body).prop_map(
+        |(robot_id, epoch, seq, stamp_s, body)| Envelope {
+            version: WIRE_VERSION,
+            robot_id,
+            epoch,
+            seq,
+            stamp_s,
+            body: Body::RobotSightings(body),
+        },
+    )
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(512))]
+
+    #[test]
+    fn sightings_round_trip(envelope in sightings_envelope_with(float())) {
+        let bytes = encode(&envelope).unwrap();
+        prop_assert!(bytes.len() <= MAX_SIGHTINGS_ENVELOPE_BYTES_WORST_CASE);
+        prop_assert_eq!(bytes.len(), encoded_len(&envelope));
+        prop_assert_eq!(decode(&bytes), Ok(envelope));
+    }
 
     #[test]
     fn grid_round_trip(envelope in grid_envelope_with(float())) {

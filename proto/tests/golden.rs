@@ -13,7 +13,8 @@ use fleetmap_proto::{
     Ack, Body, Envelope, GRID_MAX_RESOLUTION_MM, GRID_MAX_TILE_INDEX, GRID_TILE_CELL_COUNT, GRID_TILE_CELLS,
     GridTiles, IdScope, LandmarkEntry, LandmarkInfo, MAX_ACK_BYTES, MAX_ENVELOPE_BYTES_WORST_CASE,
     MAX_GRID_ENVELOPE_BYTES_ONE_TILE, MAX_GRID_TILES, MAX_LANDMARK_ENTRIES, MAX_MESSAGE_BYTES,
-    MAX_ROBOT_ID_LEN, PoseEstimate, StoredSeq, TileCells, TileEncoding, TileEntry, WIRE_VERSION, decode,
+    MAX_ROBOT_ID_LEN, MAX_SIGHTING_ENTRIES, MAX_SIGHTINGS_ENVELOPE_BYTES_WORST_CASE, PoseEstimate,
+    RobotSightings, SightingEntry, StoredSeq, TileCells, TileEncoding, TileEntry, WIRE_VERSION, decode,
     decode_ack, encode, encode_ack, validate,
 };
 
@@ -31,6 +32,8 @@ const FIXTURES: &[(&str, Constructor)] = &[
     ("grid_raw_and_deflate", grid_raw_and_deflate),
     ("grid_max_tiles", grid_max_tiles),
     ("grid_one_raw_tile_worst_case", grid_one_raw_tile_worst_case),
+    ("sightings_two_robots", sightings_two_robots),
+    ("sightings_worst_case", sightings_worst_case),
 ];
 
 /// Every v1 fixture of the server's ack reply: file stem and constructor.
@@ -228,6 +231,48 @@ fn grid_one_raw_tile_worst_case() -> Envelope {
     )
 }
 
+fn sightings_envelope(robot_id: &str, epoch: u64, seq: u64, stamp_s: f64, body: RobotSightings) -> Envelope {
+    Envelope {
+        version: WIRE_VERSION,
+        robot_id: robot_id.to_owned(),
+        epoch,
+        seq,
+        stamp_s,
+        body: Body::RobotSightings(body),
+    }
+}
+
+fn sighting(t_s: f64, observed: &str, range_m: f64, bearing_rad: f64, pose: PoseEstimate) -> SightingEntry {
+    SightingEntry { t_s, observed: observed.to_owned(), range_m, bearing_rad, pose }
+}
+
+/// Two robots seen, one of them twice, each with the observer's pose at that time.
+fn sightings_two_robots() -> Envelope {
+    let at = |x: f64, theta: f64| PoseEstimate {
+        pose: [x, 0.5, theta],
+        cov: [0.01, 0.001, -0.002, 0.02, 0.0, 0.004],
+    };
+    let entries = vec![
+        sighting(120.25, "r2", 3.125, 0.375, at(1.0, 0.25)),
+        sighting(120.25, "scout_5", 0.875, -0.5, at(1.0, 0.25)),
+        sighting(120.75, "r2", 3.0, 0.3125, at(1.0625, 0.265625)),
+    ];
+    sightings_envelope("robot-1", 1, 300, 121.0, RobotSightings { pose: pose(), entries })
+}
+
+/// The largest sightings envelope: longest robot ids, largest epoch and seq,
+/// [`MAX_SIGHTING_ENTRIES`] entries (exactly [`MAX_SIGHTINGS_ENVELOPE_BYTES_WORST_CASE`] bytes).
+fn sightings_worst_case() -> Envelope {
+    let robot_id: String =
+        (0..MAX_ROBOT_ID_LEN).map(|i| char::from(b"abcdefghijklmnopqrstuvwxyz0123456789"[i % 36])).collect();
+    let observed: String =
+        (0..MAX_ROBOT_ID_LEN).map(|i| char::from(b"ZYXWVUTSRQPONMLKJIHGFEDCBA9876543210"[i % 36])).collect();
+    let entries = (0..MAX_SIGHTING_ENTRIES)
+        .map(|i| sighting(1_700_000_000.0 + i as f64 * 0.5, &observed, 9.25, -0.625, pose()))
+        .collect();
+    sightings_envelope(&robot_id, u64::MAX, u64::MAX, f64::MAX, RobotSightings { pose: pose(), entries })
+}
+
 /// The server holds nothing of the robot (small varints, the `None` tag).
 fn ack_nothing_stored() -> Ack {
     Ack::new("robot-1".to_owned(), None)
@@ -295,6 +340,11 @@ fn every_fixture_file_has_a_constructor() {
 #[test]
 fn worst_case_fixture_has_the_worst_case_size() {
     assert_eq!(encode(&worst_case()).unwrap().len(), MAX_ENVELOPE_BYTES_WORST_CASE);
+}
+
+#[test]
+fn sightings_worst_case_fixture_has_the_worst_case_size() {
+    assert_eq!(encode(&sightings_worst_case()).unwrap().len(), MAX_SIGHTINGS_ENVELOPE_BYTES_WORST_CASE);
 }
 
 #[test]
