@@ -31,9 +31,18 @@
 //! stored one) are left to the round-robin, as before. The pending state is the core's own
 //! changed set: latest state per landmark, so however long the outage, what is resent is
 //! bounded by the map, not by the number of messages missed.
+//!
+//! # Robot sightings
+//! [`AgentCore::handle_robot_sighting`] records another robot seen (with the filter's pose and
+//! covariance at that moment); [`AgentCore::poll_sightings`] gives the
+//! [`proto::RobotSightings`] messages that carry them, on their own budget and period (see
+//! [`crate::sightings`]). They share the robot's `seq` numbering with the landmark messages.
 
+use crate::sightings::{SightingConfig, SightingOutbox, SightingOutboxStats, pose_estimate};
 use fleetmap_proto as proto;
-use fleetmap_slam::{Estimator, LandmarkId, Observation, SlamError, UpdateReport, VelocityControl};
+use fleetmap_slam::{
+    Estimator, LandmarkId, Observation, RangeBearing, SlamError, UpdateReport, VelocityControl,
+};
 use std::collections::{BTreeMap, BTreeSet, HashSet, VecDeque};
 
 /// The merge of sorted, disjoint live ids and tombstone ids, each tagged `true` if a tombstone.
@@ -69,6 +78,16 @@ pub enum AgentError {
     /// The configuration is unusable.
     #[error("invalid agent configuration: {0}")]
     Config(String),
+    /// A robot sighting that cannot be sent (its robot id, or its measurement).
+    #[error("robot sighting at {t_s} s of {observed:?}: {reason}")]
+    Sighting {
+        /// Its time \[s\].
+        t_s: f64,
+        /// The robot id it names.
+        observed: String,
+        /// What is wrong.
+        reason: String,
+    },
 }
 
 /// How an agent publishes.
@@ -87,6 +106,8 @@ pub struct AgentConfig {
     /// Id space of the estimator's landmark ids: `Global` when correspondences are known
     /// fleet-wide (simulator known-ID mode, barcodes), `Local` when the estimator assigns ids.
     pub scope: proto::IdScope,
+    /// How robot sightings are published.
+    pub sightings: SightingConfig,
 }
 
 impl Default for AgentConfig {
@@ -98,6 +119,7 @@ impl Default for AgentConfig {
             max_entries: proto::MAX_LANDMARK_ENTRIES,
             anti_entropy_entries: 4,
             scope: proto::IdScope::Global,
+            sightings: SightingConfig::default(),
         }
     }
 }
@@ -128,7 +150,7 @@ impl AgentConfig {
         if self.anti_entropy_entries > self.max_entries {
             return Err(AgentError::Config("anti_entropy_entries exceeds max_entries".into()));
         }
-        Ok(())
+        self.sightings.validate().map_err(AgentError::Config)
     }
 }
 
@@ -151,6 +173,8 @@ pub struct AgentCore {
     /// Per landmark the server may hold an entry for (live or tombstone), the `seq` of the
     /// last message that carried it.
     last_sent_seq: BTreeMap<LandmarkId, u64>,
+    /// Recent robot sightings still to be sent.
+    sightings: SightingOutbox,
 }
 
 /// What [`AgentCore::handle_ack`] did.
@@ -175,7 +199,9 @@ impl AgentCore {
     /// Creates a core around an estimator.
     pub fn new(config: AgentConfig, estimator: Box<dyn Estimator + Send>) -> Result<Self, AgentError> {
         config.validate()?;
+        let sightings = SightingOutbox::new(config.sightings.clone()).map_err(AgentError::Config)?;
         Ok(Self {
+            sightings,
             config,
             estimator,
             next_seq: 0,
@@ -261,6 +287,56 @@ impl AgentCore {
         }
         self.last_publish_s = Some(now_s);
         Some(self.build_message(now_s))
+    }
+
+    /// Records that this robot saw robot `observed` at `z` (range and bearing in its body
+    /// frame) at `now_s`, with the filter's current pose and covariance; it goes out with the
+    /// next sighting messages ([`Self::poll_sightings`]). Returns `false` for a duplicate. A
+    /// sighting the server would reject (an invalid or its own robot id, a range that is not
+    /// finite and positive, a bearing that is not finite) is refused with an error.
+    pub fn handle_robot_sighting(
+        &mut self,
+        now_s: f64,
+        observed: &str,
+        z: &RangeBearing,
+    ) -> Result<bool, AgentError> {
+        let refuse = |reason: &str| AgentError::Sighting {
+            t_s: now_s,
+            observed: observed.to_owned(),
+            reason: reason.to_owned(),
+        };
+        if !proto::keys::valid_robot_id(observed) {
+            return Err(refuse("not a valid robot id"));
+        }
+        if observed == self.config.robot_id {
+            return Err(refuse("a robot cannot sight itself"));
+        }
+        if !(z.range_m.is_finite()
+            && z.range_m > 0.0
+            && z.range_m <= proto::validate::MAX_SIGHTING_RANGE_M
+            && z.bearing_rad.is_finite())
+        {
+            return Err(refuse("range must be finite and positive, bearing finite"));
+        }
+        self.advance_clock(now_s)?;
+        let z = RangeBearing { range_m: z.range_m, bearing_rad: fleetmap_slam::wrap_angle(z.bearing_rad) };
+        Ok(self.sightings.record(now_s, observed, &z, pose_estimate(self.estimator.as_ref())))
+    }
+
+    /// The next sighting message, if sightings are pending and one is due at `now_s` (see
+    /// [`crate::sightings`]); it takes the next `seq`.
+    pub fn poll_sightings(&mut self, now_s: f64) -> Option<proto::Envelope> {
+        let entries = self.sightings.take_due(now_s)?;
+        let seq = self.next_seq;
+        self.next_seq += 1;
+        let pose = pose_estimate(self.estimator.as_ref());
+        let body = proto::Body::RobotSightings(proto::RobotSightings { pose, entries });
+        Some(proto::Envelope::new(self.config.robot_id.clone(), self.config.epoch, seq, now_s, body))
+    }
+
+    /// Counters of the sightings sent so far.
+    pub fn sighting_stats(&self) -> SightingOutboxStats {
+        self.sightings.stats()
     }
 
     /// Counts one round-robin resend of a tombstone; forgets it after its last.

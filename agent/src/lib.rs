@@ -3,6 +3,8 @@
 //! - [`core`]: the sans-IO agent core (local SLAM + what to send), no `.await`, no clock.
 //! - [`grid_core`]: the sans-IO occupancy-grid core (grid RBPF + which tiles to send).
 //! - [`filters`]: builds the configured estimator (EKF-SLAM, SEIF, FastSLAM 1.0/2.0).
+//! - [`sightings`]: which other robots this robot saw, and when they are sent (a bounded ring,
+//!   each sighting repeated in a few messages).
 //! - [`source`]: the simulator as a robot data source.
 //! - [`datasets`]: loaders for real datasets (UTIAS MR.CLAM, Victoria Park, CARMEN).
 //! - [`eval`], [`eval_dataset`], [`eval_carmen`], [`report`]: offline evaluation of one robot
@@ -21,6 +23,7 @@ pub mod grid_core;
 pub mod progress;
 pub mod report;
 pub mod shell;
+pub mod sightings;
 pub mod source;
 pub mod state;
 

@@ -8,7 +8,7 @@
 //!   the server; multicast and gossip scouting are off (the endpoint is explicit).
 //! - [`Link`]: a bounded queue in front of zenoh publishers on
 //!   [`robot_topic`](proto::keys::robot_topic)`(fleet, robot, kind)`, one per
-//!   [`TopicKind`](proto::keys::TopicKind) (`landmarks`, `grid`); each message goes to the key
+//!   [`TopicKind`](proto::keys::TopicKind) (`landmarks`, `grid`, `sightings`); each message goes to the key
 //!   of its body's kind. Its task waits for
 //!   the session (however long opening takes), then publishes every queued message with
 //!   reliability `Reliable` (zenoh's default; its setter is behind zenoh's `unstable`
@@ -645,12 +645,14 @@ pub struct LinkSummary {
     pub failed: u64,
 }
 
-/// The zenoh priority of a kind of message. Both kinds are state, sent with
-/// `CongestionControl::Drop`; landmark messages (≤ 1 KiB, the most information per byte) go
+/// The zenoh priority of a kind of message. All are sent with `CongestionControl::Drop`;
+/// landmark messages (≤ 1 KiB, the most information per byte) and sighting messages (≤ 1.5 KiB,
+/// each sighting repeated in a few of them, worth most while its partner sighting is fresh) go
 /// ahead of grid tiles (≤ 2 KiB each, many per map) when a link is busy.
 fn publish_priority(kind: proto::keys::TopicKind) -> zenoh::qos::Priority {
     match kind {
         proto::keys::TopicKind::Grid => zenoh::qos::Priority::DataLow,
+        proto::keys::TopicKind::Landmarks | proto::keys::TopicKind::Sightings => zenoh::qos::Priority::Data,
         _ => zenoh::qos::Priority::Data,
     }
 }
