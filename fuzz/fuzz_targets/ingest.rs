@@ -3,7 +3,8 @@
 //! messages, then `ServerCore::snapshot` (fused map, grid merge, alignment, JSON).
 //!
 //! Input: records `[flags, len_lo, len_hi, payload…]` (the length is cut to what is left).
-//! `flags` bit 0 picks the landmark or the grid topic; bit 1 takes the key's robot id from the
+//! `flags` bit 0 picks the landmark or the grid topic (bits 6–7 not both zero: the sightings
+//! topic); bit 1 takes the key's robot id from the
 //! payload (when it decodes) instead of `robot-1`; bit 2 publishes on another fleet; bit 3
 //! builds a version after the message. The first byte of the input, bit 0, runs the core in
 //! `Estimate` (unknown start poses) mode.
@@ -30,7 +31,11 @@ fuzz_target!(|data: &[u8]| {
         rest = next;
         now_s += 0.25;
 
-        let kind = if flags & 1 == 0 { TopicKind::Landmarks } else { TopicKind::Grid };
+        let kind = match (flags & 1, flags >> 6) {
+            (0, 0) => TopicKind::Landmarks,
+            (_, 0) => TopicKind::Grid,
+            _ => TopicKind::Sightings,
+        };
         let decoded = proto::decode(payload).ok();
         let robot = match &decoded {
             Some(envelope) if flags & 2 != 0 => envelope.robot_id.as_str(),

@@ -24,8 +24,14 @@
 //! covariance `Λ⁻¹`, ordered by key (global ids, then local ids). Every accepted alignment is
 //! kept as a [`StoredCandidate`] `r_from_b` with its inlier correspondences (at most
 //! [`AlignmentConfig::max_candidates_per_robot`], the oldest dropped first). Candidates of
-//! other kinds (grid matching, robot-robot sightings) can be added with
-//! [`Aligner::add_candidate`]; invalid ones are refused with an error and counted.
+//! other kinds (grid matching) can be added with [`Aligner::add_candidate`]; invalid ones are
+//! refused with an error and counted.
+//!
+//! Mutual robot-robot sightings ([`crate::sightings`]) are a set of their own per robot,
+//! replaced as a whole from the stored sightings ([`Aligner::set_sighting_candidates`]), so
+//! they depend on what was received, not on when: a pair `a ↔ b` gives robot `b` the candidate
+//! `a_from_b` (reference `a`) and robot `a` its inverse (reference `b`), since either may be
+//! the one aligned first.
 //!
 //! # Decision
 //! After every poll each non-anchor robot is decided again, in robot-id order: each candidate
@@ -37,7 +43,10 @@
 //! forced merge: a robot whose map never overlaps another's stays unaligned.
 //!
 //! The accepted `world_from_b` is the *newest member* of the clique (its composed estimate
-//! and covariance), not PCM's fused estimate: successive alignments of a growing map against
+//! and covariance) — the newest landmark alignment if the clique holds one (its inliers are
+//! what links the robots' landmarks), else the newest sighting pair (a robot aligned by
+//! sightings alone is placed in the world frame, but its landmarks join no other robot's
+//! until a landmark alignment is accepted too) — not PCM's fused estimate: successive alignments of a growing map against
 //! the same reference share most of their landmarks, so they are far from independent and
 //! fusing them would count the same data many times over. PCM's role here is the gate — a
 //! candidate that disagrees with the consistent majority never moves the transform. The
@@ -232,8 +241,11 @@ pub struct AlignmentStatus {
     pub tally: KindTally,
     /// The reference robot of the accepted (newest clique) candidate.
     pub reference: Option<u32>,
-    /// [`StoredCandidate::serial`] of the accepted candidate.
+    /// [`StoredCandidate::serial`] of the accepted candidate, if it is a landmark, grid or
+    /// [`Aligner::add_candidate`] one (`None` for a sighting candidate).
     pub accepted_serial: Option<u64>,
+    /// The kind of the accepted candidate.
+    pub accepted_kind: Option<CandidateKind>,
     /// Server time when `aligned`, the transform or the tally last changed \[s\].
     pub last_changed_s: Option<f64>,
     /// Candidates stored.
@@ -286,6 +298,7 @@ impl AlignmentStatus {
             tally: KindTally::default(),
             reference: None,
             accepted_serial: None,
+            accepted_kind: None,
             last_changed_s: None,
             candidates: 0,
             attempts: 0,
@@ -295,10 +308,10 @@ impl AlignmentStatus {
     }
 
     /// The status the decision depends on, for change detection.
-    fn decision(&self) -> (bool, [f64; 3], [f64; 9], KindTally, Option<u64>) {
+    fn decision(&self) -> (bool, [f64; 3], [f64; 9], KindTally, Option<u64>, Option<CandidateKind>) {
         let p = self.world_from_robot;
         let c: [f64; 9] = self.covariance.as_slice().try_into().expect("3×3");
-        (self.aligned, [p.x, p.y, p.theta], c, self.tally, self.accepted_serial)
+        (self.aligned, [p.x, p.y, p.theta], c, self.tally, self.accepted_serial, self.accepted_kind)
     }
 }
 
@@ -333,6 +346,9 @@ type AttemptKey = (u64, Vec<(u32, u64, u64)>);
 #[derive(Debug, Clone)]
 struct RobotAlignment {
     candidates: Vec<StoredCandidate>,
+    /// Candidates from mutual robot-robot sightings, replaced as a whole
+    /// ([`Aligner::set_sighting_candidates`]), in (stamp, reference id) order.
+    sightings: Vec<StoredCandidate>,
     status: AlignmentStatus,
     last_attempt_s: f64,
     /// What the last attempt saw: own generation and `(reference, generation, transform
@@ -346,6 +362,7 @@ impl RobotAlignment {
     fn new() -> Self {
         Self {
             candidates: Vec::new(),
+            sightings: Vec::new(),
             status: AlignmentStatus::unaligned(),
             last_attempt_s: f64::NEG_INFINITY,
             attempted: None,
@@ -436,10 +453,12 @@ impl Aligner {
         let Some(state) = self.robots.get_mut(index as usize) else { return };
         self.undecided = true;
         state.candidates.clear();
+        state.sightings.clear();
         state.attempted = None;
         state.last_attempt_s = f64::NEG_INFINITY;
         for (i, other) in self.robots.iter_mut().enumerate() {
             other.candidates.retain(|c| c.reference != index);
+            other.sightings.retain(|c| c.reference != index);
             if i != index as usize {
                 other.attempted = None;
             }
@@ -481,6 +500,38 @@ impl Aligner {
             },
         );
         Ok(())
+    }
+
+    /// Replaces robot `robot`'s sighting candidates by `candidates`: `(reference,
+    /// reference_from_robot, stamp_s)` of each mutual sighting pair, in the caller's
+    /// deterministic order (stamp, then reference id). Invalid ones are refused and counted
+    /// like in [`Self::add_candidate`]; nothing is stored for the anchor or an unknown robot.
+    /// The robot is re-decided at the next poll if the set changed.
+    pub fn set_sighting_candidates(&mut self, robot: u32, candidates: &[(u32, RelativePoseCandidate, f64)]) {
+        if robot as usize >= self.robots.len() || Some(robot) == self.anchor {
+            return;
+        }
+        let mut next = Vec::with_capacity(candidates.len());
+        for (reference, candidate, stamp_s) in candidates {
+            if self.check_candidate(robot, *reference, candidate).is_err() {
+                self.refused_candidates += 1;
+                continue;
+            }
+            next.push(StoredCandidate {
+                reference: *reference,
+                reference_from_robot: candidate.a_from_b,
+                covariance: candidate.covariance,
+                kind: CandidateKind::Sighting,
+                serial: next.len() as u64,
+                created_s: *stamp_s,
+                inliers: Vec::new(),
+            });
+        }
+        let state = &mut self.robots[robot as usize];
+        if state.sightings != next {
+            state.sightings = next;
+            self.undecided = true;
+        }
     }
 
     fn check_candidate(
@@ -675,9 +726,12 @@ impl Aligner {
         }
         let refs = self.references(b);
         let state = &self.robots[b as usize];
-        let mut usable = Vec::new();
+        // Each usable candidate, and whether it is from the stored list (landmark, grid, added)
+        // rather than the sighting set.
+        let mut usable: Vec<(&StoredCandidate, bool)> = Vec::new();
         let mut composed = Vec::new();
-        for (i, c) in state.candidates.iter().enumerate() {
+        let listed = state.candidates.iter().map(|c| (c, true));
+        for (c, from_list) in listed.chain(state.sightings.iter().map(|c| (c, false))) {
             if refs.binary_search(&c.reference).is_err() {
                 continue;
             }
@@ -688,13 +742,13 @@ impl Aligner {
                 &c.reference_from_robot,
                 &c.covariance,
             );
-            usable.push(i);
             composed.push(RelativePoseCandidate {
                 a_from_b: world_from_b,
                 covariance: cov,
                 kind: c.kind,
-                tag: c.serial,
+                tag: usable.len() as u64,
             });
+            usable.push((c, from_list));
         }
         let mut next = AlignmentStatus::unaligned();
         if !composed.is_empty() {
@@ -702,13 +756,25 @@ impl Aligner {
                 Ok(outcome) => {
                     next.tally = outcome.tally;
                     if outcome.accepted().is_some() {
-                        let newest = outcome.clique.iter().copied().max_by_key(|&k| composed[k].tag);
+                        // The newest stored member (landmark alignments: by serial) if the
+                        // clique has one, since its inliers link the robots' landmarks;
+                        // otherwise the newest sighting (by stamp), which links none.
+                        let rank = |k: usize| {
+                            let (c, from_list) = usable[k];
+                            if from_list { (true, 0.0, c.serial) } else { (false, c.created_s, c.serial) }
+                        };
+                        let newest = outcome.clique.iter().copied().max_by(|&i, &j| {
+                            let (x, y) = (rank(i), rank(j));
+                            x.0.cmp(&y.0).then(x.1.total_cmp(&y.1)).then(x.2.cmp(&y.2))
+                        });
                         if let Some(k) = newest {
+                            let (c, from_list) = usable[k];
                             next.aligned = true;
                             next.world_from_robot = composed[k].a_from_b;
                             next.covariance = composed[k].covariance;
-                            next.reference = Some(state.candidates[usable[k]].reference);
-                            next.accepted_serial = Some(composed[k].tag);
+                            next.reference = Some(c.reference);
+                            next.accepted_serial = from_list.then_some(c.serial);
+                            next.accepted_kind = Some(c.kind);
                         }
                     }
                 }
@@ -716,7 +782,7 @@ impl Aligner {
             }
         }
         let state = &mut self.robots[b as usize];
-        next.candidates = state.candidates.len();
+        next.candidates = state.candidates.len() + state.sightings.len();
         next.attempts = state.status.attempts;
         next.refusals = state.status.refusals;
         next.refusals_by_reason = state.status.refusals_by_reason;

@@ -42,6 +42,12 @@
 //! [`ServerCore::snapshot`] recomputes those from the stored per-robot entries (a sum over at
 //! most the number of robots, exact, no running sums to drift) and serializes a new version.
 //!
+//! # Robot sightings
+//! [`Body::RobotSightings`] messages go through the same epoch rule (a new epoch drops the
+//! robot's sightings: their poses are in its old frame); their entries are kept per
+//! `(observer, observed, stamp)` in [`SightingStore`] and, in `Estimate` mode, paired into
+//! mutual-sighting candidates for the aligner at the next poll (see [`crate::sightings`]).
+//!
 //! # Occupancy grid
 //! [`Body::GridTiles`] messages go through the same epoch rule, then each tile through
 //! [`GridStore`]: per robot and tile, the copy with the largest
@@ -70,6 +76,8 @@ use fleetmap_proto::keys::TopicKind;
 use fleetmap_proto::{
     self as proto, Body, Envelope, GridTiles, IdScope, LandmarkEntry, LandmarkInfo, PoseEstimate, TileCells,
 };
+use fleetmap_slam::alignment::RelativePoseCandidate;
+use fleetmap_slam::alignment::se2::inverse_with_covariance;
 use fleetmap_slam::geometry::Pose2;
 
 use crate::alignment::{
@@ -84,6 +92,7 @@ use crate::grid::{GridStore, TileOutcome};
 use crate::map::{
     AlignmentView, LandmarkView, LayerView, MapVersion, MapView, RobotAlignmentView, RobotStatus, RobotView,
 };
+use crate::sightings::{SightingConfig, SightingStats, SightingStore};
 use crate::trajectory::TrajectoryLog;
 
 /// Name under which rejections of messages with an unparsable key are counted.
@@ -121,6 +130,8 @@ pub struct CoreConfig {
     pub anchor_robot: Option<String>,
     /// Settings of the alignment in `Estimate` mode.
     pub alignment: AlignmentConfig,
+    /// Settings of the robot-robot sighting store and pairing (`Estimate` mode uses them).
+    pub sightings: SightingConfig,
 }
 
 impl Default for CoreConfig {
@@ -136,6 +147,7 @@ impl Default for CoreConfig {
             start_pose: StartPoseMode::Known,
             anchor_robot: None,
             alignment: AlignmentConfig::default(),
+            sightings: SightingConfig::default(),
         }
     }
 }
@@ -249,6 +261,9 @@ impl RejectReason {
                 | proto::ValidationError::GridResolution { .. }
                 | proto::ValidationError::GridTileCells { .. }
                 | proto::ValidationError::TooLarge { .. } => "invalid_grid",
+                proto::ValidationError::Sighting { .. }
+                | proto::ValidationError::DuplicateSighting { .. }
+                | proto::ValidationError::TooManySightings { .. } => "invalid_sightings",
                 _ => "invalid",
             },
             Self::RobotIdMismatch { .. } => "robot_id_mismatch",
@@ -457,6 +472,8 @@ pub struct ServerCore {
     change_log: ChangeLog,
     /// Entities changed since the shell last committed them to its store.
     pending: PendingChanges,
+    /// Robot-robot sightings (`Estimate` mode pairs them into alignment candidates).
+    sightings: SightingStore,
 }
 
 impl ServerCore {
@@ -477,6 +494,7 @@ impl ServerCore {
             alignment_pending: false,
             change_log: ChangeLog::default(),
             pending: PendingChanges::default(),
+            sightings: SightingStore::new(config.sightings.clone()),
             config,
         }
     }
@@ -747,6 +765,15 @@ impl ServerCore {
         let changed_entries = match &envelope.body {
             Body::LandmarkInfo(info) => self.apply_landmarks(robot, stamp, info),
             Body::GridTiles(grid) => self.apply_grid(robot, stamp, grid, cells),
+            Body::RobotSightings(sightings) => {
+                let id = &self.robots[robot as usize].id;
+                let changed = self.sightings.apply(id, envelope.seq, &sightings.entries);
+                if changed > 0 {
+                    // The alignment re-pairs at the next snapshot.
+                    self.changed = true;
+                }
+                changed
+            }
         };
 
         let state = &mut self.robots[robot as usize];
@@ -844,6 +871,7 @@ impl ServerCore {
         self.pending.reset(robot);
         self.discard_robot_entries(robot);
         self.aligner.reset_robot(robot, now_s);
+        self.sightings.reset_observer(&self.robots[robot as usize].id);
         self.grid.discard_robot(robot);
         let state = &mut self.robots[robot as usize];
         state.newest = None;
@@ -1067,10 +1095,53 @@ impl ServerCore {
             return false;
         }
         self.refresh_landmark_sets();
+        if self.sightings.is_dirty() {
+            self.feed_sightings();
+        }
         let changed = self.aligner.poll(now_s, &self.landmark_sets);
         self.changed |= changed;
         self.alignment_pending = self.aligner.pending(&self.landmark_sets);
         changed
+    }
+
+    /// Pairs the stored sightings and hands each robot its sighting candidates (see
+    /// [`crate::sightings`]): a pair `a ↔ b` is `a_from_b` for `b` (reference `a`) and its
+    /// inverse for `a` (reference `b`). Every robot's set is replaced, so a robot whose pairs
+    /// are gone (a new epoch) loses them.
+    fn feed_sightings(&mut self) {
+        let index = &self.robot_index;
+        let pairs = self.sightings.pair(|id| index.contains_key(id));
+        // Per robot `(stamp, reference id, reference, candidate)`, sorted by stamp then
+        // reference id: an order that does not depend on when robots were first seen.
+        let mut per_robot: Vec<Vec<(f64, &str, u32, RelativePoseCandidate)>> =
+            vec![Vec::new(); self.robots.len()];
+        for p in &pairs {
+            let (a, b) = (index[&p.robot_a], index[&p.robot_b]);
+            let c = &p.candidate;
+            per_robot[b as usize].push((p.t_s, &p.robot_a, a, *c));
+            let (b_from_a, covariance) = inverse_with_covariance(&c.a_from_b, &c.covariance);
+            let inverse = RelativePoseCandidate {
+                a_from_b: b_from_a,
+                covariance: 0.5 * (covariance + covariance.transpose()),
+                ..*c
+            };
+            per_robot[a as usize].push((p.t_s, &p.robot_b, b, inverse));
+        }
+        let lists: Vec<Vec<(u32, RelativePoseCandidate, f64)>> = per_robot
+            .into_iter()
+            .map(|mut list| {
+                list.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(y.1)));
+                list.into_iter().map(|(t_s, _, reference, c)| (reference, c, t_s)).collect()
+            })
+            .collect();
+        for (robot, list) in lists.iter().enumerate() {
+            self.aligner.set_sighting_candidates(robot as u32, list);
+        }
+    }
+
+    /// Counters of the robot-robot sighting store and the last pairing.
+    pub fn sighting_stats(&self) -> SightingStats {
+        self.sightings.stats()
     }
 
     /// The alignment of robot `robot_id`, `None` if unknown. In `Known` mode every robot is
@@ -1483,5 +1554,6 @@ fn body_pose(body: &Body) -> &PoseEstimate {
     match body {
         Body::LandmarkInfo(info) => &info.pose,
         Body::GridTiles(grid) => &grid.pose,
+        Body::RobotSightings(sightings) => &sightings.pose,
     }
 }

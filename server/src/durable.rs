@@ -16,8 +16,11 @@
 //!
 //! # What is not persisted
 //! Counters (messages, bytes, rejections, stale messages), trajectories (a restored robot's
-//! trajectory starts at its stored pose), map version numbers and the frame alignment in
-//! `Estimate` mode (re-estimated from the restored entries on the next snapshots).
+//! trajectory starts at its stored pose), map version numbers, the frame alignment in
+//! `Estimate` mode (re-estimated from the restored entries on the next snapshots) and the
+//! robot-robot sightings ([`crate::sightings`]): an alignment that only sightings gave is lost
+//! at a restart until the robots meet again (agents repeat a sighting for a second or two, not
+//! forever), while a landmark alignment is re-found from the restored entries.
 
 use std::collections::{BTreeMap, BTreeSet};
 

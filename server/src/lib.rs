@@ -6,6 +6,8 @@
 //! - [`core`]: [`ServerCore`], all fusion logic; never awaits, never reads a clock.
 //! - [`alignment`]: `world_from_robot` per robot for unknown start poses (landmark alignment,
 //!   PCM) and the world-frame fusion of matched landmarks, sans-IO.
+//! - [`sightings`]: robot-robot sightings, stored per observer and paired into mutual-sighting
+//!   alignment candidates, sans-IO.
 //! - [`grid`]: the fused occupancy grid (per-robot tiles, merged sum), sans-IO.
 //! - [`grid_render`]: grid images (PNG, ROS `map_server` PGM + YAML) and metadata, sans-IO.
 //! - [`durable`]: the records of the accepted state that the store persists, sans-IO.
@@ -57,6 +59,7 @@ pub mod query;
 pub mod ros2;
 pub mod ros2_publish;
 pub mod server;
+pub mod sightings;
 pub mod store;
 pub mod trajectory;
 

@@ -101,6 +101,8 @@ fn cores_do_not_await() {
         "agent/src/grid_core.rs",
         "server/src/core.rs",
         "server/src/alignment.rs",
+        "server/src/sightings.rs",
+        "agent/src/sightings.rs",
         "server/src/grid.rs",
         "server/src/grid_render.rs",
         "server/src/delta.rs",
