@@ -5,7 +5,7 @@
 //! One [`AgentCore`] per robot (the same sans-IO core and local filter as online) and one
 //! [`ServerCore`] in [`StartPoseMode::Estimate`]. Every message an agent produces is encoded
 //! with [`proto::encode`] and handed to [`ServerCore::handle_keyed_message`] as bytes on the
-//! robot's landmark key, so the server decodes and validates exactly what it would receive over
+//! key of its kind (landmarks, sightings), so the server decodes and validates exactly what it would receive over
 //! zenoh; only the network is left out (no loss, no latency). The robots' event streams are
 //! merged by time, so the server sees the fleet's messages interleaved as they were produced;
 //! every core gets the fleet clock `now_s` = dataset time − the earliest robot's start.
@@ -43,8 +43,14 @@
 //! - *Bytes*: the encoded size of every message the robot's agent sent.
 //! - *Refusals*: the server's refused landmark alignments of each robot, by reason
 //!   ([`RefusalCounts`]), to tell a map that never overlaps from one that is ambiguous.
-//! - Not yet used: MR.CLAM's robot-robot sightings (no agent publishes them; the constraint
-//!   itself is `fleetmap_slam::alignment::sighting`).
+//! - *Robot-robot sightings*: MR.CLAM's measurements of robots (subjects 1–5) go to each
+//!   robot's agent ([`AgentCore::handle_robot_sighting`], the observed robot named by its fleet
+//!   id `rK`), which publishes them in `RobotSightings` messages; the server pairs mutual ones
+//!   into alignment candidates ([`crate::sightings`]) with the agents' own range-bearing noise
+//!   and MR.CLAM's speed limits (its commands never exceed 0.086 m/s and 0.57 rad/s; 0.1 m/s and
+//!   0.6 rad/s are used). `--no-sightings` leaves them out (the landmark alignment alone).
+//!   Per robot the report gives the kind of the accepted candidate (`aligned_via`) and the
+//!   sighting messages' count and bytes (included in `messages` and `bytes_sent`).
 //! - With `--batch FILE` (the JSON that `tools/gtsam_mrclam.py --joint` prints) the report
 //!   adds the batch optimum's landmark RMSE and the ratio to it.
 
@@ -53,7 +59,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
-use fleetmap_agent::datasets::mrclam::{MrclamDataset, ROBOT_COUNT};
+use fleetmap_agent::datasets::mrclam::{MrclamDataset, ROBOT_COUNT, RobotSighting};
 use fleetmap_agent::datasets::{PoseTrack, ReplayEvent, TimedPose};
 use fleetmap_agent::eval_dataset::{MAX_GROUND_TRUTH_GAP_S, mrclam_models, rigid_alignment_2d};
 use fleetmap_agent::filters::{FilterKind, FilterParams, build_estimator};
@@ -61,14 +67,17 @@ use fleetmap_agent::progress::Progress;
 use fleetmap_agent::report::{PlotData, PlotTrack, plot_trajectory};
 use fleetmap_agent::{AgentConfig, AgentCore};
 use fleetmap_proto::{self as proto, keys::TopicKind};
+use fleetmap_slam::alignment::CandidateKind;
+use fleetmap_slam::alignment::sighting::SightingNoise;
 use fleetmap_slam::metrics::Rmse;
 use fleetmap_slam::{
-    LandmarkId, Observation, Pose2, RangeBearingModel, VelocityControl, VelocityMotionModel,
+    LandmarkId, Observation, Pose2, RangeBearing, RangeBearingModel, VelocityControl, VelocityMotionModel,
 };
 use nalgebra::Vector2;
 
 use crate::alignment::{AlignmentConfig, LandmarkKey, RefusalCounts, StartPoseMode};
 use crate::core::{CoreConfig, ServerCore};
+use crate::sightings::{SightingConfig, SightingStats};
 
 /// Dataset formats the fleet evaluation reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
@@ -116,6 +125,9 @@ pub struct FleetEvalArgs {
     /// Seed of the particle filters' random number generators (robot k uses seed + k).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Leave the robot-robot sightings out (landmark alignment only).
+    #[arg(long)]
+    pub no_sightings: bool,
 }
 
 /// One robot's input to [`run_fleet`].
@@ -129,6 +141,19 @@ pub struct FleetRobot {
     pub truth: Option<PoseTrack>,
     /// Which surveyed landmark each of its landmark ids is (scoring only).
     pub subject_of_id: BTreeMap<LandmarkId, u32>,
+    /// Its sightings of other robots, in time order.
+    pub sightings: Vec<FleetSighting>,
+}
+
+/// One robot's sighting of another, as its agent gets it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FleetSighting {
+    /// Time [s, the robot's clock].
+    pub t_s: f64,
+    /// The fleet id of the robot seen.
+    pub observed: String,
+    /// Range and bearing in the observer's body frame.
+    pub z: RangeBearing,
 }
 
 /// The filter and server settings of one fleet run.
@@ -152,6 +177,8 @@ pub struct FleetSettings {
     pub max_seconds: Option<f64>,
     /// Hide the progress bar.
     pub quiet: bool,
+    /// The server's sighting pairing; `None`: sightings are not replayed.
+    pub sightings: Option<SightingConfig>,
 }
 
 /// One robot's results.
@@ -169,6 +196,8 @@ pub struct RobotResult {
     pub unaligned_again: u32,
     /// Its robot id's reference robot at the end.
     pub reference: Option<String>,
+    /// The kind of the accepted candidate at the end (`landmarks`, `sighting`).
+    pub aligned_via: Option<&'static str>,
     /// Its final `world_from_robot` `[x_m, y_m, θ_rad]`.
     pub world_from_robot: [f64; 3],
     /// Alignment attempts and how many were refused.
@@ -189,6 +218,12 @@ pub struct RobotResult {
     pub bytes_sent: u64,
     /// Largest message [bytes].
     pub max_message_bytes: usize,
+    /// Sightings of other robots replayed to its agent.
+    pub sightings: u64,
+    /// Sighting messages its agent sent (included in `messages`).
+    pub sighting_messages: u64,
+    /// Bytes of those (included in `bytes_sent`).
+    pub sighting_bytes: u64,
 }
 
 /// The batch optimum the fused map is compared with.
@@ -246,6 +281,8 @@ pub struct FleetEvalReport {
     pub server_accepted: u64,
     /// Messages the server rejected.
     pub server_rejected: u64,
+    /// The server's sighting store and last pairing (`None` without sightings).
+    pub sightings: Option<SightingStats>,
     /// Scans before their robot's first odometry row (not replayed).
     pub scans_before_start: u64,
     /// Wall-clock time of the replay [s].
@@ -284,7 +321,14 @@ pub fn evaluate_mrclam(args: &FleetEvalArgs) -> anyhow::Result<FleetEvalReport> 
     for k in 1..=ROBOT_COUNT {
         let robot = dataset.load_robot(k)?;
         let (events, subject_of_id) = hide_ids(robot.events(), args.known_ids);
-        robots.push(FleetRobot { id: format!("r{k}"), events, truth: robot.ground_truth, subject_of_id });
+        let sightings = if args.no_sightings { Vec::new() } else { fleet_sightings(&robot.robot_sightings) };
+        robots.push(FleetRobot {
+            id: format!("r{k}"),
+            events,
+            truth: robot.ground_truth,
+            subject_of_id,
+            sightings,
+        });
     }
     let truth: Vec<(u32, [f64; 2])> = dataset.landmarks.iter().map(|l| (l.subject, [l.x_m, l.y_m])).collect();
     let (motion, sensor) = mrclam_models();
@@ -298,11 +342,34 @@ pub fn evaluate_mrclam(args: &FleetEvalArgs) -> anyhow::Result<FleetEvalReport> 
         known_ids: args.known_ids,
         max_seconds: args.max_seconds,
         quiet: args.json,
+        sightings: (!args.no_sightings).then(|| SightingConfig {
+            // The same camera measures robots' barcodes and landmarks' (the agents' model).
+            noise: SightingNoise { range_std_m: sensor.range_std_m, bearing_std_rad: sensor.bearing_std_rad },
+            max_speed_mps: MRCLAM_MAX_SPEED_MPS,
+            max_turn_rate_radps: MRCLAM_MAX_TURN_RATE_RADPS,
+            ..SightingConfig::default()
+        }),
     };
     let mut report = run_fleet(&robots, &truth, &settings)?;
     report.dataset = "mrclam";
     report.name = dataset.name();
     Ok(report)
+}
+
+/// MR.CLAM robots' speed bound for the sighting pairing [m/s]: the commands of dataset 6
+/// never exceed 0.086 m/s (rounded up).
+pub const MRCLAM_MAX_SPEED_MPS: f64 = 0.1;
+
+/// MR.CLAM robots' turn-rate bound for the sighting pairing [rad/s]: the commands never
+/// exceed 0.57 rad/s.
+pub const MRCLAM_MAX_TURN_RATE_RADPS: f64 = 0.6;
+
+/// A robot's MR.CLAM sightings with the robot seen named by its fleet id (`rK` for subject K).
+pub fn fleet_sightings(sightings: &[RobotSighting]) -> Vec<FleetSighting> {
+    sightings
+        .iter()
+        .map(|s| FleetSighting { t_s: s.t_s, observed: format!("r{}", s.subject), z: s.z })
+        .collect()
 }
 
 /// The robot's replay with its landmark ids as its agent sends them, and which surveyed
@@ -340,6 +407,7 @@ pub fn hide_ids(events: Vec<ReplayEvent>, known_ids: bool) -> (Vec<ReplayEvent>,
 struct RobotRun {
     agent: AgentCore,
     key: String,
+    sightings_key: String,
     /// Time of the robot's first control: its replay starts there [s, its clock].
     start_s: f64,
     last_s: f64,
@@ -350,6 +418,9 @@ struct RobotRun {
     messages: u64,
     bytes: u64,
     max_message_bytes: usize,
+    sightings: u64,
+    sighting_messages: u64,
+    sighting_bytes: u64,
     aligned_after_s: Option<f64>,
     aligned_now: bool,
     unaligned_again: u32,
@@ -366,6 +437,7 @@ pub fn run_fleet(
     let mut server = ServerCore::new(CoreConfig {
         start_pose: StartPoseMode::Estimate,
         alignment: AlignmentConfig { known_ids: settings.known_ids, ..AlignmentConfig::default() },
+        sightings: settings.sightings.clone().unwrap_or_default(),
         ..CoreConfig::default()
     });
     let fleet = server.config().fleet.clone();
@@ -389,6 +461,7 @@ pub fn run_fleet(
         runs.push(RobotRun {
             agent: AgentCore::new(config, build_estimator(settings.filter, &params)?)?,
             key: proto::keys::robot_topic(&fleet, &robot.id, TopicKind::Landmarks),
+            sightings_key: proto::keys::robot_topic(&fleet, &robot.id, TopicKind::Sightings),
             start_s,
             last_s: start_s,
             control: VelocityControl::default(),
@@ -397,6 +470,9 @@ pub fn run_fleet(
             messages: 0,
             bytes: 0,
             max_message_bytes: 0,
+            sightings: 0,
+            sighting_messages: 0,
+            sighting_bytes: 0,
             aligned_after_s: None,
             aligned_now: false,
             unaligned_again: 0,
@@ -405,22 +481,27 @@ pub fn run_fleet(
     let fleet_start_s = runs.iter().map(|r| r.start_s).fold(f64::INFINITY, f64::min);
     let end_s = settings.max_seconds.map_or(f64::INFINITY, |s| fleet_start_s + s);
 
-    // All events of all robots by time; at equal times in robot order (a stable sort).
-    let mut order: Vec<(f64, usize, usize)> = robots
+    // All events of all robots by time; at equal times in robot order, a robot's replay events
+    // before its sightings (a stable sort). `(t_s, robot, index, is_sighting)`.
+    let replay_sightings = settings.sightings.is_some();
+    let mut order: Vec<(f64, usize, usize, bool)> = robots
         .iter()
         .enumerate()
-        .flat_map(|(r, robot)| robot.events.iter().enumerate().map(move |(i, e)| (e.t_s(), r, i)))
+        .flat_map(|(r, robot)| {
+            let events = robot.events.iter().enumerate().map(move |(i, e)| (e.t_s(), r, i, false));
+            let sightings = robot.sightings.iter().enumerate().map(move |(i, s)| (s.t_s, r, i, true));
+            events.chain(sightings.filter(move |_| replay_sightings))
+        })
         .collect();
     order.sort_by(|a, b| a.0.total_cmp(&b.0));
 
     let progress = Progress::new(order.len() as u64, settings.quiet, "events");
     let (mut scans_before_start, mut fleet_s) = (0u64, 0.0f64);
-    for (step, &(event_s, r, i)) in order.iter().enumerate() {
+    for (step, &(event_s, r, i, is_sighting)) in order.iter().enumerate() {
         if event_s > end_s {
             break;
         }
         let run = &mut runs[r];
-        let event = &robots[r].events[i];
         if event_s < run.start_s {
             scans_before_start += 1;
             continue;
@@ -435,17 +516,38 @@ pub fn run_fleet(
         }
         run.started = true;
         run.last_s = event_s;
-        match event {
-            ReplayEvent::Control { control, .. } => {
+        if is_sighting {
+            let sighting = &robots[r].sightings[i];
+            run.sightings += 1;
+            // A sighting the agent refuses (none in MR.CLAM) is left out, like a misread.
+            if let Err(e) = run.agent.handle_robot_sighting(now_s, &sighting.observed, &sighting.z) {
+                tracing::debug!(robot = %robots[r].id, error = %e, "sighting refused");
+            }
+        }
+        match robots[r].events.get(i).filter(|_| !is_sighting) {
+            None => {}
+            Some(ReplayEvent::Control { control, .. }) => {
                 run.control = *control;
                 run.track.push(TimedPose { t_s: event_s, pose: run.agent.estimator().pose() });
             }
-            ReplayEvent::Scan { observations, .. } => {
+            Some(ReplayEvent::Scan { observations, .. }) => {
                 run.agent
                     .handle_observations(now_s, observations)
                     .with_context(|| format!("{}: measurement update at t = {event_s} s", robots[r].id))?;
             }
         }
+        if let Some(envelope) = run.agent.poll_sightings(now_s) {
+            let bytes = proto::encode(&envelope).context("encoding a sighting message")?;
+            run.messages += 1;
+            run.bytes += bytes.len() as u64;
+            run.sighting_messages += 1;
+            run.sighting_bytes += bytes.len() as u64;
+            run.max_message_bytes = run.max_message_bytes.max(bytes.len());
+            let _ = server.handle_keyed_message(now_s, &run.sightings_key, &bytes);
+            server.poll_alignment(now_s);
+            note_alignment(&server, &mut runs, robots, now_s);
+        }
+        let run = &mut runs[r];
         if let Some(envelope) = run.agent.poll_outbound(now_s) {
             let bytes = proto::encode(&envelope).context("encoding an agent message")?;
             run.messages += 1;
@@ -577,6 +679,11 @@ fn score(
             aligned_after_s: run.aligned_after_s,
             unaligned_again: run.unaligned_again,
             reference: status.and_then(|s| s.reference.clone()),
+            aligned_via: server
+                .alignment_status(&robot.id)
+                .filter(|s| s.aligned && !s.anchor)
+                .and_then(|s| s.accepted_kind)
+                .map(kind_name),
             world_from_robot: [world_from_robot.x, world_from_robot.y, world_from_robot.theta],
             alignment_attempts: status.map_or(0, |s| s.attempts),
             alignment_refusals: status.map_or(0, |s| s.refusals),
@@ -590,6 +697,9 @@ fn score(
             messages: run.messages,
             bytes_sent: run.bytes,
             max_message_bytes: run.max_message_bytes,
+            sightings: run.sightings,
+            sighting_messages: run.sighting_messages,
+            sighting_bytes: run.sighting_bytes,
         });
     }
     let stats = server.stats();
@@ -634,10 +744,20 @@ fn score(
         bytes_sent: runs.iter().map(|r| r.bytes).sum(),
         server_accepted: stats.accepted,
         server_rejected: stats.rejected,
+        sightings: settings.sightings.is_some().then(|| server.sighting_stats()),
         scans_before_start,
         wall_s: started.elapsed().as_secs_f64(),
         plot,
     })
+}
+
+/// The report's name of a candidate kind.
+fn kind_name(kind: CandidateKind) -> &'static str {
+    match kind {
+        CandidateKind::Landmarks => "landmarks",
+        CandidateKind::Grid => "grid",
+        CandidateKind::Sighting => "sighting",
+    }
 }
 
 /// Reads the batch optimum's JSON (`tools/gtsam_mrclam.py --joint --json`) and compares.
@@ -680,19 +800,30 @@ fn print_table(r: &FleetEvalReport) {
         r.duration_s,
         r.wall_s
     );
-    println!("robot  anchor  aligned  aligned after [s]  ATE [m]  ref   messages  bytes sent  landmarks");
+    println!(
+        "robot  anchor  aligned  aligned after [s]  ATE [m]  ref   via        messages  bytes sent  (sightings: msgs, bytes)  landmarks"
+    );
     for x in &r.robots {
         println!(
-            "{:<6} {:<7} {:<8} {:>17}  {:>7}  {:<5} {:>8}  {:>10}  {:>9}",
+            "{:<6} {:<7} {:<8} {:>17}  {:>7}  {:<5} {:<10} {:>8}  {:>10}  {:>10} {:>13}  {:>9}",
             x.id,
             if x.anchor { "yes" } else { "" },
             if x.aligned { "yes" } else { "NO" },
             fmt_opt(x.aligned_after_s, 1),
             fmt_opt(x.ate_rmse_m, 3),
             x.reference.as_deref().unwrap_or("-"),
+            x.aligned_via.unwrap_or("-"),
             x.messages,
             x.bytes_sent,
+            x.sighting_messages,
+            x.sighting_bytes,
             x.landmarks_local
+        );
+    }
+    if let Some(s) = &r.sightings {
+        println!(
+            "sightings: {} stored, {} repeats/duplicates, {} mutual pairs, {} candidates",
+            s.stored, s.duplicates, s.mutual_pairs, s.candidates
         );
     }
     for x in r.robots.iter().filter(|x| x.alignment_refusals > 0) {

@@ -85,7 +85,13 @@ fn robot(rng: &mut ChaCha8Rng, k: usize, start: Pose2, landmarks: &[(u32, [f64; 
             .then(matches!(b, ReplayEvent::Control { .. }).cmp(&matches!(a, ReplayEvent::Control { .. })))
     });
     let (events, subject_of_id) = hide_ids(events, false);
-    FleetRobot { id: format!("r{}", k + 1), events, truth: Some(PoseTrack::new(truth)), subject_of_id }
+    FleetRobot {
+        id: format!("r{}", k + 1),
+        events,
+        truth: Some(PoseTrack::new(truth)),
+        subject_of_id,
+        sightings: Vec::new(),
+    }
 }
 
 fn settings() -> FleetSettings {
@@ -103,6 +109,7 @@ fn settings() -> FleetSettings {
         known_ids: false,
         max_seconds: None,
         quiet: true,
+        sightings: None,
     }
 }
 
