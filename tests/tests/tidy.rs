@@ -102,6 +102,8 @@ fn cores_do_not_await() {
         "agent/src/replay.rs",
         "server/src/core.rs",
         "server/src/alignment.rs",
+        "server/src/sightings.rs",
+        "agent/src/sightings.rs",
         "server/src/grid.rs",
         "server/src/grid_render.rs",
         "server/src/delta.rs",
