@@ -13,6 +13,9 @@
 //! - [`progress`]: the progress bar of long offline runs (stderr, hidden for short runs).
 //! - [`shell`]: the thin tokio + zenoh shell that runs a core online.
 //! - [`state`]: the persisted `(robot id, epoch, seq)` of `run --state-dir`.
+//! - [`status`]: the status file of `run --state-dir` (what the server last acknowledged, for
+//!   `fleetmap-agent health`).
+//! - [`identity`]: `run --robot-id auto`, the robot id from a container replica's name.
 //! - [`outbox`]: the on-disk outbox of `run --state-dir`: what the server has not acknowledged
 //!   yet, sent again first after a restart.
 //! - `replay` (private, sans-IO): how the core sends a restarted agent's outbox.
@@ -25,6 +28,7 @@ pub mod eval_dataset;
 pub mod faults;
 pub mod filters;
 pub mod grid_core;
+pub mod identity;
 pub mod outbox;
 pub mod progress;
 mod replay;
@@ -33,6 +37,7 @@ pub mod shell;
 pub mod sightings;
 pub mod source;
 pub mod state;
+pub mod status;
 
 pub use crate::core::{AgentConfig, AgentCore, AgentError};
 pub use filters::FilterKind;

@@ -21,6 +21,55 @@ enum Command {
     /// scenario (`--scenario`) or a real dataset (`--dataset mrclam|victoria --path DIR`,
     /// `--dataset carmen --path FILE --filter grid-rbpf`).
     Eval(EvalCli),
+    /// Exit 0 if the agent whose state directory is given was answered by the server
+    /// recently (its `agent-status.json`), else 1 with the reason: a container health check.
+    Health(HealthCli),
+}
+
+/// `health` flags.
+#[derive(clap::Args)]
+struct HealthCli {
+    /// The agent's state directory (`run --state-dir`), or with `--robot-id` its
+    /// `--state-root`.
+    #[arg(long, env = "FLEETMAP_STATE_DIR", required_unless_present = "state_root")]
+    state_dir: Option<PathBuf>,
+    /// A fleet's state root (`run --state-root`); with `--robot-id auto` the robot is found as
+    /// `run` finds it.
+    #[arg(long, env = "FLEETMAP_STATE_ROOT", requires = "robot_id", conflicts_with = "state_dir")]
+    state_root: Option<PathBuf>,
+    /// Robot id (`auto`: from this machine's name, as `run --robot-id auto`).
+    #[arg(long, env = "FLEETMAP_ROBOT_ID")]
+    robot_id: Option<String>,
+    /// Zenoh endpoint(s) `--robot-id auto` looks up this machine's name towards.
+    #[arg(long, env = "FLEETMAP_CONNECT", value_delimiter = ',', default_value = "tcp/127.0.0.1:7447")]
+    connect: Vec<String>,
+    /// Unhealthy when the server has not answered for this long \[s\].
+    #[arg(long, default_value_t = 30.0)]
+    max_age_s: f64,
+}
+
+impl HealthCli {
+    fn run(self) -> anyhow::Result<()> {
+        if !(self.max_age_s.is_finite() && self.max_age_s > 0.0) {
+            anyhow::bail!("--max-age-s must be a finite number > 0, not {}", self.max_age_s);
+        }
+        let dir = match (self.state_dir, self.state_root, self.robot_id) {
+            (Some(dir), _, _) => dir,
+            (None, Some(root), Some(id)) if id == "auto" => {
+                root.join(fleetmap_agent::identity::discover_robot_id(&self.connect)?.robot_id)
+            }
+            (None, Some(root), Some(id)) => root.join(id),
+            _ => anyhow::bail!("give --state-dir, or --state-root with --robot-id"),
+        };
+        let max_age_ms = (self.max_age_s * 1000.0) as u64;
+        let status =
+            fleetmap_agent::status::check_health(&dir, fleetmap_agent::shell::unix_ms_now(), max_age_ms)?;
+        println!(
+            "healthy: robot {} epoch {} acknowledged {:?}, {} answers",
+            status.robot_id, status.epoch, status.acked_max, status.answers
+        );
+        Ok(())
+    }
 }
 
 fn main() -> anyhow::Result<()> {
@@ -35,6 +84,7 @@ fn main() -> anyhow::Result<()> {
             init_tracing();
             cli.run()
         }
+        Command::Health(cli) => cli.run(),
     }
 }
 

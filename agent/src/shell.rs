@@ -57,35 +57,47 @@ use crate::grid_core::{GridAckOutcome, GridCore, GridCoreConfig};
 use crate::outbox::{Outbox, OutboxStats};
 use crate::source::{RobotSample, SimRobotSource, grid_scan, load_scenario};
 use crate::state::AgentState;
+use crate::status::StatusFile;
 use fleetmap_slam::gridslam::GridSlamConfig;
 use rand::SeedableRng;
 
 /// Arguments of `fleetmap-agent run`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {
-    /// Zenoh endpoint of the server's router (repeatable).
-    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    /// Zenoh endpoint of the server's router (repeatable; comma-separated in the environment).
+    #[arg(long, env = "FLEETMAP_CONNECT", value_delimiter = ',', default_value = "tcp/127.0.0.1:7447")]
     pub connect: Vec<String>,
-    /// This robot's id; must be a robot of the scenario (`r1`, `r2`, ...).
-    #[arg(long)]
+    /// This robot's id; must be a robot of the scenario (`r1`, `r2`, ...). `auto`: `r<n>` from
+    /// this machine's name ending in `_<n>` or `-<n>`, as replicas of a container service are
+    /// named (see `identity.rs`).
+    #[arg(long, env = "FLEETMAP_ROBOT_ID")]
     pub robot_id: String,
     /// Scenario: a TOML file, or the name of a shipped scenario (e.g. `fleet_4_200`).
-    #[arg(long)]
+    #[arg(long, env = "FLEETMAP_SCENARIO")]
     pub scenario: String,
+    /// Regenerate the scenario for this many robots (its paths are laid out for the count), so
+    /// a fleet can be scaled without a scenario file per size. Every agent of a fleet must use
+    /// the same.
+    #[arg(long, env = "FLEETMAP_ROBOTS", value_name = "N")]
+    pub robots: Option<usize>,
+    /// Run the scenario this long instead of its own duration \[simulated s\] (its robots
+    /// keep looping their paths): a fleet left running, a test that must outlast its faults.
+    #[arg(long, env = "FLEETMAP_DURATION_S", value_name = "S")]
+    pub duration_s: Option<f64>,
     /// Local filter (`grid-rbpf` needs a scenario with a `[lidar]`, e.g. `office`).
-    #[arg(long, value_enum, default_value = "seif")]
+    #[arg(long, env = "FLEETMAP_FILTER", value_enum, default_value = "seif")]
     pub filter: FilterKind,
     /// Particles, for particle filters (default: 100 for FastSLAM, 30 for grid-rbpf).
     #[arg(long)]
     pub particles: Option<usize>,
     /// Simulator seed (default: the scenario's own). Every agent of a fleet must use the same.
-    #[arg(long)]
+    #[arg(long, env = "FLEETMAP_SEED")]
     pub seed: Option<u64>,
     /// Simulated seconds per wall-clock second; 0 runs as fast as possible.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, env = "FLEETMAP_SPEED", default_value_t = 1.0)]
     pub speed: f64,
     /// Fleet name (first key chunk after `fleetmap/`).
-    #[arg(long, default_value = proto::keys::DEFAULT_FLEET)]
+    #[arg(long, env = "FLEETMAP_FLEET", default_value = proto::keys::DEFAULT_FLEET)]
     pub fleet: String,
     /// Agent incarnation (default: milliseconds since the Unix epoch, so a restart without
     /// state supersedes the previous run).
@@ -96,8 +108,12 @@ pub struct RunArgs {
     /// (see `state.rs`); such an agent also keeps its outbox there (what the server has not
     /// acknowledged yet, sent first after a restart; see `outbox.rs`). Without it every start
     /// is a new epoch.
-    #[arg(long, value_name = "DIR")]
+    #[arg(long, value_name = "DIR", conflicts_with = "state_root")]
     pub state_dir: Option<PathBuf>,
+    /// `--state-dir DIR/<robot id>`: one directory for a fleet's replicas (a volume shared by
+    /// `--robot-id auto` agents), a state directory per robot inside it.
+    #[arg(long, env = "FLEETMAP_STATE_ROOT", value_name = "DIR")]
+    pub state_root: Option<PathBuf>,
     /// Exit once the scenario is done and the final map is flushed, instead of re-sending
     /// the final map every publish period until Ctrl-C.
     #[arg(long)]
@@ -113,8 +129,29 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
     if !(args.speed.is_finite() && args.speed >= 0.0) {
         anyhow::bail!("--speed must be a finite number >= 0, not {}", args.speed);
     }
-    let scenario = load_scenario(&args.scenario)?;
+    let mut scenario = load_scenario(&args.scenario)?;
+    if let Some(robots) = args.robots {
+        scenario.robots.count = Some(robots);
+    }
+    if let Some(duration_s) = args.duration_s {
+        scenario.duration_s = duration_s;
+    }
+    scenario.validate().with_context(|| {
+        format!(
+            "scenario {:?} with --robots {:?} --duration-s {:?}",
+            args.scenario, args.robots, args.duration_s
+        )
+    })?;
     let seed = args.seed.unwrap_or(scenario.seed);
+    let mut args = args;
+    if args.robot_id == "auto" {
+        let found = crate::identity::discover_robot_id(&args.connect)?;
+        tracing::info!(robot = %found.robot_id, name = %found.name, source = %found.source, "robot id from this machine's name");
+        args.robot_id = found.robot_id;
+    }
+    if let Some(root) = &args.state_root {
+        args.state_dir = Some(root.join(&args.robot_id));
+    }
     let mut agent = match &args.state_dir {
         None => {
             let epoch = args.epoch.unwrap_or_else(default_epoch);
@@ -136,13 +173,13 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
             tracing::info!(?report, "scenario done");
             false
         }
-        _ = tokio::signal::ctrl_c() => true,
+        () = stop_signal() => true,
     };
     if !interrupted && !args.exit_when_done {
         tracing::info!("re-sending the final map every publish period until Ctrl-C");
         tokio::select! {
             result = heartbeat(&mut agent, &link) => result?,
-            _ = tokio::signal::ctrl_c() => {}
+            () = stop_signal() => {}
         }
     }
     let summary = link.finish(Duration::from_secs(2)).await?;
@@ -151,8 +188,34 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Resolves on Ctrl-C (SIGINT) or SIGTERM, what `docker stop` and systemd send: a process
+/// that is PID 1 in a container has no default action for SIGTERM, so without this it would
+/// be killed only after the stop timeout, without its final flush.
+pub async fn stop_signal() {
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut signal) => {
+                signal.recv().await;
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "cannot listen for SIGTERM; stopping on Ctrl-C only");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => tracing::info!("Ctrl-C: stopping"),
+        () = terminate => tracing::info!("SIGTERM: stopping"),
+    }
+}
+
 /// Milliseconds since the Unix epoch: a fresh epoch for each start of an agent.
 pub fn default_epoch() -> u64 {
+    unix_ms_now()
+}
+
+/// The wall clock \[ms since the Unix epoch\] (0 before 1970).
+pub fn unix_ms_now() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX))
@@ -254,6 +317,8 @@ pub struct RobotAgent {
     outbox: Option<Outbox>,
     /// Whether the last outbox write failed (logged once until one succeeds).
     outbox_failing: bool,
+    /// With a state directory: the status file (what the server last acknowledged).
+    status: Option<StatusFile>,
 }
 
 impl RobotAgent {
@@ -298,13 +363,7 @@ impl RobotAgent {
             };
             let rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
             let core = GridCore::new(config, slam, params.initial_pose, robot_from_sensor, rng)?;
-            return Ok(Self {
-                mapper: Mapper::Grid(Box::new(core)),
-                source,
-                state: None,
-                outbox: None,
-                outbox_failing: false,
-            });
+            return Ok(Self::wrap(Mapper::Grid(Box::new(core)), source));
         }
         if let Some(particles) = particles {
             params.particles = particles;
@@ -317,35 +376,22 @@ impl RobotAgent {
             scope: if anonymous { proto::IdScope::Local } else { proto::IdScope::Global },
             ..AgentConfig::default()
         };
-        Ok(Self {
-            mapper: Mapper::Landmarks(Box::new(AgentCore::new(config, estimator)?)),
-            source,
-            state: None,
-            outbox: None,
-            outbox_failing: false,
-        })
+        Ok(Self::wrap(Mapper::Landmarks(Box::new(AgentCore::new(config, estimator)?)), source))
+    }
+
+    /// A robot without a state directory.
+    fn wrap(mapper: Mapper, source: SimRobotSource) -> Self {
+        Self { mapper, source, state: None, outbox: None, outbox_failing: false, status: None }
     }
 
     /// Wraps an existing core and source.
     pub fn from_parts(core: AgentCore, source: SimRobotSource) -> Self {
-        Self {
-            mapper: Mapper::Landmarks(Box::new(core)),
-            source,
-            state: None,
-            outbox: None,
-            outbox_failing: false,
-        }
+        Self::wrap(Mapper::Landmarks(Box::new(core)), source)
     }
 
     /// Wraps an existing grid core and source.
     pub fn from_grid_parts(core: GridCore, source: SimRobotSource) -> Self {
-        Self {
-            mapper: Mapper::Grid(Box::new(core)),
-            source,
-            state: None,
-            outbox: None,
-            outbox_failing: false,
-        }
+        Self::wrap(Mapper::Grid(Box::new(core)), source)
     }
 
     /// [`RobotAgent::with_particles`] with its state in `dir` (`run --state-dir`): the epoch and
@@ -369,6 +415,8 @@ impl RobotAgent {
         tracing::info!(path = %state.path().display(), ?start, "agent state loaded");
         let mut agent = Self::with_particles(scenario, seed, robot_id, filter, start.epoch, particles)?;
         agent.persist_state(state, start.first_seq);
+        agent.status =
+            Some(StatusFile::create(dir, robot_id, start.epoch, unix_ms_now()).with_context(context)?);
         if !continue_epoch {
             if Outbox::discard(dir).with_context(context)? {
                 tracing::info!(dir = %dir.display(), epoch = start.epoch, "removed the outbox of an earlier epoch: this robot takes a new epoch on every start");
@@ -477,6 +525,9 @@ impl RobotAgent {
     /// Trims the outbox by an ack (any answer, also the link's periodic ones): entries last
     /// sent at or below it are stored by the server. Without an outbox, nothing.
     pub fn handle_watermark(&mut self, stored: Option<proto::StoredSeq>) {
+        if let Some(status) = &mut self.status {
+            status.answered(stored, unix_ms_now());
+        }
         if let Some(outbox) = &mut self.outbox {
             let trimmed = outbox.acknowledged(stored);
             tracing::debug!(?stored, trimmed, pending = outbox.len(), "outbox trimmed by the server's ack");
@@ -518,6 +569,9 @@ impl RobotAgent {
     /// failed write (disk full, read-only) is logged once and the message still goes: mapping
     /// goes on without the crash protection, and the next write retries with everything.
     fn record_outbound(&mut self, envelope: &proto::Envelope) {
+        if let Some(status) = &mut self.status {
+            status.sent(envelope.seq);
+        }
         let Some(outbox) = &mut self.outbox else { return };
         outbox.record(envelope);
         match outbox.save() {
