@@ -161,6 +161,9 @@ pub struct AppState {
     /// The fusion task's command channel, for the admin endpoints (`None`: no fusion task,
     /// they answer 503).
     pub admin: Option<AdminSender>,
+    /// The robots' durably stored watermarks, as the ack queryable answers them (`None`: no
+    /// store, nothing is acknowledged).
+    pub acks: Option<Arc<crate::acks::AckTable>>,
 }
 
 impl AppState {
@@ -176,6 +179,7 @@ impl AppState {
             renders: Arc::default(),
             security: Arc::default(),
             admin: None,
+            acks: None,
         }
     }
 
@@ -479,6 +483,19 @@ pub struct RobotStatusView<'a> {
     pub last_message_age_s: Option<f64>,
     /// Map version the status belongs to.
     pub version: u64,
+    /// What the server has durably stored of the robot: the `(epoch, seq)` its ack queryable
+    /// answers (`null`: nothing, or no store). A robot's acknowledged messages are never lost:
+    /// this never goes below what was answered before, across restarts.
+    pub stored: Option<StoredSeqView>,
+}
+
+/// A position in a robot's message stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
+pub struct StoredSeqView {
+    /// The message's epoch.
+    pub epoch: u64,
+    /// The message's seq.
+    pub seq: u64,
 }
 
 #[utoipa::path(get, path = "/api/v1/health", tag = "meta", summary = "Liveness: `{\"status\":\"ok\"}`",
@@ -566,6 +583,11 @@ pub(crate) async fn robot(State(state): State<AppState>, Path(id): Path<String>)
                 status,
                 last_message_age_s: status.last_message_s.map(|t| (now_s - t).max(0.0)),
                 version: version.version,
+                stored: state
+                    .acks
+                    .as_ref()
+                    .and_then(|acks| acks.stored(&id))
+                    .map(|s| StoredSeqView { epoch: s.epoch, seq: s.seq }),
             };
             (StatusCode::OK, axum::Json(body)).into_response()
         }

@@ -26,6 +26,43 @@ enum Command {
     Eval(fleetmap_server::eval::FleetEvalArgs),
     /// Measure ingest throughput and publish-to-HTTP latency over real zenoh sessions.
     BenchIngest(fleetmap_server::bench::BenchArgs),
+    /// Exit 0 if a server answers `GET /api/v1/health` with 200 within the timeout, else 1
+    /// with the reason: a container health check (the image has no shell or curl).
+    Health(HealthArgs),
+}
+
+/// `health` flags.
+#[derive(clap::Args)]
+struct HealthArgs {
+    /// The server's HTTP address.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    http: std::net::SocketAddr,
+    /// Give up after this long \[s\].
+    #[arg(long, default_value_t = 3.0)]
+    timeout_s: f64,
+}
+
+impl HealthArgs {
+    async fn run(&self) -> anyhow::Result<()> {
+        if !(self.timeout_s.is_finite() && self.timeout_s > 0.0) {
+            anyhow::bail!("--timeout-s must be a finite number > 0, not {}", self.timeout_s);
+        }
+        let ask = async {
+            let mut client = fleetmap_server::http_client::HttpClient::connect(self.http).await?;
+            client.get("/api/v1/health", &[]).await
+        };
+        let response = tokio::time::timeout(std::time::Duration::from_secs_f64(self.timeout_s), ask)
+            .await
+            .with_context(|| {
+                format!("http://{}/api/v1/health: no answer within {} s", self.http, self.timeout_s)
+            })?
+            .with_context(|| format!("http://{}/api/v1/health", self.http))?;
+        if response.status != 200 {
+            anyhow::bail!("http://{}/api/v1/health answered {}", self.http, response.status);
+        }
+        println!("healthy: http://{}/api/v1/health answered 200", self.http);
+        Ok(())
+    }
 }
 
 /// `run` flags; each overrides the same field of `--config`.
@@ -129,8 +166,7 @@ async fn serve(command: Command) -> anyhow::Result<()> {
             let config = args.server_config()?;
             let server = Server::start(&config).await?;
             eprintln!("fleetmap server: map at http://{}/api/v1/map", server.http_addr());
-            tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
-            tracing::info!("Ctrl-C: shutting down");
+            fleetmap_agent::shell::stop_signal().await;
             let core = server.shutdown().await?;
             tracing::info!(stats = ?core.stats(), "stopped");
             Ok(())
@@ -147,6 +183,7 @@ async fn serve(command: Command) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Eval(args) => fleetmap_server::eval::run(&args),
+        Command::Health(args) => args.run().await,
     }
 }
 

@@ -220,6 +220,7 @@ impl Server {
                             state.map.store(Arc::new(version));
                             state.events.published(number);
                         }
+                        state.acks = Some(acks.clone());
                         Some((store, acks.clone()))
                     }
                     Err(e) => {
