@@ -1,7 +1,6 @@
 //! Live tests: a real server (zenoh router + HTTP) and agents as separate zenoh client
 //! sessions over loopback TCP, HTTP over real sockets.
 
-use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
@@ -10,7 +9,8 @@ use fleetmap_agent::shell::{self, DriveOptions, DriveReport, Link, RobotAgent};
 use fleetmap_proto as proto;
 use fleetmap_server::http_client::HttpClient;
 use fleetmap_server::{Server, ServerConfig};
-use fleetmap_sim::{Scenario, Simulation};
+use fleetmap_sim::Scenario;
+use fleetmap_tests::accuracy::{Accuracy, landmark_truth};
 
 /// A free TCP port on loopback: bind port 0, read the port, release it.
 fn free_port() -> u16 {
@@ -77,13 +77,7 @@ async fn three_agents_build_one_map_over_zenoh_and_http() {
     let server = Server::start(&server_config(zenoh_port)).await.unwrap();
     let addr = server.http_addr();
     let scenario = scenario(3, 60.0);
-    let truth: HashMap<String, [f64; 2]> = Simulation::new(&scenario, scenario.seed)
-        .unwrap()
-        .world()
-        .landmarks()
-        .iter()
-        .map(|l| (l.id.to_string(), [l.x_m, l.y_m]))
-        .collect();
+    let truth = landmark_truth(&scenario).unwrap();
 
     // 60 simulated seconds at 30× (≈ 2 s wall), the three robots concurrently.
     let options = DriveOptions { speed: 30.0, ..DriveOptions::default() };
@@ -141,39 +135,12 @@ async fn three_agents_build_one_map_over_zenoh_and_http() {
         assert_eq!(robot["last_seq"].as_u64(), report.last_seq);
     }
 
-    // Accuracy of the merged map against the simulator's truth, matched by id.
-    //
-    // Bound: the served map is unambiguous — every landmark closer to its own true position
-    // than to any other landmark — when its errors stay below half the world's minimum
-    // landmark separation (`min_separation_m` = 1.5 m in fleet_4_200), so RMSE < 0.75 m.
-    // What to expect from the sensor and the number of observations: one detection
-    // (σ_r = 0.1 m, σ_b = 1°, range ≤ 10 m) places a landmark with ≤ √(0.1² + (10·0.0175)²)
-    // ≈ 0.2 m per-axis noise, and at 10 scans/s, 1 m/s and a 10 m range every mapped landmark
-    // is seen n ≳ 50 times, so sensor noise alone contributes ≤ 0.2/√50 ≈ 0.03 m. The rest is
-    // the robots' pose error when they map (odometry drift, bounded by re-observations), which
-    // is what the filters' covariances track: a consistent fused map has E|error|² =
-    // tr(Σ) per landmark, so we also require RMSE < 3·√mean tr(Σ) of the served covariances
-    // (a factor 9 on the mean squared error, room for within-robot correlation of errors).
-    let landmarks = map["landmarks"].as_array().unwrap();
-    assert!(landmarks.len() >= 60, "only {} landmarks fused", landmarks.len());
-    let (mut squared, mut trace) = (0.0, 0.0);
-    for l in landmarks {
-        let id = l["id"].as_str().unwrap();
-        let true_xy = truth.get(id).unwrap_or_else(|| panic!("landmark {id} does not exist"));
-        let (x, y) = (l["x"].as_f64().unwrap(), l["y"].as_f64().unwrap());
-        squared += (x - true_xy[0]).powi(2) + (y - true_xy[1]).powi(2);
-        let cov = l["cov"].as_array().unwrap();
-        trace += cov[0].as_f64().unwrap() + cov[2].as_f64().unwrap();
-    }
-    let n = landmarks.len() as f64;
-    let rmse = (squared / n).sqrt();
-    let predicted = (trace / n).sqrt();
-    eprintln!(
-        "fused {} landmarks: RMSE {rmse:.3} m, predicted by the covariances {predicted:.3} m",
-        landmarks.len()
-    );
-    assert!(rmse < 0.75, "landmark RMSE {rmse} m");
-    assert!(rmse < 3.0 * predicted, "landmark RMSE {rmse} m vs {predicted} m predicted");
+    // Accuracy of the merged map against the simulator's truth, matched by id (the bound and
+    // why: `fleetmap_tests::accuracy`).
+    let accuracy = Accuracy::of_map(&map, &truth).unwrap();
+    eprintln!("fused map: {accuracy:?}");
+    assert!(accuracy.landmarks >= 60, "only {} landmarks fused", accuracy.landmarks);
+    accuracy.check().unwrap();
 
     // ETag and 304 over a real socket.
     let first = http.get("/api/v1/map", &[]).await.unwrap();
