@@ -15,6 +15,7 @@
 //! - [`state`]: the persisted `(robot id, epoch, seq)` of `run --state-dir`.
 //! - [`status`]: the status file of `run --state-dir` (what the server last acknowledged, for
 //!   `fleetmap-agent health`).
+//! - [`tls`]: the fleet's certificate directory and the zenoh TLS sections made from it.
 //! - [`identity`]: `run --robot-id auto`, the robot id from a container replica's name.
 //! - [`outbox`]: the on-disk outbox of `run --state-dir`: what the server has not acknowledged
 //!   yet, sent again first after a restart.
@@ -38,6 +39,7 @@ pub mod sightings;
 pub mod source;
 pub mod state;
 pub mod status;
+pub mod tls;
 
 pub use crate::core::{AgentConfig, AgentCore, AgentError};
 pub use filters::FilterKind;

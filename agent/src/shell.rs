@@ -114,6 +114,11 @@ pub struct RunArgs {
     /// `--robot-id auto` agents), a state directory per robot inside it.
     #[arg(long, env = "FLEETMAP_STATE_ROOT", value_name = "DIR")]
     pub state_root: Option<PathBuf>,
+    /// The fleet's certificate directory (`fleetmap-server certs`): connect over mutual TLS with
+    /// this robot's certificate (`DIR/robots/<id>/`), trusting only `DIR/ca.pem`. Every
+    /// `--connect` endpoint must then be `tls/HOST:PORT`.
+    #[arg(long, env = "FLEETMAP_TLS_DIR", value_name = "DIR")]
+    pub tls: Option<PathBuf>,
     /// Exit once the scenario is done and the final map is flushed, instead of re-sending
     /// the final map every publish period until Ctrl-C.
     #[arg(long)]
@@ -162,8 +167,14 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
         }
     };
     let epoch = agent.epoch();
-    let config = client_config(&args.connect)?;
-    tracing::info!(robot = %args.robot_id, connect = ?args.connect, epoch, "agent starting; connecting in the background");
+    let config = match &args.tls {
+        Some(dir) => client_config_tls(&args.connect, &crate::tls::FleetTls::new(dir), &args.robot_id)?,
+        None => {
+            crate::tls::check_endpoints(&args.connect, false)?;
+            client_config(&args.connect)?
+        }
+    };
+    tracing::info!(robot = %args.robot_id, connect = ?args.connect, epoch, tls = args.tls.is_some(), "agent starting; connecting in the background");
     let link = Link::spawn(open_client(config), &args.fleet, &args.robot_id, Link::DEFAULT_CAPACITY);
 
     let options = DriveOptions { speed: args.speed, ..DriveOptions::default() };
@@ -244,6 +255,22 @@ pub fn client_config(endpoints: &[String]) -> anyhow::Result<zenoh::Config> {
     });
     zenoh::Config::from_json5(&config.to_string())
         .map_err(|e| anyhow::anyhow!("zenoh client config {config}: {e}"))
+}
+
+/// [`client_config`] over mutual TLS as robot `robot_id` of the fleet whose certificates are
+/// `tls` (see [`crate::tls`]); every endpoint must be `tls/...`.
+pub fn client_config_tls(
+    endpoints: &[String],
+    tls: &crate::tls::FleetTls,
+    robot_id: &str,
+) -> anyhow::Result<zenoh::Config> {
+    crate::tls::check_endpoints(endpoints, true)?;
+    let mut config = client_config(endpoints)?;
+    let section = tls.client_section(robot_id)?;
+    config
+        .insert_json5("transport/link/tls", &section.to_string())
+        .map_err(|e| anyhow::anyhow!("zenoh TLS config {section}: {e}"))?;
+    Ok(config)
 }
 
 /// Largest zenoh message a fleetmap session reassembles \[bytes\]: eight times the largest

@@ -48,7 +48,7 @@
 //! [`ArcSwap`]; they never wait for fusion. Images larger than a few tiles are rendered on the
 //! blocking pool.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
@@ -111,6 +111,10 @@ pub struct IngestCounters {
     pub handled: AtomicU64,
     /// Map versions published.
     pub published: AtomicU64,
+    /// Messages the zenoh router's access control dropped, by the sending link's certificate
+    /// common name (TLS fleets; see [`crate::access::access_denials_in_metrics`]): a robot
+    /// publishing or querying outside its own keys. They never reach the receive path.
+    pub access_denied: std::sync::Mutex<BTreeMap<String, u64>>,
 }
 
 /// A snapshot of [`IngestCounters`].
@@ -124,6 +128,8 @@ pub struct IngestStats {
     pub handled: u64,
     /// Map versions published.
     pub published: u64,
+    /// Messages the zenoh router's access control dropped (all certificates).
+    pub access_denied: u64,
 }
 
 impl IngestCounters {
@@ -134,7 +140,24 @@ impl IngestCounters {
             dropped: self.dropped.load(Ordering::Relaxed),
             handled: self.handled.load(Ordering::Relaxed),
             published: self.published.load(Ordering::Relaxed),
+            access_denied: self.access_denied().values().sum(),
         }
+    }
+
+    /// The access-control denials by certificate common name.
+    pub fn access_denied(&self) -> BTreeMap<String, u64> {
+        self.access_denied.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone()
+    }
+
+    /// The denials counted for certificate `common_name` so far.
+    pub fn access_denied_by(&self, common_name: &str) -> u64 {
+        let denied = self.access_denied.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        denied.get(common_name).copied().unwrap_or(0)
+    }
+
+    /// Replaces the denials by certificate with the router's latest counts.
+    pub fn set_access_denied(&self, denied: BTreeMap<String, u64>) {
+        *self.access_denied.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = denied;
     }
 }
 
@@ -306,7 +329,8 @@ pub(crate) async fn metrics(State(state): State<AppState>, pairs: QueryPairs) ->
     if let Err(response) = checked_params(pairs, &[]) {
         return response;
     }
-    let text = state.metrics.encode(&state.map.load(), state.ingest.snapshot());
+    let text =
+        state.metrics.encode(&state.map.load(), state.ingest.snapshot(), &state.ingest.access_denied());
     (StatusCode::OK, [(header::CONTENT_TYPE, HeaderValue::from_static(crate::metrics::CONTENT_TYPE))], text)
         .into_response()
 }
@@ -470,6 +494,9 @@ pub struct StatsView {
     pub core: crate::core::CoreStats,
     /// The receive path's counters.
     pub ingest: IngestStats,
+    /// Messages the zenoh router's access control dropped, by the sending link's client
+    /// certificate common name (`""`: no certificate); empty without TLS.
+    pub access_denied: BTreeMap<String, u64>,
 }
 
 /// The body of `GET /api/v1/robots/{id}`: the robot's status, flattened, plus two fields.
@@ -605,6 +632,7 @@ pub(crate) async fn stats(State(state): State<AppState>) -> Response {
         robots: version.robots.values().filter(|r| r.messages > 0).count(),
         core: version.stats,
         ingest: state.ingest.snapshot(),
+        access_denied: state.ingest.access_denied(),
     };
     (StatusCode::OK, axum::Json(body)).into_response()
 }

@@ -12,6 +12,8 @@
 //! - [`grid_render`]: grid images (PNG, ROS `map_server` PGM + YAML) and metadata, sans-IO.
 //! - [`durable`]: the records of the accepted state that the store persists, sans-IO.
 //! - [`store`]: the durable store (a redb file): writes record batches, loads them at start.
+//! - [`access`]: zenoh access control of a TLS fleet (each robot only its own keys), sans-IO.
+//! - [`certs`]: `fleetmap-server certs`, the fleet CA and per-robot certificates.
 //! - [`acks`]: the ack queryable: what the store holds of each robot's messages.
 //! - [`delta`]: per-entity change versions and `map?since=` deltas, sans-IO.
 //! - [`export`]: landmarks in a box, GeoJSON and g2o exports of a version, sans-IO.
@@ -34,11 +36,13 @@
 //!   against ground truth (`fleetmap-server eval`).
 //! - [`bench`](mod@bench): the end-to-end ingest benchmark (`fleetmap-server bench-ingest`).
 
+pub mod access;
 pub mod acks;
 pub mod admin;
 pub mod alignment;
 pub mod assets;
 pub mod bench;
+pub mod certs;
 pub mod core;
 pub mod delta;
 pub mod demo;

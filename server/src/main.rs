@@ -29,6 +29,9 @@ enum Command {
     /// Exit 0 if a server answers `GET /api/v1/health` with 200 within the timeout, else 1
     /// with the reason: a container health check (the image has no shell or curl).
     Health(HealthArgs),
+    /// Make a fleet's certificate authority, the server's certificate and one per robot
+    /// (CN = robot id), for `run --tls DIR` and `fleetmap-agent run --tls DIR`.
+    Certs(fleetmap_server::certs::CertsArgs),
 }
 
 /// `health` flags.
@@ -97,6 +100,11 @@ struct RunArgs {
     /// (`http_security.admin_token`).
     #[arg(long)]
     admin_token_file: Option<PathBuf>,
+    /// The fleet's certificate directory (`fleetmap-server certs`): mutual TLS on every
+    /// `--zenoh` endpoint (which must be `tls/...`), each robot's certificate allowed to publish
+    /// only under its own keys.
+    #[arg(long, value_name = "DIR")]
+    tls: Option<PathBuf>,
 }
 
 /// The store `run` uses when neither `--store` nor the config file names one.
@@ -139,6 +147,9 @@ impl RunArgs {
         }
         if let Some(path) = &self.admin_token_file {
             config.http_security.admin_token = Some(token(path)?);
+        }
+        if let Some(dir) = &self.tls {
+            config.tls = Some(dir.clone());
         }
         config.validate()?;
         Ok(config)
@@ -184,6 +195,14 @@ async fn serve(command: Command) -> anyhow::Result<()> {
         }
         Command::Eval(args) => fleetmap_server::eval::run(&args),
         Command::Health(args) => args.run().await,
+        Command::Certs(args) => {
+            let report = fleetmap_server::certs::run(&args)?;
+            for path in &report.created {
+                println!("created {}", path.display());
+            }
+            println!("kept {} existing files", report.kept.len());
+            Ok(())
+        }
     }
 }
 

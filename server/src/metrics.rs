@@ -10,6 +10,7 @@
 //! | `fleetmap_robot_duplicates_applied_total` | counter | `robot` | of those, messages that changed something (0 unless fusion double-applies) |
 //! | `fleetmap_map_version` | gauge | | the published map version |
 //! | `fleetmap_ingest_samples_received_total`, `…_dropped_total` | counter | | zenoh samples received, dropped on a full queue |
+//! | `fleetmap_zenoh_access_denied_total` | counter | `certificate` | messages the router's access control dropped, by the link's client certificate CN (TLS fleets) |
 //! | `fleetmap_fusion_latency_seconds` | histogram | | per sample: from the zenoh callback to the publication of the map version that includes it |
 //! | `fleetmap_http_request_duration_seconds` | histogram | `route`, `method` | handler time per matched route (`unmatched` for 404s) |
 //!
@@ -18,6 +19,7 @@
 //! as things happen. Robot ids are bounded by the core's `max_robots`, so label cardinality
 //! is bounded too.
 
+use std::collections::BTreeMap;
 use std::time::Duration;
 
 use prometheus_client::encoding::EncodeLabelSet;
@@ -41,6 +43,12 @@ pub const UNMATCHED_ROUTE: &str = "unmatched";
 struct RouteLabels {
     route: String,
     method: String,
+}
+
+/// Labels of the access-control denials: the client certificate's common name.
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct CertificateLabels {
+    certificate: String,
 }
 
 /// Labels of the per-robot counters.
@@ -97,9 +105,15 @@ impl Metrics {
     }
 
     /// The text exposition of every metric, with the per-robot counters and the version of
-    /// `version` and the receive-path counters `ingest`.
-    pub fn encode(&self, version: &MapVersion, ingest: IngestStats) -> String {
-        let scrape = scrape_registry(version, ingest);
+    /// `version`, the receive-path counters `ingest` and the access-control denials by
+    /// certificate `access_denied`.
+    pub fn encode(
+        &self,
+        version: &MapVersion,
+        ingest: IngestStats,
+        access_denied: &BTreeMap<String, u64>,
+    ) -> String {
+        let scrape = scrape_registry(version, ingest, access_denied);
         let mut text = String::new();
         // Writing into a String cannot fail; the encoder only fails on the writer's errors.
         prometheus_client::encoding::prometheus_text::encode(&mut text, &scrape)
@@ -111,7 +125,11 @@ impl Metrics {
 }
 
 /// The metrics read from a map version, in a registry built for one scrape.
-fn scrape_registry(version: &MapVersion, ingest: IngestStats) -> Registry {
+fn scrape_registry(
+    version: &MapVersion,
+    ingest: IngestStats,
+    access_denied: &BTreeMap<String, u64>,
+) -> Registry {
     let received = Family::<RobotLabels, Counter>::default();
     let applied = Family::<RobotLabels, Counter>::default();
     let rejected = Family::<RobotLabels, Counter>::default();
@@ -133,6 +151,10 @@ fn scrape_registry(version: &MapVersion, ingest: IngestStats) -> Registry {
     samples_received.inc_by(ingest.received);
     let samples_dropped = Counter::<u64>::default();
     samples_dropped.inc_by(ingest.dropped);
+    let denied = Family::<CertificateLabels, Counter>::default();
+    for (certificate, count) in access_denied {
+        denied.get_or_create(&CertificateLabels { certificate: certificate.clone() }).inc_by(*count);
+    }
 
     let mut registry = Registry::default();
     registry.register(
@@ -162,6 +184,11 @@ fn scrape_registry(version: &MapVersion, ingest: IngestStats) -> Registry {
         "fleetmap_ingest_samples_dropped",
         "Zenoh samples dropped on a full queue",
         samples_dropped,
+    );
+    registry.register(
+        "fleetmap_zenoh_access_denied",
+        "Messages the zenoh router's access control dropped, by the link's client certificate CN",
+        denied,
     );
     registry
 }
@@ -193,8 +220,11 @@ mod tests {
         metrics.observe_http("/api/v1/map", "GET", Duration::from_micros(40));
         metrics.observe_http("/api/v1/map", "GET", Duration::from_micros(60));
         metrics.observe_http(UNMATCHED_ROUTE, "GET", Duration::from_micros(5));
-        let text = metrics
-            .encode(&MapVersion::empty(1), IngestStats { received: 5, dropped: 1, ..Default::default() });
+        let text = metrics.encode(
+            &MapVersion::empty(1),
+            IngestStats { received: 5, dropped: 1, ..Default::default() },
+            &BTreeMap::from([("r2".to_owned(), 48)]),
+        );
         assert_eq!(value(&text, "fleetmap_fusion_latency_seconds_count"), Some(2.0));
         // 150 µs lies above the 0.1 ms bucket and within the 0.2 ms one.
         assert_eq!(value(&text, "fleetmap_fusion_latency_seconds_bucket{le=\"0.0001\"}"), Some(0.0));
@@ -212,6 +242,7 @@ mod tests {
         );
         assert_eq!(value(&text, "fleetmap_map_version"), Some(0.0));
         assert_eq!(value(&text, "fleetmap_ingest_samples_dropped_total"), Some(1.0));
+        assert_eq!(value(&text, "fleetmap_zenoh_access_denied_total{certificate=\"r2\"}"), Some(48.0));
         assert!(text.contains("# TYPE fleetmap_fusion_latency_seconds histogram"), "{text}");
     }
 }

@@ -11,7 +11,7 @@
 //! before it is acknowledged or served.
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -70,6 +70,11 @@ pub struct ServerConfig {
     pub store: Option<PathBuf>,
     /// HTTP tokens and limits (`[http_security]`; see [`crate::http_security`]).
     pub http_security: HttpSecurityConfig,
+    /// The fleet's certificate directory (`fleetmap-server certs`; layout in
+    /// `fleetmap_agent::tls`): the router listens with mutual TLS (every `zenoh` endpoint
+    /// `tls/...`) and each robot's certificate may publish only under its own keys
+    /// ([`crate::access`]). `None`: plain TCP, no access control (tests, trusted networks).
+    pub tls: Option<PathBuf>,
 }
 
 impl Default for ServerConfig {
@@ -84,6 +89,7 @@ impl Default for ServerConfig {
             ros2: Ros2Config::default(),
             store: None,
             http_security: HttpSecurityConfig::default(),
+            tls: None,
         }
     }
 }
@@ -114,6 +120,8 @@ impl ServerConfig {
                 proto::GRID_MAX_RESOLUTION_MM
             )));
         }
+        fleetmap_agent::tls::check_endpoints(&self.zenoh, self.tls.is_some())
+            .map_err(|e| ServerError::Config(format!("zenoh: {e}")))?;
         self.ros2.validate().map_err(ServerError::Config)?;
         self.http_security.validate().map_err(ServerError::Config)
     }
@@ -169,6 +177,90 @@ pub fn router_config(endpoints: &[String]) -> Result<zenoh::Config, ServerError>
         .map_err(|e| ServerError::Zenoh(format!("router config {config}: {e}")))
 }
 
+/// Turns `config` (a [`router_config`]) into a fleet router with mutual TLS from the
+/// certificates in `dir` and the fleet's access control ([`crate::access`]) for the robots that
+/// have a certificate there.
+pub fn secure_router_config(config: &mut zenoh::Config, dir: &Path, fleet: &str) -> Result<(), ServerError> {
+    let tls = fleetmap_agent::tls::FleetTls::new(dir);
+    let error = |e: anyhow::Error| ServerError::Config(format!("tls {}: {e:#}", dir.display()));
+    let section = tls.router_section().map_err(error)?;
+    let robots = tls.robots().map_err(error)?;
+    if robots.is_empty() {
+        return Err(ServerError::Config(format!("tls {}: no robot certificates in robots/", dir.display())));
+    }
+    let acl = crate::access::fleet_access_control(fleet, &robots);
+    // The admin space, read-only, for the router's drop statistics ([`watch_access_denials`]);
+    // the access control denies it to every link, so only this process reads it.
+    let adminspace = serde_json::json!({ "enabled": true, "permissions": { "read": true, "write": false } });
+    for (key, value) in
+        [("transport/link/tls", &section), ("access_control", &acl), ("adminspace", &adminspace)]
+    {
+        config
+            .insert_json5(key, &value.to_string())
+            .map_err(|e| ServerError::Zenoh(format!("router config {key} = {value}: {e}")))?;
+    }
+    tracing::info!(dir = %dir.display(), robots = robots.len(), "zenoh over mutual TLS, each robot limited to its own keys");
+    Ok(())
+}
+
+/// How often [`watch_access_denials`] reads the router's statistics.
+const ACCESS_WATCH_PERIOD: Duration = Duration::from_secs(1);
+
+/// Copies the number of messages the router's access control dropped, per client certificate
+/// (zenoh's drop statistics in its admin space, `@/<zid>/router/metrics`, per transport, closed
+/// ones too; see [`crate::access::access_denials_in_metrics`]) into `counters`, every
+/// [`ACCESS_WATCH_PERIOD`]. Zenoh drops those messages
+/// before any subscriber sees them, so this is the only place they can be counted.
+async fn watch_access_denials(session: zenoh::Session, counters: Arc<crate::http::IngestCounters>) {
+    let selector = format!(
+        "@/{}/router/metrics?per_key=false;per_link=false;disconnected=true;compression=false;descriptors=false",
+        session.zid()
+    );
+    let mut warned = false;
+    loop {
+        tokio::time::sleep(ACCESS_WATCH_PERIOD).await;
+        let text = match read_admin_text(&session, &selector).await {
+            Ok(text) => text,
+            Err(e) => {
+                if !warned {
+                    tracing::warn!(%selector, "reading the router's statistics: {e}");
+                    warned = true;
+                }
+                continue;
+            }
+        };
+        match crate::access::access_denials_in_metrics(&text) {
+            Some(denied) => {
+                for (certificate, count) in &denied {
+                    let before = counters.access_denied_by(certificate);
+                    if *count > before {
+                        tracing::warn!(
+                            certificate = %certificate,
+                            denied = count - before,
+                            total = count,
+                            "zenoh access control dropped messages sent outside the certificate's keys"
+                        );
+                    }
+                }
+                counters.set_access_denied(denied);
+            }
+            None if !warned => {
+                tracing::warn!("the router's statistics have no drop counts: {text:.200}");
+                warned = true;
+            }
+            None => {}
+        }
+    }
+}
+
+/// The first reply to `selector` as text.
+async fn read_admin_text(session: &zenoh::Session, selector: &str) -> Result<String, String> {
+    let replies = session.get(selector).timeout(Duration::from_secs(2)).await.map_err(|e| e.to_string())?;
+    let reply = replies.recv_async().await.map_err(|_| "no reply".to_owned())?;
+    let sample = reply.result().map_err(|e| format!("error reply: {:?}", e.payload().to_bytes()))?;
+    String::from_utf8(sample.payload().to_bytes().into_owned()).map_err(|e| e.to_string())
+}
+
 /// A running server. See the [module docs](self).
 pub struct Server {
     state: AppState,
@@ -180,6 +272,8 @@ pub struct Server {
     ack_queryable: Option<zenoh::query::Queryable<()>>,
     http_task: JoinHandle<()>,
     http_shutdown: tokio::sync::oneshot::Sender<()>,
+    /// With TLS: the task copying the router's access-control drop count into the counters.
+    access_watch: Option<JoinHandle<()>>,
 }
 
 impl Server {
@@ -193,7 +287,11 @@ impl Server {
             .local_addr()
             .map_err(|source| ServerError::Http { addr: config.http.clone(), source })?;
 
-        let session = zenoh::open(router_config(&config.zenoh)?)
+        let mut zenoh_config = router_config(&config.zenoh)?;
+        if let Some(dir) = &config.tls {
+            secure_router_config(&mut zenoh_config, dir, &config.fleet)?;
+        }
+        let session = zenoh::open(zenoh_config)
             .await
             .map_err(|e| ServerError::Zenoh(format!("opening the router on {:?}: {e}", config.zenoh)))?;
 
@@ -281,8 +379,23 @@ impl Server {
                 tracing::error!("HTTP server failed: {e}");
             }
         });
+        let access_watch = config
+            .tls
+            .is_some()
+            .then(|| tokio::spawn(watch_access_denials(session.clone(), state.ingest.clone())));
         tracing::info!(zenoh = ?config.zenoh, http = %http_addr, key = %key, "server running");
-        Ok(Self { state, http_addr, session, ingest, ros2, acks, ack_queryable, http_task, http_shutdown })
+        Ok(Self {
+            state,
+            http_addr,
+            session,
+            ingest,
+            ros2,
+            acks,
+            ack_queryable,
+            http_task,
+            http_shutdown,
+            access_watch,
+        })
     }
 
     /// Each robot's durably stored watermark, as the ack queryable answers it.
@@ -313,6 +426,9 @@ impl Server {
     /// Stops HTTP (letting requests in flight finish), the receive path (applying what is
     /// queued), then zenoh; returns the core with the final state.
     pub async fn shutdown(self) -> Result<ServerCore, ServerError> {
+        if let Some(task) = self.access_watch {
+            task.abort();
+        }
         // Event streams never end by themselves: end them, or HTTP would wait for them.
         self.state.events.close();
         let _ = self.http_shutdown.send(());
