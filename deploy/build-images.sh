@@ -3,7 +3,8 @@
 # binary, exactly the shared libraries `ldd` lists for it (glibc's loader and libc, libm,
 # libgcc_s), an /etc/nsswitch.conf and its data directory. No registry is needed (this
 # project's machines cannot pull a base image) and nothing else is in them: no shell, no
-# package manager, no CA bundle (nothing here speaks TLS to the outside).
+# package manager, no CA bundle (the only TLS is the fleet's own, against its own CA, mounted
+# at run time; see compose.yaml).
 #
 #   deploy/build-images.sh [BIN_DIR]     BIN_DIR holds fleetmap-server and fleetmap-agent
 #                                        (default: target/release)

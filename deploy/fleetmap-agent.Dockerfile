@@ -1,6 +1,8 @@
 # A robot agent: sensor source (the simulator here) -> local SLAM -> messages to the server's
 # zenoh router. Its robot id comes from the replica's name (`--robot-id auto`), its state
-# (epoch, seq reservation, outbox, status) from /state/<robot id>. Built by
+# (epoch, seq reservation, outbox, status) from /state/<robot id>. Plain TCP by default; with
+# FLEETMAP_CONNECT=tls/server:7447 and FLEETMAP_TLS_DIR (as deploy/compose.yaml sets them)
+# mutual TLS with the robot's certificate. Built by
 # deploy/build-images.sh; FROM scratch.
 FROM scratch
 COPY rootfs/ /

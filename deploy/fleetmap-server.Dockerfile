@@ -1,5 +1,6 @@
-# The fleet server: zenoh router (robots connect to tcp/<host>:7447), fusion, the redb store in
-# /data, the HTTP API and viewer on :8080. Built by deploy/build-images.sh from a staged
+# The fleet server: zenoh router (robots connect to <host>:7447; plain TCP by default, mutual
+# TLS with `run --zenoh tls/0.0.0.0:7447 --tls /tls` as deploy/compose.yaml runs it), fusion,
+# the redb store in /data, the HTTP API and viewer on :8080. Built by deploy/build-images.sh from a staged
 # rootfs (binary + the shared libraries ldd lists); FROM scratch: nothing else is inside.
 FROM scratch
 COPY rootfs/ /

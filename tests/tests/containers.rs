@@ -2,8 +2,13 @@
 //! `deploy/compose.yaml` with five agents on a private Docker network, the way a fleet runs —
 //! separate hosts with their own addresses that can be cut off, killed and restarted.
 //!
+//! The robots reach the server's router over mutual TLS only, each with its own certificate
+//! (`fleetmap-server certs` makes them for this run, `--owner` the images' user, which needs
+//! root), limited by the router's access control to their own keys.
+//!
 //! After the fleet is up (every robot present and aligned, the map non-empty, every container
-//! healthy), three faults, each followed by the same checks:
+//! healthy, the router on TLS with no access denied), three faults, each followed by the same
+//! checks:
 //! 1. `docker network disconnect` of one agent for 30 s, then reconnect;
 //! 2. `docker kill` (SIGKILL) of the server, then `docker start`;
 //! 3. `docker restart` of one agent.
@@ -80,6 +85,8 @@ struct Fleet {
     project: String,
     tag: String,
     http: SocketAddr,
+    /// The fleet's certificates (mounted read-only into every container).
+    tls: tempfile::TempDir,
     runtime: tokio::runtime::Runtime,
 }
 
@@ -91,6 +98,7 @@ impl Fleet {
             .args(["--project-name", &self.project, "--file", "deploy/compose.yaml"])
             .env("FLEETMAP_IMAGE_TAG", &self.tag)
             .env("FLEETMAP_HTTP_BIND", self.http.to_string())
+            .env("FLEETMAP_TLS_HOST_DIR", self.tls.path())
             .env("FLEETMAP_ROBOTS", ROBOTS.to_string())
             .env("FLEETMAP_SPEED", SPEED)
             .env("FLEETMAP_DURATION_S", DURATION_S)
@@ -273,6 +281,17 @@ fn a_containerized_fleet_survives_a_partition_a_server_kill_and_an_agent_restart
         eprintln!("SKIPPED: containerized fleet test: {why}");
         return;
     }
+    // The keys must belong to the images' user (they are mode 0600): `certs --owner` chowns.
+    let uid = stdout(&run(Command::new("id").arg("-u")));
+    if uid.trim() != "0" {
+        let why = "not root: the robots' keys cannot be handed to the images' user (65532)";
+        assert!(
+            std::env::var_os("FLEETMAP_REQUIRE_DOCKER").is_none(),
+            "FLEETMAP_REQUIRE_DOCKER is set but {why}"
+        );
+        eprintln!("SKIPPED: containerized fleet test: {why}");
+        return;
+    }
     let root = workspace_root();
     // The binaries of this test's own profile (this executable is `<target>/<profile>/deps/...`),
     // built if this run did not build them.
@@ -288,10 +307,22 @@ fn a_containerized_fleet_survives_a_partition_a_server_kill_and_an_agent_restart
     let tag = format!("ci-{}", std::process::id());
     let project = format!("fleetmapci{}", std::process::id());
     let http_port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let tls = tempfile::tempdir().unwrap();
+    // The containers' user must reach the files inside.
+    std::fs::set_permissions(tls.path(), std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    run(Command::new(profile_dir.join("fleetmap-server")).arg("certs").arg("--out").arg(tls.path()).args([
+        "--robots",
+        &ROBOTS.to_string(),
+        "--owner",
+        "65532:65532",
+        "--server-name",
+        "server",
+    ]));
     let fleet = Fleet {
         project: project.clone(),
         tag: tag.clone(),
         http: SocketAddr::from(([127, 0, 0, 1], http_port)),
+        tls,
         runtime: tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap(),
     };
     let images = run(Command::new(root.join("deploy/build-images.sh"))
@@ -319,6 +350,11 @@ fn a_containerized_fleet_survives_a_partition_a_server_kill_and_an_agent_restart
     let expected: Vec<String> = (1..=ROBOTS).map(|n| format!("r{n}")).collect();
     assert_eq!(agents.keys().cloned().collect::<Vec<_>>(), expected, "robot ids from the replicas' names");
     check_fleet(&fleet, "up", &mut seen, &truth);
+    let logs = run(Command::new("docker").args(["logs", &fleet.server()]));
+    let logs = format!("{}{}", stdout(&logs), String::from_utf8_lossy(&logs.stderr));
+    assert!(logs.contains("zenoh over mutual TLS"), "the server's router is not on TLS:\n{logs}");
+    let stats = fleet.get("/api/v1/stats").unwrap();
+    assert_eq!(stats["ingest"]["access_denied"], 0, "robots denied on their own keys: {stats}");
     eprintln!("fleet up and checked after {:?}", started.elapsed());
 
     // 1. One agent cut off for 30 s: the server keeps serving, the robot goes silent, and
