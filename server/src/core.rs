@@ -1496,6 +1496,7 @@ impl ServerCore {
             stamp_s: state.stamp_s,
             landmarks_total: (state.landmarks_total, state.landmarks_stamp),
             tiles_total: (state.tiles_total, state.tiles_stamp),
+            forgotten: state.forgotten,
         }
     }
 
@@ -1578,6 +1579,7 @@ impl ServerCore {
             state.newest = record.newest;
             (state.landmarks_total, state.landmarks_stamp) = record.landmarks_total;
             (state.tiles_total, state.tiles_stamp) = record.tiles_total;
+            state.forgotten = record.forgotten;
             if record.newest.is_some() {
                 state.trajectory.record(record.stamp_s, record.pose.pose);
             }

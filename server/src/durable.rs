@@ -48,6 +48,9 @@ pub struct RobotRecord {
     pub landmarks_total: (u32, Option<(u64, u64)>),
     /// Tiles in its grid, and the `(epoch, seq)` of the message that said so.
     pub tiles_total: (u32, Option<(u64, u64)>),
+    /// An admin forgot the robot's current epoch (`POST /api/v1/admin/robots/{id}/forget`):
+    /// the rest of that epoch stays ignored after a restart too, until a new epoch.
+    pub forgotten: bool,
 }
 
 impl RobotRecord {

@@ -40,10 +40,18 @@ use redb::{CompactionMode, Database, ReadableDatabase, ReadableTable, TableDefin
 use crate::durable::{DurableBatch, LandmarkRecord, RobotRecord, RobotSnapshot, StoredState, TileRecord};
 
 /// Value of the `format` meta key: what kind of file this is, and the layout version.
-pub const FORMAT: &[u8] = b"fleetmap-server-store/1";
+pub const FORMAT: &[u8] = b"fleetmap-server-store/2";
+
+/// The previous layout, which this build still opens: robot records without the `forgotten`
+/// byte ([`ROBOT_VALUE_BYTES_V1`]), read as not forgotten. Opening such a store marks it
+/// [`FORMAT`], since the records written from then on have the byte.
+pub const FORMAT_V1: &[u8] = b"fleetmap-server-store/1";
 
 /// Encoded size of a [`RobotRecord`] value \[bytes\].
-pub const ROBOT_VALUE_BYTES: usize = 4 + 8 + STAMP_OPTION + 9 * 8 + 8 + 2 * (4 + STAMP_OPTION);
+pub const ROBOT_VALUE_BYTES: usize = ROBOT_VALUE_BYTES_V1 + 1;
+
+/// Encoded size of a robot record of [`FORMAT_V1`] \[bytes\].
+pub const ROBOT_VALUE_BYTES_V1: usize = 4 + 8 + STAMP_OPTION + 9 * 8 + 8 + 2 * (4 + STAMP_OPTION);
 
 /// Encoded size of a [`LandmarkRecord`] value \[bytes\].
 pub const LANDMARK_VALUE_BYTES: usize = 2 * 8 + 6 * 8;
@@ -214,17 +222,20 @@ impl Store {
         }
         let meta = read.open_table(META).map_err(|e| foreign(format!("its meta table: {e}")))?;
         let format = meta.get(META_FORMAT).map_err(|e| self.redb_error("reading the format")(e.into()))?;
-        match format {
-            Some(value) if value.value() == FORMAT => {}
+        let upgrade = match format.as_ref().map(|v| v.value()) {
+            Some(value) if value == FORMAT => false,
+            Some(value) if value == FORMAT_V1 => true,
             Some(value) => {
                 return Err(foreign(format!(
-                    "its format is {:?}, this build reads {:?}",
-                    String::from_utf8_lossy(value.value()),
-                    String::from_utf8_lossy(FORMAT)
+                    "its format is {:?}, this build reads {:?} and {:?}",
+                    String::from_utf8_lossy(value),
+                    String::from_utf8_lossy(FORMAT),
+                    String::from_utf8_lossy(FORMAT_V1)
                 )));
             }
             None => return Err(foreign("it has no format entry".to_owned())),
-        }
+        };
+        drop(format);
         let stored = meta
             .get(META_FLEET)
             .map_err(|e| self.redb_error("reading the fleet")(e.into()))?
@@ -236,6 +247,19 @@ impl Store {
                 stored,
                 configured: fleet.to_owned(),
             });
+        }
+        drop(meta);
+        drop(read);
+        if upgrade {
+            let write = self.db.begin_write().map_err(|e| self.redb_error("beginning a write")(e.into()))?;
+            {
+                let mut meta =
+                    write.open_table(META).map_err(|e| self.redb_error("opening meta")(e.into()))?;
+                meta.insert(META_FORMAT, FORMAT)
+                    .map_err(|e| self.redb_error("writing the format")(e.into()))?;
+            }
+            write.commit().map_err(|e| self.redb_error("committing the format upgrade")(e.into()))?;
+            tracing::info!(path = %self.path.display(), "store upgraded from {:?}", String::from_utf8_lossy(FORMAT_V1));
         }
         Ok(())
     }
@@ -426,11 +450,14 @@ fn encode_robot(r: &RobotRecord) -> Vec<u8> {
         w.u32(total);
         w.stamp_option(stamp);
     }
+    w.0.push(u8::from(r.forgotten));
     w.0
 }
 
 fn decode_robot(robot_id: &str, value: &[u8]) -> Result<RobotRecord, &'static str> {
-    let mut r = checked_len(value, ROBOT_VALUE_BYTES)?;
+    // A record of a store of format 1 has no `forgotten` byte.
+    let v1 = value.len() == ROBOT_VALUE_BYTES_V1;
+    let mut r = checked_len(value, if v1 { ROBOT_VALUE_BYTES_V1 } else { ROBOT_VALUE_BYTES })?;
     let order = r.u32();
     let epoch = r.u64();
     let newest = r.stamp_option()?;
@@ -438,6 +465,11 @@ fn decode_robot(robot_id: &str, value: &[u8]) -> Result<RobotRecord, &'static st
     let stamp_s = r.f64();
     let landmarks_total = (r.u32(), r.stamp_option()?);
     let tiles_total = (r.u32(), r.stamp_option()?);
+    let forgotten = match if v1 { 0 } else { r.take::<1>()[0] } {
+        0 => false,
+        1 => true,
+        _ => return Err("invalid forgotten flag"),
+    };
     Ok(RobotRecord {
         robot_id: robot_id.to_owned(),
         order,
@@ -447,6 +479,7 @@ fn decode_robot(robot_id: &str, value: &[u8]) -> Result<RobotRecord, &'static st
         stamp_s,
         landmarks_total,
         tiles_total,
+        forgotten,
     })
 }
 
@@ -506,6 +539,7 @@ mod tests {
             stamp_s: 12.25,
             landmarks_total: (3, Some((7, 5))),
             tiles_total: (0, None),
+            forgotten: false,
         }
     }
 
@@ -517,6 +551,10 @@ mod tests {
         let back = decode_robot("r1", &bytes).unwrap();
         assert_eq!(back, r);
         assert_eq!(back.pose.pose[1].to_bits(), (-0.0f64).to_bits());
+        let forgotten = RobotRecord { forgotten: true, ..r.clone() };
+        assert_eq!(decode_robot("r1", &encode_robot(&forgotten)), Ok(forgotten));
+        // A format-1 record (no flag byte) reads as not forgotten.
+        assert_eq!(decode_robot("r1", &bytes[..ROBOT_VALUE_BYTES_V1]), Ok(r.clone()));
 
         let l = LandmarkRecord {
             scope: IdScope::Local,
@@ -541,11 +579,43 @@ mod tests {
     }
 
     #[test]
+    fn a_format_1_store_opens_and_is_upgraded() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("v1.redb");
+        let mut store = Store::open(&path, "lab").unwrap();
+        let record = robot("r1", 0);
+        let batch = DurableBatch {
+            robots: vec![RobotSnapshot { robot: record.clone(), landmarks: Vec::new(), tiles: Vec::new() }],
+            ..DurableBatch::default()
+        };
+        store.commit(&batch).unwrap();
+        // Make it what a build of format 1 wrote: the old format entry, a record without the
+        // `forgotten` byte.
+        let write = store.db.begin_write().unwrap();
+        {
+            write.open_table(META).unwrap().insert(META_FORMAT, FORMAT_V1).unwrap();
+            let short = encode_robot(&record)[..ROBOT_VALUE_BYTES_V1].to_vec();
+            write.open_table(ROBOTS).unwrap().insert("r1", short.as_slice()).unwrap();
+        }
+        write.commit().unwrap();
+        drop(store);
+
+        let store = Store::open(&path, "lab").unwrap();
+        assert_eq!(store.load().unwrap().robots[0].robot, record);
+        let read = store.db.begin_read().unwrap();
+        let format = read.open_table(META).unwrap().get(META_FORMAT).unwrap().unwrap().value().to_vec();
+        assert_eq!(format, FORMAT, "marked as the current format");
+    }
+
+    #[test]
     fn malformed_values_are_refused() {
         let mut bytes = encode_robot(&robot("r1", 0));
         assert!(decode_robot("r1", &bytes[1..]).is_err());
         bytes[12] = 2; // the `newest` flag
         assert_eq!(decode_robot("r1", &bytes), Err("invalid option flag"));
+        let mut bytes = encode_robot(&robot("r1", 0));
+        bytes[ROBOT_VALUE_BYTES - 1] = 2;
+        assert_eq!(decode_robot("r1", &bytes), Err("invalid forgotten flag"));
         let l = LandmarkRecord {
             scope: IdScope::Global,
             landmark: 1,

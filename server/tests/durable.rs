@@ -268,3 +268,39 @@ fn corrupt_foreign_and_other_fleet_stores_are_refused_naming_the_file() {
     assert!(matches!(error, StoreError::Corrupt { table: "landmarks", .. }), "{error:?}");
     assert!(text.contains("corrupt.redb") && text.contains("\"r1\", 0, 4"), "{text}");
 }
+
+#[test]
+fn a_forgotten_epoch_stays_forgotten_after_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("server.redb");
+    let mut store = Store::open(&path, proto::keys::DEFAULT_FLEET).unwrap();
+    let mut before = core();
+    let r1 = msg(&envelope("r1", 3, 0, vec![entry(1, 1.0, [1.0, 2.0])]));
+    let r2 = msg(&envelope("r2", 1, 0, vec![entry(2, 1.0, [4.0, 2.0])]));
+    apply_and_commit(&mut before, &mut store, &[r1.clone(), r2]);
+    assert!(before.forget_robot(2.0, "r1").is_some());
+    apply_and_commit(&mut before, &mut store, &[]);
+    drop(store);
+
+    // A new server on the same store: r1's epoch 3 is still forgotten, so the agent that keeps
+    // sending it (it has not restarted) does not bring its map back.
+    let store = Store::open(&path, proto::keys::DEFAULT_FLEET).unwrap();
+    let stored = store.load().unwrap();
+    let r1_record = stored.robots.iter().find(|r| r.robot.robot_id == "r1").unwrap();
+    assert!(r1_record.robot.forgotten && r1_record.landmarks.is_empty(), "{r1_record:?}");
+    let mut after = core();
+    after.restore(3.0, stored).unwrap();
+    let resent = msg(&envelope("r1", 3, 5, vec![entry(1, 1.0, [1.0, 2.0])]));
+    for m in [&r1, &resent] {
+        assert_eq!(after.handle_message(4.0, "r1", &m.bytes), Ok(fleetmap_server::core::Outcome::OldEpoch));
+    }
+    assert_eq!(after.fused_landmarks().iter().map(|(id, _)| *id).collect::<Vec<_>>(), [2]);
+    // Its next epoch contributes again, and is no longer forgotten in the store.
+    let restarted = msg(&envelope("r1", 4, 0, vec![entry(1, 1.0, [1.0, 2.0])]));
+    assert!(matches!(
+        after.handle_message(5.0, "r1", &restarted.bytes),
+        Ok(fleetmap_server::core::Outcome::Applied { new_epoch: true, .. })
+    ));
+    let r1_now = after.stored_state().robots.into_iter().find(|r| r.robot.robot_id == "r1").unwrap();
+    assert!(!r1_now.robot.forgotten);
+}
