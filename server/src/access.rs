@@ -99,28 +99,74 @@ pub fn access_denied_in_metrics(text: &str) -> Option<u64> {
     seen.then_some(denied)
 }
 
-/// The messages zenoh's access control dropped on receipt, by the common name of the sending
-/// link's client certificate, from the router's OpenMetrics text (`@/<zid>/router/metrics` with
-/// zenoh's `stats` feature, per transport, closed transports included): the sum of the
+/// The messages zenoh's access control dropped on receipt, per link (transport), from the
+/// router's OpenMetrics text (`@/<zid>/router/metrics` with zenoh's `stats` feature, per
+/// transport, closed transports included): the sum of the
 /// `zenoh_rx_network_message_dropped_payload_per_transport_bytes_count` samples labelled
-/// `reason="access-control"`, per `remote_cn` (`""`: a link without a certificate). `None` if
-/// the text has no receive statistics at all (statistics off).
-pub fn access_denials_in_metrics(text: &str) -> Option<BTreeMap<String, u64>> {
+/// `reason="access-control"`, keyed by the remote session id (`remote_zid`) with the common
+/// name of its client certificate (`remote_cn`; `""`: none). `None` if the text has no receive
+/// statistics at all (statistics off).
+pub fn access_denials_in_metrics(text: &str) -> Option<BTreeMap<String, (String, u64)>> {
     const SERIES: &str = "zenoh_rx_network_message_dropped_payload_per_transport_bytes_count";
     let seen = text.contains("zenoh_rx_network_message");
-    let mut denied = BTreeMap::new();
+    let mut denied: BTreeMap<String, (String, u64)> = BTreeMap::new();
     for line in text.lines() {
         let Some(rest) = line.strip_prefix(SERIES).and_then(|r| r.strip_prefix('{')) else { continue };
         let Some((labels, value)) = rest.rsplit_once('}') else { continue };
         let labels = parse_labels(labels);
         if labels.iter().any(|(k, v)| k == "reason" && v == "access-control") {
-            let cn = labels.into_iter().find(|(k, _)| k == "remote_cn").map(|(_, v)| v).unwrap_or_default();
+            let label = |name: &str| {
+                labels.iter().find(|(k, _)| k == name).map(|(_, v)| v.clone()).unwrap_or_default()
+            };
             // A count; OpenMetrics may print it as a float.
             let value = value.split_whitespace().next().and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-            *denied.entry(cn).or_insert(0) += value as u64;
+            let entry = denied.entry(label("remote_zid")).or_insert_with(|| (label("remote_cn"), 0));
+            entry.1 += value as u64;
         }
     }
     seen.then_some(denied)
+}
+
+/// Access-control denials by client certificate, accumulated over the router's per-link
+/// statistics (sans-IO: fed with successive metrics texts).
+///
+/// Zenoh keeps a closed link's series for a minute, then folds them into totals without the
+/// link's labels, and a robot that reconnects gets a new link counting from zero; so a count
+/// per certificate is the sum, over every link ever seen, of its last count: each update adds
+/// what each link's count grew by since the previous one. Counts never go down. Links are
+/// forgotten once zenoh drops their series (their counts stay in the totals), so memory is
+/// bounded by the links zenoh itself holds.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct DenialCounter {
+    /// Per certificate common name, the denials counted.
+    totals: BTreeMap<String, u64>,
+    /// Per link seen in the last text, its count there.
+    links: BTreeMap<String, u64>,
+}
+
+impl DenialCounter {
+    /// Adds what the router's metrics `text` counts beyond the previous text; returns the
+    /// certificates whose count grew, with the growth, or `None` if `text` has no statistics.
+    pub fn update(&mut self, text: &str) -> Option<Vec<(String, u64)>> {
+        let now = access_denials_in_metrics(text)?;
+        let mut grown: BTreeMap<String, u64> = BTreeMap::new();
+        for (link, (cn, count)) in &now {
+            let before = self.links.get(link).copied().unwrap_or(0);
+            // A link's count only grows; less would be a new link under a reused id.
+            let delta = if *count >= before { count - before } else { *count };
+            if delta > 0 {
+                *self.totals.entry(cn.clone()).or_insert(0) += delta;
+                *grown.entry(cn.clone()).or_insert(0) += delta;
+            }
+        }
+        self.links = now.into_iter().map(|(link, (_, count))| (link, count)).collect();
+        Some(grown.into_iter().collect())
+    }
+
+    /// The denials counted per certificate common name.
+    pub fn totals(&self) -> &BTreeMap<String, u64> {
+        &self.totals
+    }
 }
 
 /// The `name="value",...` label pairs of an OpenMetrics sample, values unescaped (`\\`, `\"`,
@@ -180,19 +226,43 @@ mod tests {
         // drop, a byte sum and the aggregate series are not access-control counts per link.
         let text = r#"zenoh_rx_network_message_dropped_payload_per_transport_bytes_count{local_id="d7",priority="data",message="put",reason="access-control",remote_zid="d9",remote_cn="r2",disconnected="true"} 47
 zenoh_rx_network_message_dropped_payload_per_transport_bytes_count{local_id="d7",priority="interactive-high",message="query",reason="access-control",remote_zid="d9",remote_cn="r2",disconnected="true"} 1
-zenoh_rx_network_message_dropped_payload_per_transport_bytes_count{message="put",reason="access-control",remote_cn="r2",disconnected="false"} 2.0
-zenoh_rx_network_message_dropped_payload_per_transport_bytes_count{message="put",reason="access-control",remote_cn="",disconnected="false"} 3
-zenoh_rx_network_message_dropped_payload_per_transport_bytes_count{message="put",reason="congestion",remote_cn="r1"} 9
+zenoh_rx_network_message_dropped_payload_per_transport_bytes_count{message="put",reason="access-control",remote_zid="e4",remote_cn="r2",disconnected="false"} 2.0
+zenoh_rx_network_message_dropped_payload_per_transport_bytes_count{message="put",reason="access-control",remote_zid="f1",remote_cn="",disconnected="false"} 3
+zenoh_rx_network_message_dropped_payload_per_transport_bytes_count{message="put",reason="congestion",remote_zid="a0",remote_cn="r1"} 9
 zenoh_rx_network_message_dropped_payload_per_transport_bytes_sum{message="put",reason="access-control",remote_cn="r2"} 31533.0
 zenoh_rx_network_message_dropped_payload_bytes_count{message="put",reason="access-control"} 47
 # EOF
 "#;
-        let denied = access_denials_in_metrics(text).unwrap();
-        assert_eq!(denied, BTreeMap::from([(String::new(), 3), ("r2".to_owned(), 50)]));
+        let mut counter = DenialCounter::default();
+        let grown = counter.update(text).unwrap();
+        assert_eq!(grown, [(String::new(), 3), ("r2".to_owned(), 50)]);
+        assert_eq!(counter.totals(), &BTreeMap::from([(String::new(), 3), ("r2".to_owned(), 50)]));
         // Statistics on, nothing denied yet; statistics off.
         let quiet = "zenoh_rx_network_message_size_count{local_id=\"d7\"} 4\n# EOF\n";
         assert_eq!(access_denials_in_metrics(quiet), Some(BTreeMap::new()));
         assert_eq!(access_denials_in_metrics("zenoh_build_info{version=\"1\"} 1\n# EOF\n"), None);
+        assert_eq!(counter.update("zenoh_build_info{version=\"1\"} 1\n"), None);
+        assert_eq!(counter.totals()["r2"], 50, "statistics off changes nothing");
+    }
+
+    #[test]
+    fn denials_accumulate_across_closed_and_new_links() {
+        let series = |zid: &str, cn: &str, count: u64| {
+            format!(
+                "zenoh_rx_network_message_dropped_payload_per_transport_bytes_count{{message=\"put\",reason=\"access-control\",remote_zid=\"{zid}\",remote_cn=\"{cn}\"}} {count}\n"
+            )
+        };
+        let mut counter = DenialCounter::default();
+        counter.update(&series("a1", "r2", 10)).unwrap();
+        // The link denied 5 more, then closed; a minute later zenoh folded its series away.
+        assert_eq!(counter.update(&series("a1", "r2", 15)).unwrap(), [("r2".to_owned(), 5)]);
+        assert_eq!(counter.update("zenoh_rx_network_message_size_count{} 1\n").unwrap(), []);
+        assert_eq!(counter.totals()["r2"], 15, "a folded link's denials stay counted");
+        // r2 reconnects: a new link counting from zero, beside r3's first.
+        let text = series("b7", "r2", 4) + &series("c3", "r3", 2);
+        assert_eq!(counter.update(&text).unwrap(), [("r2".to_owned(), 4), ("r3".to_owned(), 2)]);
+        assert_eq!(counter.update(&text).unwrap(), [], "the same text again adds nothing");
+        assert_eq!(counter.totals(), &BTreeMap::from([("r2".to_owned(), 19), ("r3".to_owned(), 2)]));
         // Escapes in label values.
         let pair = |k: &str, v: &str| (k.to_owned(), v.to_owned());
         assert_eq!(

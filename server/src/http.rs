@@ -112,7 +112,7 @@ pub struct IngestCounters {
     /// Map versions published.
     pub published: AtomicU64,
     /// Messages the zenoh router's access control dropped, by the sending link's certificate
-    /// common name (TLS fleets; see [`crate::access::access_denials_in_metrics`]): a robot
+    /// common name (TLS fleets; see [`crate::access::DenialCounter`]): a robot
     /// publishing or querying outside its own keys. They never reach the receive path.
     pub access_denied: std::sync::Mutex<BTreeMap<String, u64>>,
 }
@@ -147,12 +147,6 @@ impl IngestCounters {
     /// The access-control denials by certificate common name.
     pub fn access_denied(&self) -> BTreeMap<String, u64> {
         self.access_denied.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone()
-    }
-
-    /// The denials counted for certificate `common_name` so far.
-    pub fn access_denied_by(&self, common_name: &str) -> u64 {
-        let denied = self.access_denied.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-        denied.get(common_name).copied().unwrap_or(0)
     }
 
     /// Replaces the denials by certificate with the router's latest counts.

@@ -208,14 +208,15 @@ const ACCESS_WATCH_PERIOD: Duration = Duration::from_secs(1);
 
 /// Copies the number of messages the router's access control dropped, per client certificate
 /// (zenoh's drop statistics in its admin space, `@/<zid>/router/metrics`, per transport, closed
-/// ones too; see [`crate::access::access_denials_in_metrics`]) into `counters`, every
-/// [`ACCESS_WATCH_PERIOD`]. Zenoh drops those messages
+/// ones too), accumulated by a [`crate::access::DenialCounter`], into `counters`, every
+/// [`ACCESS_WATCH_PERIOD`] (well within the minute zenoh keeps a closed link's series). Zenoh drops those messages
 /// before any subscriber sees them, so this is the only place they can be counted.
 async fn watch_access_denials(session: zenoh::Session, counters: Arc<crate::http::IngestCounters>) {
     let selector = format!(
         "@/{}/router/metrics?per_key=false;per_link=false;disconnected=true;compression=false;descriptors=false",
         session.zid()
     );
+    let mut denials = crate::access::DenialCounter::default();
     let mut warned = false;
     loop {
         tokio::time::sleep(ACCESS_WATCH_PERIOD).await;
@@ -229,20 +230,17 @@ async fn watch_access_denials(session: zenoh::Session, counters: Arc<crate::http
                 continue;
             }
         };
-        match crate::access::access_denials_in_metrics(&text) {
-            Some(denied) => {
-                for (certificate, count) in &denied {
-                    let before = counters.access_denied_by(certificate);
-                    if *count > before {
-                        tracing::warn!(
-                            certificate = %certificate,
-                            denied = count - before,
-                            total = count,
-                            "zenoh access control dropped messages sent outside the certificate's keys"
-                        );
-                    }
+        match denials.update(&text) {
+            Some(grown) => {
+                for (certificate, denied) in grown {
+                    tracing::warn!(
+                        certificate = %certificate,
+                        denied,
+                        total = denials.totals()[&certificate],
+                        "zenoh access control dropped messages sent outside the certificate's keys"
+                    );
                 }
-                counters.set_access_denied(denied);
+                counters.set_access_denied(denials.totals().clone());
             }
             None if !warned => {
                 tracing::warn!("the router's statistics have no drop counts: {text:.200}");
