@@ -294,11 +294,27 @@ fn a_containerized_fleet_survives_a_partition_a_server_kill_and_an_agent_restart
     }
     let root = workspace_root();
     // The binaries of this test's own profile (this executable is `<target>/<profile>/deps/...`),
-    // built if this run did not build them.
+    // built if this run did not build them. The server's and the agent's integration tests need
+    // their binaries, so a workspace test build (`cargo nextest run --workspace`) has built them
+    // already, with the dependency features the tests unify (`build --bins -p ...` alone would
+    // resolve others). The variables cargo sets for this test's own crate are removed: `ring`'s
+    // build script reruns when `CARGO_MANIFEST_DIR` changes, and everything above it with it
+    // (minutes, in CI).
     let profile_dir = std::env::current_exe().unwrap().parent().unwrap().parent().unwrap().to_owned();
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let mut build = Command::new(cargo);
-    build.current_dir(&root).args(["build", "--bins", "-p", "fleetmap-server", "-p", "fleetmap-agent"]);
+    build.current_dir(&root).args(["build", "--workspace", "--tests"]);
+    for (name, _) in std::env::vars_os() {
+        let name = name.to_string_lossy();
+        let crate_scoped =
+            ["CARGO_PKG_", "CARGO_BIN_EXE_", "CARGO_MANIFEST_", "CARGO_CRATE_", "CARGO_PRIMARY_"]
+                .iter()
+                .any(|prefix| name.starts_with(prefix))
+                || name == "CARGO_TARGET_TMPDIR";
+        if crate_scoped {
+            build.env_remove(name.as_ref());
+        }
+    }
     if profile_dir.file_name().is_some_and(|n| n == "release") {
         build.arg("--release");
     }
