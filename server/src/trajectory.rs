@@ -8,9 +8,16 @@
 //! new log.
 //!
 //! Memory is bounded: the log keeps at most [`MAX_POINTS`] points per robot in sealed chunks of
-//! [`CHUNK_POINTS`] shared by `Arc` and drops the oldest chunk when full, so the response of
-//! one robot is bounded too. A map version holds a [`TrajectorySnapshot`] per robot, which
-//! shares the sealed chunks and copies only the open tail, and only when the robot moved.
+//! [`CHUNK_POINTS`] shared by `Arc`, so a fleet's trajectories reach a fixed size early in a
+//! long run and the response of one robot is bounded too. A full log thins its past instead
+//! of forgetting it: every chunk has a level (its points are every 2^level-th recorded point),
+//! and when the log is over budget the two oldest adjacent chunks of equal level become one
+//! chunk of the next level, holding every other point of the pair. Levels therefore never
+//! increase from old to new, like the digits of a binary counter: the newest points stay at full
+//! resolution, and a log holds the whole run with a spacing that doubles with age (a run of
+//! `n` recorded points keeps about `log2(n / MAX_POINTS)` levels). A map version holds a
+//! [`TrajectorySnapshot`] per robot, which shares the sealed chunks and copies only the open
+//! tail, and only when the robot moved.
 //!
 //! Points are in the robot's own map frame; [`TrajectoryView::new`] maps them into the world
 //! frame with `world_from_robot` when the robot is aligned (always, in `Known` mode).
@@ -23,8 +30,9 @@ use serde::Serialize;
 
 /// Points per sealed chunk.
 pub const CHUNK_POINTS: usize = 64;
-/// Most points kept per robot (the oldest chunk is dropped beyond).
-pub const MAX_POINTS: usize = 256 * CHUNK_POINTS;
+/// Most points kept per robot (32 KiB; older points are thinned beyond, see the module docs).
+/// 1,024 points keep the latest ~512 at full resolution (25 m of path at [`MIN_STEP_M`]).
+pub const MAX_POINTS: usize = 16 * CHUNK_POINTS;
 /// Least translation between two recorded points \[m\].
 pub const MIN_STEP_M: f64 = 0.05;
 /// Least rotation between two recorded points \[rad\].
@@ -36,9 +44,10 @@ pub type TrajectoryPoint = [f64; 4];
 /// One robot's recorded poses. See the [module docs](self).
 #[derive(Debug, Clone, Default)]
 pub struct TrajectoryLog {
-    sealed: VecDeque<Arc<[TrajectoryPoint]>>,
+    /// Full chunks, oldest first, each with its level (see the module docs).
+    sealed: VecDeque<(u32, Arc<[TrajectoryPoint]>)>,
     open: Vec<TrajectoryPoint>,
-    /// Points dropped from the front so far.
+    /// Recorded points no longer held (thinned out, or dropped as a last resort).
     dropped: u64,
     /// The snapshot of the current content, until the next change.
     snapshot: Option<Arc<TrajectorySnapshot>>,
@@ -60,14 +69,31 @@ impl TrajectoryLog {
         }
         self.open.push([stamp_s, x, y, theta]);
         if self.open.len() == CHUNK_POINTS {
-            self.sealed.push_back(Arc::from(std::mem::take(&mut self.open)));
+            self.sealed.push_back((0, Arc::from(std::mem::take(&mut self.open))));
             if self.sealed.len() * CHUNK_POINTS > MAX_POINTS {
-                self.sealed.pop_front();
-                self.dropped += CHUNK_POINTS as u64;
+                self.thin();
             }
         }
         self.snapshot = None;
         true
+    }
+
+    /// Merges the oldest adjacent pair of sealed chunks of equal level into one chunk of the
+    /// next level (every other point of the pair), or, if no two adjacent levels are equal
+    /// (only possible past 2^(MAX_POINTS / CHUNK_POINTS) chunks' worth of points), drops the
+    /// oldest chunk.
+    fn thin(&mut self) {
+        let pair = (1..self.sealed.len()).find(|&i| self.sealed[i - 1].0 == self.sealed[i].0);
+        let Some(i) = pair else {
+            self.sealed.pop_front();
+            self.dropped += CHUNK_POINTS as u64;
+            return;
+        };
+        let (level, newer) = self.sealed.remove(i).expect("index from the search");
+        let older = &self.sealed[i - 1].1;
+        let merged: Arc<[TrajectoryPoint]> = older.iter().chain(newer.iter()).step_by(2).copied().collect();
+        self.dropped += (older.len() + newer.len() - merged.len()) as u64;
+        self.sealed[i - 1] = (level + 1, merged);
     }
 
     /// Forgets every point (a new epoch).
@@ -76,7 +102,7 @@ impl TrajectoryLog {
     }
 
     fn last(&self) -> Option<&TrajectoryPoint> {
-        self.open.last().or_else(|| self.sealed.back().and_then(|c| c.last()))
+        self.open.last().or_else(|| self.sealed.back().and_then(|(_, c)| c.last()))
     }
 
     /// The current content, shared until the next recorded point.
@@ -86,7 +112,7 @@ impl TrajectoryLog {
         let dropped = self.dropped;
         self.snapshot
             .get_or_insert_with(|| {
-                let mut chunks: Vec<Arc<[TrajectoryPoint]>> = sealed.iter().cloned().collect();
+                let mut chunks: Vec<Arc<[TrajectoryPoint]>> = sealed.iter().map(|(_, c)| c.clone()).collect();
                 if !open.is_empty() {
                     chunks.push(Arc::from(open.as_slice()));
                 }
@@ -100,7 +126,7 @@ impl TrajectoryLog {
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct TrajectorySnapshot {
     chunks: Vec<Arc<[TrajectoryPoint]>>,
-    /// Points dropped from the front of the log (its memory bound).
+    /// Recorded points the log no longer holds (thinned out by its memory bound).
     pub dropped: u64,
 }
 
@@ -133,7 +159,8 @@ pub struct TrajectoryView {
     /// `[stamp_s, x_m, y_m, theta_rad]` per point, oldest first.
     #[schema(value_type = Vec<Vec<f64>>)]
     pub points: Vec<TrajectoryPoint>,
-    /// Whether older points were dropped by the memory bound ([`MAX_POINTS`]).
+    /// Whether older points were thinned out by the memory bound ([`MAX_POINTS`]): the older
+    /// part of `points` is then sparser than the newer.
     pub truncated: bool,
 }
 
@@ -206,13 +233,40 @@ mod tests {
         assert!(Arc::ptr_eq(&snapshot, &log.snapshot()), "unchanged log: same snapshot");
 
         let mut log = TrajectoryLog::default();
-        walk(&mut log, MAX_POINTS + 2 * CHUNK_POINTS);
-        let snapshot = log.snapshot();
-        assert_eq!(snapshot.points().count(), MAX_POINTS);
-        assert_eq!(snapshot.dropped, 2 * CHUNK_POINTS as u64);
-        assert_eq!(snapshot.points().next().unwrap()[0], (2 * CHUNK_POINTS) as f64);
+        walk(&mut log, MAX_POINTS);
+        assert_eq!((log.snapshot().points().count(), log.snapshot().dropped), (MAX_POINTS, 0));
         log.clear();
         assert_eq!(log.snapshot().points().count(), 0);
+    }
+
+    #[test]
+    fn a_full_log_thins_its_past_and_keeps_the_whole_run() {
+        for recorded in
+            [MAX_POINTS + CHUNK_POINTS, MAX_POINTS + CHUNK_POINTS + 1, 7 * MAX_POINTS + 13, 300 * MAX_POINTS]
+        {
+            let mut log = TrajectoryLog::default();
+            walk(&mut log, recorded);
+            let snapshot = log.snapshot();
+            let stamps: Vec<f64> = snapshot.points().map(|p| p[0]).collect();
+            assert!(stamps.len() <= MAX_POINTS + CHUNK_POINTS, "{recorded}: {} points held", stamps.len());
+            assert_eq!(
+                stamps.len() as u64 + snapshot.dropped,
+                recorded as u64,
+                "{recorded}: every point counted"
+            );
+            assert_eq!(stamps[0], 0.0, "{recorded}: the start of the run is kept");
+            // The newest sealed chunk and the open tail are at full resolution.
+            let newest = recorded - (recorded % CHUNK_POINTS) - CHUNK_POINTS;
+            let tail: Vec<f64> = (newest..recorded).map(|i| i as f64).collect();
+            assert_eq!(stamps[stamps.len() - tail.len()..], tail[..], "{recorded}");
+            // The spacing never grows from old to new, and only by powers of two.
+            let gaps: Vec<f64> = stamps.windows(2).map(|w| w[1] - w[0]).collect();
+            assert!(gaps.windows(2).all(|g| g[1] <= g[0]), "{recorded}: spacing grows towards the present");
+            assert!(gaps.iter().all(|g| (g.log2().fract()).abs() < 1e-12), "{recorded}: {gaps:?}");
+            assert!(snapshot.dropped > 0);
+            let view = TrajectoryView::new("r1", 1, &snapshot, None, None);
+            assert!(view.truncated);
+        }
     }
 
     #[test]
