@@ -47,6 +47,9 @@
 //! robot's sightings: their poses are in its old frame); their entries are kept per
 //! `(observer, observed, stamp)` in [`SightingStore`] and, in `Estimate` mode, paired into
 //! mutual-sighting candidates for the aligner at the next poll (see [`crate::sightings`]).
+//! Like the entries, every sighting a message inserted, replaced or evicted is pending for the
+//! durable store ([`ServerCore::pending_durable`]), and [`ServerCore::restore`] brings them
+//! back.
 //!
 //! # Occupancy grid
 //! [`Body::GridTiles`] messages go through the same epoch rule, then each tile through
@@ -832,12 +835,13 @@ impl ServerCore {
             Body::GridTiles(grid) => self.apply_grid(robot, stamp, grid, cells),
             Body::RobotSightings(sightings) => {
                 let id = &self.robots[robot as usize].id;
-                let changed = self.sightings.apply(id, envelope.seq, &sightings.entries);
-                if changed > 0 {
+                let applied = self.sightings.apply(id, envelope.seq, &sightings.entries);
+                if applied.changed > 0 {
                     // The alignment re-pairs at the next snapshot.
                     self.changed = true;
                 }
-                changed
+                self.pending.robot(robot).sightings.extend(applied.touched);
+                applied.changed
             }
         };
 
@@ -1475,7 +1479,20 @@ impl ServerCore {
                     Some(TileRecord { tile, version, seq, cells: Box::new(*cells) })
                 })
                 .collect();
-            batch.robots.push(RobotSnapshot { robot: self.robot_record(robot), landmarks, tiles });
+            let (mut sightings, mut evicted_sightings) = (Vec::new(), Vec::new());
+            for key in &pending.sightings {
+                match self.sightings.record(&state.id, key) {
+                    Some(record) => sightings.push(record),
+                    None => evicted_sightings.push(key.clone()),
+                }
+            }
+            batch.robots.push(RobotSnapshot {
+                robot: self.robot_record(robot),
+                landmarks,
+                tiles,
+                sightings,
+                evicted_sightings,
+            });
         }
         batch
     }
@@ -1535,7 +1552,13 @@ impl ServerCore {
                         cells: Box::new(*cells),
                     })
                     .collect();
-                RobotSnapshot { robot: self.robot_record(robot), landmarks, tiles }
+                RobotSnapshot {
+                    robot: self.robot_record(robot),
+                    landmarks,
+                    tiles,
+                    sightings: self.sightings.records(&state.id),
+                    evicted_sightings: Vec::new(),
+                }
             })
             .collect();
         StoredState { grid_resolution_mm: self.grid.resolution_mm(), robots }
@@ -1573,7 +1596,7 @@ impl ServerCore {
                 _ => self.grid.fix_resolution(stored_mm),
             }
         }
-        for RobotSnapshot { robot: record, landmarks, tiles } in robots {
+        for RobotSnapshot { robot: record, landmarks, tiles, sightings, evicted_sightings: _ } in robots {
             let robot = self.add_robot(now_s, &record.robot_id, record.epoch, record.pose, record.stamp_s);
             let state = &mut self.robots[robot as usize];
             state.newest = record.newest;
@@ -1600,6 +1623,7 @@ impl ServerCore {
                 let id = &self.robots[robot as usize].id;
                 self.grid.apply_tile(robot, id, t.tile, (t.version, t.seq), *t.cells);
             }
+            self.sightings.restore_observer(&self.robots[robot as usize].id, &sightings);
         }
         self.pending = PendingChanges::default();
         self.changed = true;

@@ -8,25 +8,27 @@
 //! # Records are keyed by entity
 //! A record holds one entity's *latest* state: a robot (its epoch, newest `(epoch, seq)`, pose
 //! and totals), one robot's entry for one landmark (live or a retraction, with its
-//! `(epoch, seq)`), or one robot's copy of one grid tile (with its `(version, seq)`). Writing a
+//! `(epoch, seq)`), one robot's copy of one grid tile (with its `(version, seq)`), or one
+//! sighting of another robot, identified as in [`crate::sightings`]. Writing a
 //! record overwrites the entity's previous one, so the store holds at most one record per
-//! entity however many messages were applied. A robot's new epoch drops all its entries and
-//! tiles: the batch then names the robot in [`DurableBatch::reset_robots`], and the store
-//! deletes the robot's stored entries and tiles before writing the batch's records.
+//! entity however many messages were applied. A robot's new epoch drops all its entries,
+//! tiles and sightings: the batch then names the robot in [`DurableBatch::reset_robots`], and
+//! the store deletes the robot's stored records before writing the batch's. Sightings are the
+//! one kind the core also evicts (the per-observer bound): an evicted sighting is named in
+//! [`RobotSnapshot::evicted_sightings`] and deleted, so the store holds what the core holds.
 //!
 //! # What is not persisted
 //! Counters (messages, bytes, rejections, stale messages), trajectories (a restored robot's
-//! trajectory starts at its stored pose), map version numbers, the frame alignment in
-//! `Estimate` mode (re-estimated from the restored entries on the next snapshots) and the
-//! robot-robot sightings ([`crate::sightings`]): an alignment that only sightings gave is lost
-//! at a restart until the robots meet again (agents repeat a sighting for a second or two, not
-//! forever), while a landmark alignment is re-found from the restored entries.
+//! trajectory starts at its stored pose), map version numbers and the frame alignment in
+//! `Estimate` mode: it is re-estimated from the restored entries and sightings on the next
+//! snapshots.
 
 use std::collections::{BTreeMap, BTreeSet};
 
 use fleetmap_proto::{IdScope, PoseEstimate, StoredSeq, TileCells};
 
 use crate::grid::TileKey;
+use crate::sightings::SightingKey;
 
 /// The state of one robot apart from its entries and tiles.
 #[derive(Debug, Clone, PartialEq)]
@@ -89,6 +91,30 @@ pub struct TileRecord {
     pub cells: Box<TileCells>,
 }
 
+/// One robot's held sighting of another robot (see [`crate::sightings`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SightingRecord {
+    /// The robot seen.
+    pub observed: String,
+    /// The observer's stamp \[s\].
+    pub t_s: f64,
+    /// `seq` of the message the sighting came from (the larger one wins a conflict).
+    pub seq: u64,
+    /// Range to the robot seen \[m\].
+    pub range_m: f64,
+    /// Bearing to it in the observer's body frame \[rad\].
+    pub bearing_rad: f64,
+    /// The observer's pose estimate at `t_s`, in its map frame.
+    pub pose: PoseEstimate,
+}
+
+impl SightingRecord {
+    /// The sighting's identity within its observer's.
+    pub fn key(&self) -> SightingKey {
+        (crate::sightings::stamp_key(self.t_s), self.observed.clone())
+    }
+}
+
 /// Everything stored of one robot.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RobotSnapshot {
@@ -98,6 +124,11 @@ pub struct RobotSnapshot {
     pub landmarks: Vec<LandmarkRecord>,
     /// Its grid tiles (of its current epoch).
     pub tiles: Vec<TileRecord>,
+    /// Its sightings of other robots (of its current epoch).
+    pub sightings: Vec<SightingRecord>,
+    /// In a [`DurableBatch`]: its sightings the core evicted since the last commit (the store
+    /// deletes them). Empty in a [`StoredState`].
+    pub evicted_sightings: Vec<SightingKey>,
 }
 
 /// What changed in the accepted state since the last commit: written by the store in one
@@ -143,6 +174,8 @@ pub(crate) struct PendingRobot {
     pub reset: bool,
     pub landmarks: BTreeSet<(IdScope, u32)>,
     pub tiles: BTreeSet<TileKey>,
+    /// Sightings inserted, replaced or evicted.
+    pub sightings: BTreeSet<SightingKey>,
 }
 
 /// The changed entities of every robot, by robot index, and whether the grid resolution was

@@ -47,6 +47,8 @@
 use std::collections::BTreeMap;
 
 use fleetmap_proto::{PoseEstimate, SightingEntry};
+
+use crate::durable::SightingRecord;
 use fleetmap_slam::alignment::RelativePoseCandidate;
 use fleetmap_slam::alignment::sighting::{PoseWithCovariance, SightingNoise, mutual_sighting_candidate};
 use fleetmap_slam::estimator::RangeBearing;
@@ -106,8 +108,23 @@ pub struct SightingStats {
     pub unknown_observed: usize,
 }
 
-/// A stamp as a totally ordered integer (finite stamps; `-0.0` is `0.0`).
-fn stamp_key(t_s: f64) -> i64 {
+/// The identity of a held sighting within its observer's: `(stamp key, observed id)`, in the
+/// store's order (by stamp, then observed robot).
+pub type SightingKey = (i64, String);
+
+/// What [`SightingStore::apply`] did with one message's entries.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Applied {
+    /// Entries that changed the store (inserted, or replaced by a newer content).
+    pub changed: usize,
+    /// Every sighting of the observer that was inserted, replaced or evicted (by the bound):
+    /// what the durable store has to rewrite or delete.
+    pub touched: Vec<SightingKey>,
+}
+
+/// A stamp as a totally ordered integer (finite stamps; `-0.0` is `0.0`): the first half of a
+/// [`SightingKey`].
+pub fn stamp_key(t_s: f64) -> i64 {
     let t = if t_s == 0.0 { 0.0 } else { t_s };
     let bits = t.to_bits() as i64;
     bits ^ (((bits >> 63) as u64) >> 1) as i64
@@ -170,11 +187,12 @@ impl SightingStore {
     }
 
     /// Stores the (validated) entries of a message of `observer` with sequence number `seq`;
-    /// returns how many changed the store.
-    pub fn apply(&mut self, observer: &str, seq: u64, entries: &[SightingEntry]) -> usize {
+    /// returns how many changed the store and which sightings it touched.
+    pub fn apply(&mut self, observer: &str, seq: u64, entries: &[SightingEntry]) -> Applied {
         let max = self.config.max_per_observer.max(1);
         let held = self.observers.entry(observer.to_owned()).or_default();
         let mut changed = 0;
+        let mut touched = Vec::new();
         for e in entries {
             self.stats.received += 1;
             let key = (stamp_key(e.t_s), e.observed.clone());
@@ -184,6 +202,7 @@ impl SightingStore {
                 Some(old) if old.seq < seq && !same_content(old, &new) => {
                     *old = new;
                     changed += 1;
+                    touched.push(key);
                 }
                 Some(old) => {
                     // The larger seq is the one kept; an equal content needs no seq either way.
@@ -197,17 +216,55 @@ impl SightingStore {
                         self.stats.dropped += 1;
                         continue;
                     }
-                    held.insert(key, new);
+                    held.insert(key.clone(), new);
                     changed += 1;
+                    touched.push(key);
                     while held.len() > max {
-                        held.pop_first();
+                        touched.extend(held.pop_first().map(|(evicted, _)| evicted));
                         self.stats.dropped += 1;
                     }
                 }
             }
         }
         self.dirty |= changed > 0;
-        changed
+        Applied { changed, touched }
+    }
+
+    /// `observer`'s held sighting `key`, as a durable record (`None`: not held).
+    pub fn record(&self, observer: &str, key: &SightingKey) -> Option<SightingRecord> {
+        let s = self.observers.get(observer)?.get(key)?;
+        Some(SightingRecord {
+            observed: key.1.clone(),
+            t_s: s.t_s,
+            seq: s.seq,
+            range_m: s.range_m,
+            bearing_rad: s.bearing_rad,
+            pose: s.pose,
+        })
+    }
+
+    /// Every held sighting of `observer` as durable records, in the store's order.
+    pub fn records(&self, observer: &str) -> Vec<SightingRecord> {
+        let Some(held) = self.observers.get(observer) else { return Vec::new() };
+        held.keys().filter_map(|key| self.record(observer, key)).collect()
+    }
+
+    /// Refills `observer` from its durable records (a server restarted on its store): the
+    /// same as applying them, each with its own `seq`, so the bound and the identities hold as
+    /// before. Counters are left alone (they start at zero after a restart).
+    pub fn restore_observer(&mut self, observer: &str, records: &[SightingRecord]) {
+        let stats = self.stats;
+        for r in records {
+            let entry = SightingEntry {
+                t_s: r.t_s,
+                observed: r.observed.clone(),
+                range_m: r.range_m,
+                bearing_rad: r.bearing_rad,
+                pose: r.pose,
+            };
+            self.apply(observer, r.seq, std::slice::from_ref(&entry));
+        }
+        self.stats = stats;
     }
 
     /// Drops every sighting of `observer` (its new epoch, or it was forgotten).

@@ -11,6 +11,7 @@
 //! | `robots` | robot id | [`RobotRecord`], [`ROBOT_VALUE_BYTES`] |
 //! | `landmarks` | (robot id, scope 0 = global / 1 = local, landmark id) | [`LandmarkRecord`], [`LANDMARK_VALUE_BYTES`] |
 //! | `tiles` | (robot id, tile x, tile y) | [`TileRecord`], [`TILE_VALUE_BYTES`] |
+//! | `sightings` | (observer id, stamp key, observed id) | [`SightingRecord`], [`SIGHTING_VALUE_BYTES`] |
 //!
 //! Values are fixed-size little-endian layouts (floats as their IEEE-754 bits, so a restored
 //! value is bit-identical); a value of another length, or with an invalid flag byte, is
@@ -19,9 +20,9 @@
 //!
 //! # Writes
 //! [`Store::commit`] writes one [`DurableBatch`] in one write transaction with redb's default
-//! durability (the commit returns after the data is fsync'd): first it deletes the entries
-//! and tiles of the batch's reset robots (their new epoch), then it overwrites the records of
-//! the batch's entities. Records are keyed by entity, so the number of records is bounded by
+//! durability (the commit returns after the data is fsync'd): first it deletes the entries,
+//! tiles and sightings of the batch's reset robots (their new epoch), then it overwrites the
+//! records of the batch's entities and deletes its evicted sightings. Records are keyed by entity, so the number of records is bounded by
 //! the number of live entities, not of messages. redb reuses freed pages; the file is also
 //! compacted when it is opened and whenever it has grown to twice its size after the last
 //! compaction (at least [`COMPACT_MIN_BYTES`]), so it stays within a small factor of the live
@@ -37,14 +38,20 @@ use std::path::{Path, PathBuf};
 use fleetmap_proto::{IdScope, PoseEstimate, TileCells};
 use redb::{CompactionMode, Database, ReadableDatabase, ReadableTable, TableDefinition, TableHandle};
 
-use crate::durable::{DurableBatch, LandmarkRecord, RobotRecord, RobotSnapshot, StoredState, TileRecord};
+use crate::durable::{
+    DurableBatch, LandmarkRecord, RobotRecord, RobotSnapshot, SightingRecord, StoredState, TileRecord,
+};
 
 /// Value of the `format` meta key: what kind of file this is, and the layout version.
-pub const FORMAT: &[u8] = b"fleetmap-server-store/2";
+pub const FORMAT: &[u8] = b"fleetmap-server-store/3";
 
-/// The previous layout, which this build still opens: robot records without the `forgotten`
-/// byte ([`ROBOT_VALUE_BYTES_V1`]), read as not forgotten. Opening such a store marks it
-/// [`FORMAT`], since the records written from then on have the byte.
+/// The layout before the `sightings` table, which this build still opens (the table is
+/// created, empty: such a store held no sightings). Opening marks the store [`FORMAT`], so a
+/// build that would not keep the table up to date refuses it from then on.
+pub const FORMAT_V2: &[u8] = b"fleetmap-server-store/2";
+
+/// The first layout, which this build still opens: [`FORMAT_V2`] with robot records without
+/// the `forgotten` byte ([`ROBOT_VALUE_BYTES_V1`]), read as not forgotten.
 pub const FORMAT_V1: &[u8] = b"fleetmap-server-store/1";
 
 /// Encoded size of a [`RobotRecord`] value \[bytes\].
@@ -59,6 +66,10 @@ pub const LANDMARK_VALUE_BYTES: usize = 2 * 8 + 6 * 8;
 /// Encoded size of a [`TileRecord`] value \[bytes\].
 pub const TILE_VALUE_BYTES: usize = 4 + 8 + fleetmap_proto::GRID_TILE_CELL_COUNT;
 
+/// Encoded size of a [`SightingRecord`] value: `seq`, `t_s`, range, bearing, pose and
+/// covariance \[bytes\].
+pub const SIGHTING_VALUE_BYTES: usize = 8 + 3 * 8 + 9 * 8;
+
 /// The file is compacted when it grows past twice its size after the last compaction, but
 /// never below this size \[bytes\].
 pub const COMPACT_MIN_BYTES: u64 = 4 << 20;
@@ -70,6 +81,7 @@ const META: TableDefinition<&str, &[u8]> = TableDefinition::new("meta");
 const ROBOTS: TableDefinition<&str, &[u8]> = TableDefinition::new("robots");
 const LANDMARKS: TableDefinition<(&str, u8, u32), &[u8]> = TableDefinition::new("landmarks");
 const TILES: TableDefinition<(&str, i32, i32), &[u8]> = TableDefinition::new("tiles");
+const SIGHTINGS: TableDefinition<(&str, i64, &str), &[u8]> = TableDefinition::new("sightings");
 
 const META_FORMAT: &str = "format";
 const META_FLEET: &str = "fleet";
@@ -209,6 +221,7 @@ impl Store {
                     write.open_table(ROBOTS).map(drop),
                     write.open_table(LANDMARKS).map(drop),
                     write.open_table(TILES).map(drop),
+                    write.open_table(SIGHTINGS).map(drop),
                 ] {
                     result.map_err(|e| self.redb_error("creating tables")(e.into()))?;
                 }
@@ -222,14 +235,17 @@ impl Store {
         }
         let meta = read.open_table(META).map_err(|e| foreign(format!("its meta table: {e}")))?;
         let format = meta.get(META_FORMAT).map_err(|e| self.redb_error("reading the format")(e.into()))?;
-        let upgrade = match format.as_ref().map(|v| v.value()) {
-            Some(value) if value == FORMAT => false,
-            Some(value) if value == FORMAT_V1 => true,
+        let upgrade_from = match format.as_ref().map(|v| v.value()) {
+            Some(value) if value == FORMAT => None,
+            Some(value) if value == FORMAT_V2 || value == FORMAT_V1 => {
+                Some(String::from_utf8_lossy(value).into_owned())
+            }
             Some(value) => {
                 return Err(foreign(format!(
-                    "its format is {:?}, this build reads {:?} and {:?}",
+                    "its format is {:?}, this build reads {:?}, {:?} and {:?}",
                     String::from_utf8_lossy(value),
                     String::from_utf8_lossy(FORMAT),
+                    String::from_utf8_lossy(FORMAT_V2),
                     String::from_utf8_lossy(FORMAT_V1)
                 )));
             }
@@ -250,16 +266,17 @@ impl Store {
         }
         drop(meta);
         drop(read);
-        if upgrade {
+        if let Some(from) = upgrade_from {
             let write = self.db.begin_write().map_err(|e| self.redb_error("beginning a write")(e.into()))?;
             {
                 let mut meta =
                     write.open_table(META).map_err(|e| self.redb_error("opening meta")(e.into()))?;
                 meta.insert(META_FORMAT, FORMAT)
                     .map_err(|e| self.redb_error("writing the format")(e.into()))?;
+                write.open_table(SIGHTINGS).map_err(|e| self.redb_error("creating tables")(e.into()))?;
             }
             write.commit().map_err(|e| self.redb_error("committing the format upgrade")(e.into()))?;
-            tracing::info!(path = %self.path.display(), "store upgraded from {:?}", String::from_utf8_lossy(FORMAT_V1));
+            tracing::info!(path = %self.path.display(), "store upgraded from {from:?}");
         }
         Ok(())
     }
@@ -289,7 +306,13 @@ impl Store {
             let (key, value) = entry.map_err(read_error)?;
             let record = decode_robot(key.value(), value.value())
                 .map_err(|reason| self.corrupt(ROBOTS.name(), key.value(), reason))?;
-            robots.push(RobotSnapshot { robot: record, landmarks: Vec::new(), tiles: Vec::new() });
+            robots.push(RobotSnapshot {
+                robot: record,
+                landmarks: Vec::new(),
+                tiles: Vec::new(),
+                sightings: Vec::new(),
+                evicted_sightings: Vec::new(),
+            });
         }
         let index_of =
             |robots: &[RobotSnapshot], id: &str| robots.iter().position(|r| r.robot.robot_id == id);
@@ -316,6 +339,17 @@ impl Store {
                 .ok_or_else(|| self.corrupt(TILES.name(), show(), "no such robot in the robots table"))?;
             robots[index].tiles.push(record);
         }
+        let sighting_table = read.open_table(SIGHTINGS).map_err(open)?;
+        for entry in sighting_table.iter().map_err(read_error)? {
+            let (key, value) = entry.map_err(read_error)?;
+            let (robot_id, stamp, observed) = key.value();
+            let show = || format!("({robot_id:?}, {stamp}, {observed:?})");
+            let record = decode_sighting(stamp, observed, value.value())
+                .map_err(|reason| self.corrupt(SIGHTINGS.name(), show(), reason))?;
+            let index = index_of(&robots, robot_id)
+                .ok_or_else(|| self.corrupt(SIGHTINGS.name(), show(), "no such robot in the robots table"))?;
+            robots[index].sightings.push(record);
+        }
         Ok(StoredState { grid_resolution_mm, robots })
     }
 
@@ -333,6 +367,7 @@ impl Store {
             let mut robots = write.open_table(ROBOTS).map_err(open)?;
             let mut landmarks = write.open_table(LANDMARKS).map_err(open)?;
             let mut tiles = write.open_table(TILES).map_err(open)?;
+            let mut sightings = write.open_table(SIGHTINGS).map_err(open)?;
             if let Some(mm) = batch.grid_resolution_mm {
                 meta.insert(META_GRID_RESOLUTION, mm.to_le_bytes().as_slice()).map_err(write_error)?;
             }
@@ -343,6 +378,12 @@ impl Store {
                     .map_err(write_error)?;
                 tiles
                     .retain_in((robot, i32::MIN, i32::MIN)..=(robot, i32::MAX, i32::MAX), |_, _| false)
+                    .map_err(write_error)?;
+                // Every key of `robot`, and none of another robot: ids compare as strings, and
+                // the first string after `robot` is `robot` + NUL.
+                let after = format!("{robot}\0");
+                sightings
+                    .retain_in((robot, i64::MIN, "")..(after.as_str(), i64::MIN, ""), |_, _| false)
                     .map_err(write_error)?;
             }
             for snapshot in &batch.robots {
@@ -355,6 +396,15 @@ impl Store {
                 for t in &snapshot.tiles {
                     let key = (id, t.tile.0, t.tile.1);
                     tiles.insert(key, encode_tile(t).as_slice()).map_err(write_error)?;
+                }
+                for r in &snapshot.sightings {
+                    let (stamp, observed) = r.key();
+                    sightings
+                        .insert((id, stamp, observed.as_str()), encode_sighting(r).as_slice())
+                        .map_err(write_error)?;
+                }
+                for (stamp, observed) in &snapshot.evicted_sightings {
+                    sightings.remove((id, *stamp, observed.as_str())).map_err(write_error)?;
                 }
             }
         }
@@ -525,6 +575,33 @@ fn decode_tile(tile: (i32, i32), value: &[u8]) -> Result<TileRecord, &'static st
     Ok(TileRecord { tile, version, seq, cells })
 }
 
+fn encode_sighting(r: &SightingRecord) -> Vec<u8> {
+    let mut w = ValueWriter(Vec::with_capacity(SIGHTING_VALUE_BYTES));
+    w.u64(r.seq);
+    for &v in [r.t_s, r.range_m, r.bearing_rad].iter().chain(&r.pose.pose).chain(&r.pose.cov) {
+        w.f64(v);
+    }
+    w.0
+}
+
+fn decode_sighting(stamp: i64, observed: &str, value: &[u8]) -> Result<SightingRecord, &'static str> {
+    let mut r = checked_len(value, SIGHTING_VALUE_BYTES)?;
+    let seq = r.u64();
+    let [t_s, range_m, bearing_rad] = std::array::from_fn(|_| r.f64());
+    let pose = PoseEstimate { pose: std::array::from_fn(|_| r.f64()), cov: std::array::from_fn(|_| r.f64()) };
+    let record = SightingRecord { observed: observed.to_owned(), t_s, seq, range_m, bearing_rad, pose };
+    if !fleetmap_proto::keys::valid_robot_id(observed) {
+        return Err("invalid observed robot id in the key");
+    }
+    if ![t_s, range_m, bearing_rad].iter().chain(&pose.pose).chain(&pose.cov).all(|v| v.is_finite()) {
+        return Err("non-finite value");
+    }
+    if record.key().0 != stamp {
+        return Err("the stamp does not match the key");
+    }
+    Ok(record)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -540,6 +617,25 @@ mod tests {
             landmarks_total: (3, Some((7, 5))),
             tiles_total: (0, None),
             forgotten: false,
+        }
+    }
+
+    fn snapshot(
+        robot: RobotRecord,
+        sightings: Vec<SightingRecord>,
+        evicted_sightings: Vec<crate::sightings::SightingKey>,
+    ) -> RobotSnapshot {
+        RobotSnapshot { robot, landmarks: Vec::new(), tiles: Vec::new(), sightings, evicted_sightings }
+    }
+
+    fn sighting(observed: &str, t_s: f64) -> SightingRecord {
+        SightingRecord {
+            observed: observed.to_owned(),
+            t_s,
+            seq: 41,
+            range_m: 2.5,
+            bearing_rad: -0.25,
+            pose: PoseEstimate { pose: [1.0, 2.0, 3.0], cov: [1e-4, 0.0, 0.0, 1e-4, 0.0, 1e-5] },
         }
     }
 
@@ -576,6 +672,96 @@ mod tests {
         let bytes = encode_tile(&t);
         assert_eq!(bytes.len(), TILE_VALUE_BYTES);
         assert_eq!(decode_tile((-3, 9), &bytes), Ok(t));
+
+        let g = SightingRecord { t_s: -0.0, ..sighting("r-2_b", 0.0) };
+        let bytes = encode_sighting(&g);
+        assert_eq!(bytes.len(), SIGHTING_VALUE_BYTES);
+        assert_eq!(decode_sighting(g.key().0, "r-2_b", &bytes), Ok(g));
+    }
+
+    #[test]
+    fn sightings_are_written_evicted_and_reset() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s.redb");
+        let mut store = Store::open(&path, "lab").unwrap();
+        let (r1, r2) = (robot("r1", 0), robot("r2", 1));
+        let (a, b, c) = (sighting("r2", 10.0), sighting("r2", 11.0), sighting("r1", 12.0));
+        store
+            .commit(&DurableBatch {
+                robots: vec![
+                    snapshot(r1.clone(), vec![a.clone(), b.clone()], Vec::new()),
+                    snapshot(r2.clone(), vec![c.clone()], Vec::new()),
+                ],
+                ..DurableBatch::default()
+            })
+            .unwrap();
+        let held = |store: &Store| {
+            let mut robots = store.load().unwrap().robots;
+            robots.sort_by_key(|r| r.robot.order);
+            robots.into_iter().map(|r| r.sightings).collect::<Vec<_>>()
+        };
+        assert_eq!(held(&store), vec![vec![a.clone(), b.clone()], vec![c.clone()]]);
+
+        // r1 evicts `a`; a prefix of r2's id ("r1" < "r1x") is not r1's either.
+        let r1x = robot("r1x", 2);
+        store
+            .commit(&DurableBatch {
+                robots: vec![
+                    snapshot(r1.clone(), Vec::new(), vec![a.key()]),
+                    snapshot(r1x.clone(), vec![c.clone()], Vec::new()),
+                ],
+                ..DurableBatch::default()
+            })
+            .unwrap();
+        assert_eq!(held(&store), vec![vec![b.clone()], vec![c.clone()], vec![c.clone()]]);
+
+        // A new epoch of r1 deletes its sightings, not r1x's.
+        store
+            .commit(&DurableBatch {
+                reset_robots: vec!["r1".to_owned()],
+                robots: vec![snapshot(r1, Vec::new(), Vec::new())],
+                ..DurableBatch::default()
+            })
+            .unwrap();
+        drop(store);
+        let store = Store::open(&path, "lab").unwrap();
+        assert_eq!(held(&store), vec![vec![], vec![c.clone()], vec![c]]);
+    }
+
+    #[test]
+    fn a_format_2_store_opens_and_gets_the_sightings_table() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("v2.redb");
+        let mut store = Store::open(&path, "lab").unwrap();
+        let record = robot("r1", 0);
+        store
+            .commit(&DurableBatch {
+                robots: vec![snapshot(record.clone(), Vec::new(), Vec::new())],
+                ..DurableBatch::default()
+            })
+            .unwrap();
+        // What a build of format 2 wrote: no sightings table.
+        let write = store.db.begin_write().unwrap();
+        write.open_table(META).unwrap().insert(META_FORMAT, FORMAT_V2).unwrap();
+        assert!(write.delete_table(SIGHTINGS).unwrap());
+        write.commit().unwrap();
+        drop(store);
+
+        let mut store = Store::open(&path, "lab").unwrap();
+        let loaded = store.load().unwrap();
+        assert_eq!((loaded.robots[0].robot.clone(), loaded.robots[0].sightings.len()), (record.clone(), 0));
+        let read = store.db.begin_read().unwrap();
+        let format = read.open_table(META).unwrap().get(META_FORMAT).unwrap().unwrap().value().to_vec();
+        assert_eq!(format, FORMAT, "marked as the current format");
+        drop(read);
+        let s = sighting("r2", 1.0);
+        store
+            .commit(&DurableBatch {
+                robots: vec![snapshot(record, vec![s.clone()], Vec::new())],
+                ..DurableBatch::default()
+            })
+            .unwrap();
+        assert_eq!(store.load().unwrap().robots[0].sightings, vec![s]);
     }
 
     #[test]
@@ -585,7 +771,7 @@ mod tests {
         let mut store = Store::open(&path, "lab").unwrap();
         let record = robot("r1", 0);
         let batch = DurableBatch {
-            robots: vec![RobotSnapshot { robot: record.clone(), landmarks: Vec::new(), tiles: Vec::new() }],
+            robots: vec![snapshot(record.clone(), Vec::new(), Vec::new())],
             ..DurableBatch::default()
         };
         store.commit(&batch).unwrap();
@@ -626,5 +812,12 @@ mod tests {
         assert_eq!(decode_landmark(0, 1, &encode_landmark(&l)), Err("non-finite information"));
         assert_eq!(decode_landmark(2, 1, &[0; LANDMARK_VALUE_BYTES]), Err("invalid scope in the key"));
         assert!(decode_tile((0, 0), &[0; TILE_VALUE_BYTES - 1]).is_err());
+        let g = sighting("r2", 5.0);
+        let bytes = encode_sighting(&g);
+        assert_eq!(decode_sighting(g.key().0 + 1, "r2", &bytes), Err("the stamp does not match the key"));
+        assert_eq!(decode_sighting(g.key().0, "r 2", &bytes), Err("invalid observed robot id in the key"));
+        let nan = encode_sighting(&SightingRecord { range_m: f64::NAN, ..g.clone() });
+        assert_eq!(decode_sighting(g.key().0, "r2", &nan), Err("non-finite value"));
+        assert!(decode_sighting(g.key().0, "r2", &bytes[1..]).is_err());
     }
 }

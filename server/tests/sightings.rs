@@ -1,7 +1,8 @@
 //! Robot-robot sightings through `ServerCore` in `Estimate` mode: two robots with unknown start
 //! poses and no landmarks in common are aligned by mutual sightings alone; wrong sightings are
 //! kept out by PCM; duplicated and reordered sighting messages give the same alignment; bad
-//! sighting messages are rejected and counted, and change nothing.
+//! sighting messages are rejected and counted, and change nothing; a server restarted on its
+//! store keeps the sightings and the alignment they gave.
 //!
 //! The scene is built by hand (seeded ChaCha8): robot r1's map frame is the world, robot r2's
 //! is `WORLD_FROM_R2`; both drive circles near each other and see each other every 2 s, r2
@@ -125,13 +126,17 @@ fn nine_entries(one: &proto::Envelope) -> Vec<u8> {
     bytes
 }
 
-fn core() -> ServerCore {
-    ServerCore::new(CoreConfig {
+fn core_config() -> CoreConfig {
+    CoreConfig {
         start_pose: StartPoseMode::Estimate,
         anchor_robot: Some("r1".into()),
         alignment: AlignmentConfig::default(),
         ..CoreConfig::default()
-    })
+    }
+}
+
+fn core() -> ServerCore {
+    ServerCore::new(core_config())
 }
 
 /// Delivers `msgs` in order at server times 0.1, 0.2, …, then polls; returns the core.
@@ -321,4 +326,67 @@ fn bad_sighting_messages_are_rejected_counted_and_change_nothing() {
     assert_eq!(core.stats().rejected, cases.len() as u64);
     let status = core.robot_status("r1").unwrap();
     assert_eq!(status.rejected_by_reason.get("invalid_sightings"), Some(&3));
+}
+
+#[test]
+fn a_server_restarted_on_its_store_keeps_the_sightings_and_their_alignment() {
+    use fleetmap_server::sightings::SightingConfig;
+    use fleetmap_server::store::Store;
+    let mut rng = ChaCha8Rng::seed_from_u64(41);
+    let (by_r1, by_r2) = encounters(&mut rng, 60.0);
+    let mut msgs = messages("r1", 0, &by_r1);
+    msgs.extend(messages("r2", 0, &by_r2));
+    msgs.shuffle(&mut ChaCha8Rng::seed_from_u64(42));
+    // A bound below the 31 sightings per robot, so the store also sees evictions.
+    let config = || CoreConfig {
+        sightings: SightingConfig { max_per_observer: 20, ..SightingConfig::default() },
+        ..core_config()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("server.redb");
+    let mut before = ServerCore::new(config());
+    {
+        let mut store = Store::open(&path, proto::keys::DEFAULT_FLEET).unwrap();
+        for (i, chunk) in msgs.chunks(5).enumerate() {
+            for (key, bytes) in chunk {
+                before.handle_keyed_message(i as f64, key, bytes).unwrap();
+            }
+            store.commit(&before.pending_durable()).unwrap();
+            before.durable_committed();
+        }
+    }
+    before.poll_alignment(100.0);
+    let reference = before.alignment_status("r2").unwrap();
+    assert!(reference.aligned && reference.accepted_kind == Some(CandidateKind::Sighting));
+    assert_eq!(before.sighting_stats().stored, 40);
+
+    let store = Store::open(&path, proto::keys::DEFAULT_FLEET).unwrap();
+    let stored = store.load().unwrap();
+    let held = |state: &fleetmap_server::durable::StoredState| {
+        let mut robots: Vec<_> =
+            state.robots.iter().map(|r| (r.robot.robot_id.clone(), r.sightings.clone())).collect();
+        robots.sort_by(|a, b| a.0.cmp(&b.0));
+        robots
+    };
+    assert_eq!(held(&stored), held(&before.stored_state()), "the store holds what the core holds");
+    let mut after = ServerCore::new(config());
+    after.restore(0.0, stored).unwrap();
+    after.poll_alignment(100.0);
+    let restored = after.alignment_status("r2").unwrap();
+    assert!(restored.aligned, "{restored:?}");
+    assert_eq!(restored.world_from_robot, reference.world_from_robot);
+    assert_eq!(restored.covariance, reference.covariance);
+    assert_eq!(after.sighting_stats().stored, 40);
+
+    // r2's new epoch (a new map frame) deletes its stored sightings; r1's stay.
+    drop(store);
+    let mut store = Store::open(&path, proto::keys::DEFAULT_FLEET).unwrap();
+    let (next, _) = encounters(&mut rng, 0.0);
+    let key = proto::keys::robot_topic(proto::keys::DEFAULT_FLEET, "r2", TopicKind::Sightings);
+    let body = proto::Body::RobotSightings(proto::RobotSightings { pose: next[0].pose, entries: vec![] });
+    let envelope = proto::Envelope::new("r2".into(), 2, 0, 70.0, body);
+    after.handle_keyed_message(101.0, &key, &proto::encode(&envelope).unwrap()).unwrap();
+    store.commit(&after.pending_durable()).unwrap();
+    let counts: Vec<_> = held(&store.load().unwrap()).into_iter().map(|(id, s)| (id, s.len())).collect();
+    assert_eq!(counts, vec![("r1".to_owned(), 20), ("r2".to_owned(), 0)]);
 }
