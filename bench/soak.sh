@@ -16,9 +16,10 @@
 # Every SAMPLE_S seconds: wall time, the server's RSS (VmRSS of /proc/PID/status), the store
 # file's size, the map version and landmark count and the messages the server accepted, as a
 # CSV in OUT (default /tmp/fleetmap-soak). At the end one summary line: RSS after the warm-up
-# (the first WARMUP_S seconds of wall time, default a sixth of the run at SPEED) as mean,
-# min, max and the largest deviation from the mean in %, and the store's size at the end of
-# the warm-up and at the end; exit status 1 if RSS left mean ± 10 %.
+# (the first WARMUP_S seconds of wall time; default the first sixth of the run's wall time, i.e.
+# of its simulated time, whether or not the robots kept up with SPEED) as mean, min, max and the
+# largest deviation from the mean in %, and the store's size at the end of the warm-up and at
+# the end; exit status 1 if RSS left mean ± 10 %.
 #
 # FLEETMAP_BIN=path and FLEETMAP_AGENT_BIN=path skip the build and use those binaries.
 set -euo pipefail
@@ -27,7 +28,7 @@ ROBOTS=${ROBOTS:-100}
 SIM_S=${SIM_S:-1800}
 SPEED=${SPEED:-10}
 SAMPLE_S=${SAMPLE_S:-5}
-WARMUP_S=${WARMUP_S:-$(awk -v s="$SIM_S" -v v="$SPEED" 'BEGIN { printf "%d", s / v / 6 }')}
+WARMUP_S=${WARMUP_S:-}
 HTTP=${HTTP:-127.0.0.1:18090}
 ZENOH=${ZENOH:-tcp/127.0.0.1:17457}
 OUT=${OUT:-/tmp/fleetmap-soak}
@@ -117,7 +118,8 @@ echo >&2
 du -sh "$OUT/agents" | sed 's/^/== agents'"'"' state directories: /' >&2
 
 awk -F, -v warmup="$WARMUP_S" -v robots="$ROBOTS" -v sim="$SIM_S" -v speed="$SPEED" -v failed="$failed" '
-  NR == 1 { next }
+  NR == FNR { if (FNR > 1) run_t = $1; next }
+  FNR == 1 { if (warmup == "") warmup = run_t / 6; next }
   { last_t = $1; last_store = $3; last_accepted = $6 }
   $1 <= warmup { warm_store = $3 }
   $1 > warmup {
@@ -133,4 +135,4 @@ awk -F, -v warmup="$WARMUP_S" -v robots="$ROBOTS" -v sim="$SIM_S" -v speed="$SPE
     printf "\"rss_mean_mib\":%.1f,\"rss_min_mib\":%.1f,\"rss_max_mib\":%.1f,\"rss_max_deviation_pct\":%.1f,", mean / 1024, min / 1024, max / 1024, dev
     printf "\"store_after_warmup_mib\":%.2f,\"store_end_mib\":%.2f,\"accepted\":%d,\"robots_failed\":%d}\n", warm_store / 1048576, last_store / 1048576, last_accepted, failed
     exit (dev > 10 || failed > 0) ? 1 : 0
-  }' "$CSV"
+  }' "$CSV" "$CSV"

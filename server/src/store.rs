@@ -74,6 +74,12 @@ pub const SIGHTING_VALUE_BYTES: usize = 8 + 3 * 8 + 9 * 8;
 /// never below this size \[bytes\].
 pub const COMPACT_MIN_BYTES: u64 = 4 << 20;
 
+/// Memory redb may use to cache pages \[bytes\]. redb's default is 1 GiB: a server that runs
+/// for weeks next to a growing grid store would hold up to that in copies of its pages. 8 MiB
+/// holds every page of a landmark fleet's store (about a megabyte for 100 robots) and the
+/// B-tree's inner pages of a large grid store, whose leaves a commit then reads from the file.
+pub const CACHE_BYTES: usize = 8 << 20;
+
 /// A flag byte and an `(epoch, seq)`.
 const STAMP_OPTION: usize = 1 + 2 * 8;
 
@@ -164,6 +170,7 @@ impl Store {
     pub fn open(path: &Path, fleet: &str) -> Result<Self, StoreError> {
         let db = Database::builder()
             .set_check_integrity_on_open(true)
+            .set_cache_size(CACHE_BYTES)
             .create(path)
             .map_err(|e| StoreError::Open { path: path.to_owned(), message: e.to_string() })?;
         let mut store = Self { db, path: path.to_owned(), compacted_bytes: 0, compactions: 0 };
