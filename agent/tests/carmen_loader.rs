@@ -269,6 +269,17 @@ fn malformed_lines_name_the_file_and_line() {
             "laser pose y): non-finite value \"NaN\"",
         ),
         (format!("{good}ODOM 0 0 inf 0 0 0 1.0 pippo 1.0\n"), 2, "field 4 (odometry pose theta): non-finite"),
+        // Found by the `datasets` fuzz target: a finite f64 maximum range beyond f32.
+        (
+            format!(
+                "{}ROBOTLASER1 0 -1.0 2.0 0.5 8{}.0 0.01 0 5 1.0 2.0 8.0 3.5 4.0 0 \
+                 0 0 0 0 0 0 0.1 0.2 0.3 0.4 0.5 1.0 h 1.0\n",
+                "",
+                "7".repeat(110)
+            ),
+            1,
+            "max_range 8.777777777777777e110 m is beyond a range reading's f32",
+        ),
         (format!("{good}ODOM 0 0 0 0 0 0 t1 pippo 1.0\n"), 2, "(ipc_timestamp): \"t1\" is not a number"),
         (format!("{header}\n{good}1.0 2.0 3.0\n"), 5, "\"1.0\" is not a CARMEN message type"),
         // CRLF line ends and blank lines keep the physical line numbers.

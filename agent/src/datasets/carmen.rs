@@ -551,6 +551,11 @@ fn parse_robotlaser(f: &Fields, line: usize) -> Result<LaserScan, String> {
     if max_range_m <= 0.0 {
         return Err(format!("ROBOTLASER1 max_range {max_range_m} m must be > 0"));
     }
+    // Scans hold ranges as f32 (as the ranges themselves are parsed): a finite f64 beyond
+    // f32::MAX would become an infinite maximum range.
+    if !(max_range_m as f32).is_finite() {
+        return Err(format!("ROBOTLASER1 max_range {max_range_m:e} m is beyond a range reading's f32"));
+    }
     let n = f.count(8, "beam count")?;
     if n == 0 {
         return Err("ROBOTLASER1 has no beams".into());
