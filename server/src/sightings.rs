@@ -117,8 +117,8 @@ pub type SightingKey = (i64, String);
 pub struct Applied {
     /// Entries that changed the store (inserted, or replaced by a newer content).
     pub changed: usize,
-    /// Every sighting of the observer that was inserted, replaced or evicted (by the bound):
-    /// what the durable store has to rewrite or delete.
+    /// Every sighting of the observer that was inserted, replaced, evicted (by the bound) or
+    /// given a larger `seq` by a repeat: what the durable store has to rewrite or delete.
     pub touched: Vec<SightingKey>,
 }
 
@@ -205,9 +205,11 @@ impl SightingStore {
                     touched.push(key);
                 }
                 Some(old) => {
-                    // The larger seq is the one kept; an equal content needs no seq either way.
+                    // The larger seq is the one kept (it decides a later conflict, so the
+                    // durable record follows it too).
                     if old.seq < seq {
                         old.seq = seq;
+                        touched.push(key);
                     }
                     self.stats.duplicates += 1;
                 }
@@ -527,6 +529,18 @@ mod tests {
         assert_eq!(stamps(&forward), vec![4.0, 5.0, 6.0, 7.0, 8.0]);
         assert_eq!(stamps(&forward), stamps(&backward));
         assert_eq!((forward.stats().dropped, backward.stats().dropped), (3, 3));
+    }
+
+    #[test]
+    fn a_repeat_with_a_larger_seq_is_touched_so_the_record_follows() {
+        let (by_a, _, _) = encounter(&[1.0], &[]);
+        let mut store = SightingStore::new(SightingConfig::default());
+        let key = (stamp_key(1.0), "b".to_owned());
+        assert_eq!(store.apply("a", 5, &by_a), Applied { changed: 1, touched: vec![key.clone()] });
+        assert_eq!(store.apply("a", 7, &by_a), Applied { changed: 0, touched: vec![key.clone()] });
+        assert_eq!(store.apply("a", 6, &by_a), Applied { changed: 0, touched: vec![] });
+        assert_eq!(store.record("a", &key).map(|r| r.seq), Some(7));
+        assert_eq!(store.records("a").len(), 1);
     }
 
     #[test]
