@@ -234,21 +234,13 @@ impl SightingStore {
 
     /// `observer`'s held sighting `key`, as a durable record (`None`: not held).
     pub fn record(&self, observer: &str, key: &SightingKey) -> Option<SightingRecord> {
-        let s = self.observers.get(observer)?.get(key)?;
-        Some(SightingRecord {
-            observed: key.1.clone(),
-            t_s: s.t_s,
-            seq: s.seq,
-            range_m: s.range_m,
-            bearing_rad: s.bearing_rad,
-            pose: s.pose,
-        })
+        Some(durable_record(key, self.observers.get(observer)?.get(key)?))
     }
 
     /// Every held sighting of `observer` as durable records, in the store's order.
     pub fn records(&self, observer: &str) -> Vec<SightingRecord> {
         let Some(held) = self.observers.get(observer) else { return Vec::new() };
-        held.keys().filter_map(|key| self.record(observer, key)).collect()
+        held.iter().map(|(key, s)| durable_record(key, s)).collect()
     }
 
     /// Refills `observer` from its durable records (a server restarted on its store): the
@@ -351,6 +343,18 @@ impl SightingStore {
             &noise,
             0,
         )
+    }
+}
+
+/// The durable record of the held sighting `s` under `key`.
+fn durable_record(key: &SightingKey, s: &Stored) -> SightingRecord {
+    SightingRecord {
+        observed: key.1.clone(),
+        t_s: s.t_s,
+        seq: s.seq,
+        range_m: s.range_m,
+        bearing_rad: s.bearing_rad,
+        pose: s.pose,
     }
 }
 

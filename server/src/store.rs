@@ -22,11 +22,11 @@
 //! [`Store::commit`] writes one [`DurableBatch`] in one write transaction with redb's default
 //! durability (the commit returns after the data is fsync'd): first it deletes the entries,
 //! tiles and sightings of the batch's reset robots (their new epoch), then it overwrites the
-//! records of the batch's entities and deletes its evicted sightings. Records are keyed by entity, so the number of records is bounded by
-//! the number of live entities, not of messages. redb reuses freed pages; the file is also
-//! compacted when it is opened and whenever it has grown to twice its size after the last
-//! compaction (at least [`COMPACT_MIN_BYTES`]), so it stays within a small factor of the live
-//! data.
+//! records of the batch's entities and deletes its evicted sightings. Records are keyed by
+//! entity, so the number of records is bounded by the number of live entities, not of messages.
+//! redb reuses freed pages; the file is also compacted when it is opened and whenever it has
+//! grown to twice its size after the last compaction (at least [`COMPACT_MIN_BYTES`]), so it
+//! stays within a small factor of the live data.
 //!
 //! # Errors
 //! Every error names the store's path: a file that is not a redb database, a redb database
