@@ -75,7 +75,7 @@ use fleetmap_slam::{
 };
 use nalgebra::Vector2;
 
-use crate::alignment::{AlignmentConfig, LandmarkKey, RefusalCounts, StartPoseMode};
+use crate::alignment::{AlignmentConfig, RefusalCounts, StartPoseMode};
 use crate::core::{CoreConfig, ServerCore};
 use crate::sightings::{SightingConfig, SightingStats};
 
@@ -290,6 +290,31 @@ pub struct FleetEvalReport {
     /// For `fleet.png` (not serialized).
     #[serde(skip)]
     pub plot: PlotData,
+    /// The final state, for `fleetmap-server refine` (not serialized).
+    #[serde(skip)]
+    pub outcome: FleetOutcome,
+}
+
+/// What a fleet run ended with, beyond its scores: the starting point of an offline
+/// refinement ([`crate::refine`]).
+#[derive(Debug, Clone, Default)]
+pub struct FleetOutcome {
+    /// Per robot, in input order.
+    pub robots: Vec<RobotOutcome>,
+    /// The merged world map's landmarks.
+    pub merged: Vec<MergedLandmark>,
+}
+
+/// A merged landmark: its members `(robot id, the robot's landmark id)` and mean `[x_m, y_m]`.
+pub type MergedLandmark = (Vec<(String, LandmarkId)>, [f64; 2]);
+
+/// One robot's final state.
+#[derive(Debug, Clone, Default)]
+pub struct RobotOutcome {
+    /// Its filter pose after every odometry row, in its own frame.
+    pub track: Vec<TimedPose>,
+    /// Its final `world_from_robot`, when aligned.
+    pub world_from_robot: Option<Pose2>,
 }
 
 /// Runs `fleetmap-server eval`: prints a table (or one JSON object) and writes `--report`.
@@ -313,6 +338,19 @@ pub fn run(args: &FleetEvalArgs) -> anyhow::Result<()> {
 
 /// Loads all five robots of an MR.CLAM dataset and runs them as a fleet.
 pub fn evaluate_mrclam(args: &FleetEvalArgs) -> anyhow::Result<FleetEvalReport> {
+    let (name, robots, truth, settings) = load_mrclam_fleet(args)?;
+    let mut report = run_fleet(&robots, &truth, &settings)?;
+    report.dataset = "mrclam";
+    report.name = name;
+    Ok(report)
+}
+
+/// The fleet of an MR.CLAM dataset as `args` ask for it: its name, the robots' inputs, the
+/// surveyed landmarks `(subject, [x_m, y_m])` and the run's settings.
+#[allow(clippy::type_complexity)]
+pub fn load_mrclam_fleet(
+    args: &FleetEvalArgs,
+) -> anyhow::Result<(String, Vec<FleetRobot>, Vec<(u32, [f64; 2])>, FleetSettings)> {
     if args.filter.is_grid() {
         anyhow::bail!("MR.CLAM has landmark observations only; grid-rbpf cannot run on it");
     }
@@ -350,10 +388,7 @@ pub fn evaluate_mrclam(args: &FleetEvalArgs) -> anyhow::Result<FleetEvalReport> 
             ..SightingConfig::default()
         }),
     };
-    let mut report = run_fleet(&robots, &truth, &settings)?;
-    report.dataset = "mrclam";
-    report.name = dataset.name();
-    Ok(report)
+    Ok((dataset.name(), robots, truth, settings))
 }
 
 /// MR.CLAM robots' speed bound for the sighting pairing [m/s]: the commands of dataset 6
@@ -580,15 +615,36 @@ fn note_alignment(server: &ServerCore, runs: &mut [RobotRun], robots: &[FleetRob
     }
 }
 
+/// The rigid fit `truth_from_world` of estimated landmark positions `from` onto their surveyed
+/// positions `to`, and the RMSE through it (the way the batch reference is scored).
+pub(crate) fn fit_onto_survey(from: &[Vector2<f64>], to: &[Vector2<f64>]) -> (Option<Pose2>, Option<f64>) {
+    let fit = (from.len() >= 2).then(|| rigid_alignment_2d(from, to)).flatten();
+    let rmse = fit.as_ref().and_then(|f| rmse_through(f, from, to));
+    (fit, rmse)
+}
+
+/// Position RMSE of `from` mapped by `truth_from_world` against `to`.
+pub(crate) fn rmse_through(
+    truth_from_world: &Pose2,
+    from: &[Vector2<f64>],
+    to: &[Vector2<f64>],
+) -> Option<f64> {
+    let mut rmse = Rmse::default();
+    for (f, t) in from.iter().zip(to) {
+        rmse.add((truth_from_world.transform_point(f) - t).norm());
+    }
+    rmse.value()
+}
+
 /// Which surveyed landmark a merged landmark is: the one most of its members are (ties: the
 /// smallest subject), with the number of members that are another one.
-fn label_cluster(
-    members: &[(String, LandmarkKey)],
+pub(crate) fn label_cluster(
+    members: &[(&str, LandmarkId)],
     subject_of: &BTreeMap<&str, &BTreeMap<LandmarkId, u32>>,
 ) -> Option<(u32, usize)> {
     let mut votes: BTreeMap<u32, usize> = BTreeMap::new();
-    for (robot, key) in members {
-        if let Some(&subject) = subject_of.get(robot.as_str()).and_then(|m| m.get(&key.id)) {
+    for (robot, id) in members {
+        if let Some(&subject) = subject_of.get(robot).and_then(|m| m.get(id)) {
             *votes.entry(subject).or_default() += 1;
         }
     }
@@ -620,7 +676,8 @@ fn score(
     let mut labelled: Vec<(u32, Vector2<f64>)> = Vec::new();
     let (mut wrong_members, mut clusters_per_subject) = (0usize, BTreeMap::<u32, usize>::new());
     for (members, estimate) in &merged {
-        let Some((subject, wrong)) = label_cluster(members, &subject_of) else { continue };
+        let members: Vec<(&str, LandmarkId)> = members.iter().map(|(r, key)| (r.as_str(), key.id)).collect();
+        let Some((subject, wrong)) = label_cluster(&members, &subject_of) else { continue };
         wrong_members += wrong;
         *clusters_per_subject.entry(subject).or_default() += 1;
         if truth_of.contains_key(&subject) {
@@ -629,15 +686,8 @@ fn score(
     }
     let (from, to): (Vec<Vector2<f64>>, Vec<Vector2<f64>>) =
         labelled.iter().map(|(s, p)| (*p, truth_of[s])).unzip();
-    let map_fit = (from.len() >= 2).then(|| rigid_alignment_2d(&from, &to)).flatten();
-    let rmse_through = |truth_from_world: &Pose2| {
-        let mut rmse = Rmse::default();
-        for (f, t) in from.iter().zip(&to) {
-            rmse.add((truth_from_world.transform_point(f) - t).norm());
-        }
-        rmse.value()
-    };
-    let landmark_rmse_m = map_fit.as_ref().and_then(rmse_through);
+    let (map_fit, landmark_rmse_m) = fit_onto_survey(&from, &to);
+    let rmse_through = |truth_from_world: &Pose2| rmse_through(truth_from_world, &from, &to);
 
     let statuses: Vec<_> = robots.iter().map(|r| view.robots.iter().find(|v| v.id == r.id)).collect();
     // The anchor's true start pose places the world frame without a fit.
@@ -703,6 +753,25 @@ fn score(
         });
     }
     let stats = server.stats();
+    let outcome = FleetOutcome {
+        robots: runs
+            .iter()
+            .zip(&results)
+            .map(|(run, result)| RobotOutcome {
+                track: run.track.clone(),
+                world_from_robot: result.aligned.then(|| {
+                    let [x, y, theta] = result.world_from_robot;
+                    Pose2::new(x, y, theta)
+                }),
+            })
+            .collect(),
+        merged: merged
+            .iter()
+            .map(|(members, estimate)| {
+                (members.iter().map(|(r, key)| (r.clone(), key.id)).collect(), estimate.mean_m)
+            })
+            .collect(),
+    };
     let plot = PlotData {
         title: format!(
             "fleet of {}, {}, ids {}: merged landmark RMSE {} m (rigid fit)",
@@ -748,6 +817,7 @@ fn score(
         scans_before_start,
         wall_s: started.elapsed().as_secs_f64(),
         plot,
+        outcome,
     })
 }
 
@@ -761,7 +831,7 @@ fn kind_name(kind: CandidateKind) -> &'static str {
 }
 
 /// Reads the batch optimum's JSON (`tools/gtsam_mrclam.py --joint --json`) and compares.
-fn read_batch(path: &Path, fused_rmse_m: Option<f64>) -> anyhow::Result<BatchComparison> {
+pub(crate) fn read_batch(path: &Path, fused_rmse_m: Option<f64>) -> anyhow::Result<BatchComparison> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let value: serde_json::Value =
         serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
@@ -786,7 +856,7 @@ fn write_report(dir: &Path, report: &FleetEvalReport) -> anyhow::Result<()> {
     plot_trajectory(&dir.join("fleet.png"), &report.plot)
 }
 
-fn fmt_opt(v: Option<f64>, digits: usize) -> String {
+pub(crate) fn fmt_opt(v: Option<f64>, digits: usize) -> String {
     v.map_or_else(|| "n/a".to_string(), |v| format!("{v:.digits$}"))
 }
 

@@ -34,6 +34,8 @@
 //! - [`demo`]: server plus simulated robots in one process (`fleetmap-server demo`).
 //! - [`eval`]: a dataset's whole fleet through agent cores and the server core, scored
 //!   against ground truth (`fleetmap-server eval`).
+//! - [`refine`]: offline EM refinement of that fleet's merged landmark map from the robots'
+//!   logs (`fleetmap-server refine`).
 //! - [`bench`](mod@bench): the end-to-end ingest benchmark (`fleetmap-server bench-ingest`).
 
 pub mod access;
@@ -60,6 +62,7 @@ pub mod map;
 pub mod metrics;
 pub mod openapi;
 pub mod query;
+pub mod refine;
 pub mod ros2;
 pub mod ros2_publish;
 pub mod server;

@@ -24,6 +24,9 @@ enum Command {
     /// Replay a dataset's whole fleet through agent cores and the server core (unknown start
     /// poses) and score it against ground truth.
     Eval(fleetmap_server::eval::FleetEvalArgs),
+    /// Replay a dataset's fleet as `eval` does, then refine the merged landmark map offline by
+    /// EM from the robots' logs (E: localize each robot, revisit correspondences; M: the map).
+    Refine(fleetmap_server::refine::RefineArgs),
     /// Measure ingest throughput and publish-to-HTTP latency over real zenoh sessions.
     BenchIngest(fleetmap_server::bench::BenchArgs),
     /// Exit 0 if a server answers `GET /api/v1/health` with 200 within the timeout, else 1
@@ -167,6 +170,7 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         // The evaluation drives sans-IO cores on one thread: no runtime.
         Command::Eval(args) => fleetmap_server::eval::run(&args),
+        Command::Refine(args) => fleetmap_server::refine::run(&args),
         command => tokio::runtime::Builder::new_multi_thread().enable_all().build()?.block_on(serve(command)),
     }
 }
@@ -194,6 +198,7 @@ async fn serve(command: Command) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Eval(args) => fleetmap_server::eval::run(&args),
+        Command::Refine(args) => fleetmap_server::refine::run(&args),
         Command::Health(args) => args.run().await,
         Command::Certs(args) => {
             let report = fleetmap_server::certs::run(&args)?;

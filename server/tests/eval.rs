@@ -8,6 +8,8 @@
 use fleetmap_agent::FilterKind;
 use fleetmap_agent::datasets::{PoseTrack, ReplayEvent, TimedPose};
 use fleetmap_server::eval::{FleetRobot, FleetSettings, hide_ids, run_fleet};
+use fleetmap_server::refine::{FactorNoise, refine_fleet};
+use fleetmap_slam::em::EmConfig;
 use fleetmap_slam::{
     LandmarkId, Observation, Pose2, RangeBearing, RangeBearingModel, VelocityControl, VelocityMotionModel,
     wrap_angle,
@@ -187,4 +189,66 @@ fn a_synthetic_fleet_with_unknown_starts_is_aligned_and_merged_correctly() {
     }
     assert_eq!(report.bytes_sent, report.robots.iter().map(|r| r.bytes_sent).sum::<u64>());
     assert_eq!(report.server_accepted, report.messages);
+}
+
+/// The synthetic robots' noise as the refinement's factors (their controls' 0.01 noise at
+/// 0.1 s steps is about 0.003 m and 0.003 rad per √s; generous, as the batch reference's).
+const SYNTHETIC_NOISE: FactorNoise = FactorNoise {
+    odometry_std_per_sqrt_s: [0.01, 0.01, 0.01],
+    range_std: (RANGE_STD_M, 0.0),
+    bearing_std_rad: BEARING_STD_RAD,
+};
+
+#[test]
+fn em_refinement_undoes_a_wrong_merge_and_keeps_a_right_map_right() {
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let landmarks = field(&mut rng);
+    let starts = [Pose2::new(4.0, 2.0, 0.3), Pose2::new(11.0, 6.0, 2.8), Pose2::new(7.5, 1.0, -1.2)];
+    let robots: Vec<FleetRobot> =
+        starts.iter().enumerate().map(|(k, &start)| robot(&mut rng, k, start, &landmarks)).collect();
+    let online = run_fleet(&robots, &landmarks, &settings()).unwrap();
+    assert!(online.all_aligned && online.wrong_members == 0);
+
+    // A right map stays right: same landmarks, no worse.
+    let report =
+        refine_fleet("synthetic", &robots, &landmarks, &online, &SYNTHETIC_NOISE, &EmConfig::default(), None)
+            .unwrap();
+    assert!(report.cost_final < report.cost_initial);
+    assert_eq!(
+        (report.refined.landmarks, report.refined.duplicated, report.refined.wrong_members),
+        (15, 0, 0)
+    );
+    let (before, after) = (report.online.landmark_rmse_m.unwrap(), report.refined.landmark_rmse_m.unwrap());
+    assert!(after <= before * 1.05, "refined RMSE {after} m vs online {before} m");
+    assert!(
+        report.robots.iter().all(|r| r.refined && r.ate_refined_m.unwrap() < 0.1),
+        "{:#?}",
+        report.robots
+    );
+
+    // Wrong merges: two of r2's landmarks in each other's cluster, as a wrong alignment would
+    // leave them. EM must move both back.
+    let mut corrupted = online.clone();
+    let merged = &mut corrupted.outcome.merged;
+    let with_r2: Vec<usize> =
+        (0..merged.len()).filter(|&l| merged[l].0.iter().any(|(r, _)| r == "r2")).collect();
+    let (a, b) = (with_r2[0], with_r2[1]);
+    let slot = |members: &[(String, u32)]| members.iter().position(|(r, _)| r == "r2").unwrap();
+    let (sa, sb) = (slot(&merged[a].0), slot(&merged[b].0));
+    let member_a = merged[a].0[sa].clone();
+    merged[a].0[sa] = std::mem::replace(&mut merged[b].0[sb], member_a);
+    let report = refine_fleet(
+        "synthetic",
+        &robots,
+        &landmarks,
+        &corrupted,
+        &SYNTHETIC_NOISE,
+        &EmConfig::default(),
+        None,
+    )
+    .unwrap();
+    assert!(report.online.wrong_members >= 2, "the corruption is two wrong members: {:?}", report.online);
+    assert!(report.reassigned >= 2);
+    assert_eq!((report.refined.duplicated, report.refined.wrong_members), (0, 0), "{:?}", report.refined);
+    assert!(report.refined.landmark_rmse_m.unwrap() <= before * 1.05);
 }

@@ -13,10 +13,13 @@
 //! - [`alignment`]: inter-robot map alignment — landmark correspondence search without ids,
 //!   pairwise consistency maximization over relative-pose candidates, SE(2) fusion.
 //! - [`posegraph`]: SE(2) pose-graph optimization (sparse GN / LM) and g2o import/export.
+//! - [`em`]: offline EM refinement of a multi-robot landmark map (E: localize each robot in
+//!   the map, with re-association; M: the map from the smoothed poses).
 
 pub mod alignment;
 pub mod association;
 pub mod ekf;
+pub mod em;
 pub mod error;
 pub mod estimator;
 pub mod fastslam;

@@ -1,0 +1,210 @@
+//! The data-association E-step of [`super::refine`]: which landmark each track is, given the
+//! smoothed poses.
+//!
+//! A track (one robot's landmark) is summarized as the point its observations alone place,
+//! `μ_t`, with covariance
+//!
+//! ```text
+//! Σ_t = (Σ_i H_mᵀ Ω_i H_m)⁻¹  +  (1/n) Σ_i G_x Σ_{s_i} G_xᵀ
+//! ```
+//!
+//! the measurement noise averaged down plus the observing poses' marginal uncertainty `Σ_s`
+//! (from the E-step) carried through the inverse sensor model's Jacobian `G_x = ∂g/∂x`, *not*
+//! averaged down: a robot's pose errors along one pass are strongly correlated, so many
+//! sightings from one stretch do not cancel them. A landmark as the other robots see it is the
+//! information-weighted fusion of their tracks' summaries, `(μ_L, Σ_L)`, and a track is that
+//! landmark if `d² = (μ_t − μ_L)ᵀ (Σ_t + Σ_L)⁻¹ (μ_t − μ_L)` passes the χ² gate with two
+//! degrees of freedom.
+//!
+//! Decisions, per robot and for its tracks in order of their best `d²`:
+//! - the nearest landmark within the gate, if every rival within the gate is at least
+//!   [`AssociationConfig::ambiguity_margin`] further (MR.CLAM's landmarks stand in tight
+//!   groups, and a swap within a group is the error this step exists to undo, so a close
+//!   rival means "do not decide"); a runner-up consistent with the nearest one (within the
+//!   gate of it) is no rival but the same landmark held twice, which joining resolves;
+//! - else the track's current landmark if it is within the gate;
+//! - else a landmark of its own (its current one, if no other robot's track is in it).
+//!
+//! Each landmark takes at most one track of each robot (a robot's tracks are distinct
+//! landmarks). Robots are visited in index order and every move is visible to the robots after
+//! it, so the halves of a duplicated landmark join instead of swapping places.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use nalgebra::{Matrix2, Matrix3, Vector2};
+
+use super::{EmConfig, EmProblem, MODEL, TrackKey, fit_point};
+use crate::association::chi2_quantile;
+use crate::estimator::RangeBearing;
+use crate::geometry::Pose2;
+
+/// Settings of the correspondence step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AssociationConfig {
+    /// χ² gate on `d²` (two degrees of freedom).
+    pub gate_chi2: f64,
+    /// How much nearer than the runner-up the chosen landmark must be [χ² units].
+    pub ambiguity_margin: f64,
+}
+
+impl Default for AssociationConfig {
+    fn default() -> Self {
+        // 99.9 % of correct pairings pass; a margin of 4 is a likelihood ratio of e² ≈ 7.4.
+        Self { gate_chi2: chi2_quantile(0.999, 2.0), ambiguity_margin: 4.0 }
+    }
+}
+
+/// A track's position and covariance from its own observations.
+#[derive(Debug, Clone, Copy)]
+struct Summary {
+    mean: Vector2<f64>,
+    covariance: Matrix2<f64>,
+}
+
+fn summarize(
+    problem: &EmProblem,
+    key: TrackKey,
+    observations: &[usize],
+    pose_covariances: &[Matrix3<f64>],
+    config: &EmConfig,
+) -> Option<Summary> {
+    let robot = &problem.robots[key.robot];
+    let data: Vec<(Pose2, RangeBearing, Matrix2<f64>)> = observations
+        .iter()
+        .map(|&i| {
+            let o = &robot.observations[i];
+            (robot.poses[o.pose], o.z, o.information)
+        })
+        .collect();
+    let start = problem.landmarks[problem.assignment[&key]];
+    let (mean, information) = fit_point(start, &data, config.huber_k, config.landmark_iterations);
+    let noise = information.try_inverse()?;
+    let mut from_poses = Matrix2::zeros();
+    for &i in observations {
+        let o = &robot.observations[i];
+        let (g_x, _) = MODEL.inverse_jacobians(&robot.poses[o.pose], &o.z);
+        from_poses += g_x * pose_covariances[o.pose] * g_x.transpose();
+    }
+    from_poses /= observations.len() as f64;
+    let covariance = noise + from_poses;
+    covariance.iter().all(|v| v.is_finite()).then_some(Summary { mean, covariance })
+}
+
+/// Re-estimates `problem.assignment` (see the module docs); returns how many tracks moved.
+/// `pose_covariances[r]` is robot r's E-step marginals, `None` for a robot whose trajectory
+/// is not fixed (its tracks stay where they are).
+pub(crate) fn reassociate(
+    problem: &mut EmProblem,
+    pose_covariances: &[Option<Vec<Matrix3<f64>>>],
+    association: &AssociationConfig,
+    config: &EmConfig,
+) -> usize {
+    let mut observations: BTreeMap<TrackKey, Vec<usize>> = BTreeMap::new();
+    for (r, robot) in problem.robots.iter().enumerate() {
+        for (i, o) in robot.observations.iter().enumerate() {
+            observations.entry(TrackKey { robot: r, track: o.track }).or_default().push(i);
+        }
+    }
+    let summaries: BTreeMap<TrackKey, Summary> = observations
+        .iter()
+        .filter_map(|(&key, obs)| {
+            let covariances = pose_covariances[key.robot].as_ref()?;
+            Some((key, summarize(problem, key, obs, covariances, config)?))
+        })
+        .collect();
+
+    let mut moved = 0;
+    for (r, covariances) in pose_covariances.iter().enumerate() {
+        if covariances.is_none() {
+            continue;
+        }
+        // Every landmark as the other robots' tracks place it: fused information and vector.
+        let mut others: BTreeMap<usize, (Matrix2<f64>, Vector2<f64>)> = BTreeMap::new();
+        for (key, &l) in &problem.assignment {
+            if key.robot == r {
+                continue;
+            }
+            let Some(s) = summaries.get(key) else { continue };
+            let Some(info) = s.covariance.try_inverse() else { continue };
+            let entry = others.entry(l).or_insert((Matrix2::zeros(), Vector2::zeros()));
+            entry.0 += info;
+            entry.1 += info * s.mean;
+        }
+        let fused: BTreeMap<usize, (Vector2<f64>, Matrix2<f64>)> = others
+            .into_iter()
+            .filter_map(|(l, (info, vector))| {
+                let covariance = info.try_inverse()?;
+                Some((l, (covariance * vector, covariance)))
+            })
+            .collect();
+
+        // Candidates of each of r's tracks, nearest first.
+        let mut decisions: Vec<(TrackKey, Vec<(f64, usize)>)> = observations
+            .keys()
+            .filter(|k| k.robot == r)
+            .map(|&key| {
+                let mut candidates: Vec<(f64, usize)> = match summaries.get(&key) {
+                    None => Vec::new(),
+                    Some(s) => fused
+                        .iter()
+                        .filter_map(|(&l, (mean, covariance))| {
+                            let d = s.mean - mean;
+                            let inv = (s.covariance + covariance).try_inverse()?;
+                            let d2 = (d.transpose() * inv * d)[0];
+                            (d2 <= association.gate_chi2).then_some((d2, l))
+                        })
+                        .collect(),
+                };
+                candidates.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                (key, candidates)
+            })
+            .collect();
+        decisions.sort_by(|a, b| {
+            let best = |c: &[(f64, usize)]| c.first().map_or(f64::INFINITY, |x| x.0);
+            best(&a.1).total_cmp(&best(&b.1)).then(a.0.cmp(&b.0))
+        });
+
+        let mut taken: BTreeSet<usize> = BTreeSet::new();
+        for (key, candidates) in decisions {
+            let current = problem.assignment[&key];
+            let target = if !summaries.contains_key(&key) {
+                // Nothing to decide with: it stays (and may share with one of r's tracks).
+                current
+            } else {
+                let open: Vec<&(f64, usize)> = candidates.iter().filter(|c| !taken.contains(&c.1)).collect();
+                // A runner-up is a rival only if it is not the same landmark held twice (a
+                // duplicate is consistent with the best, and joining one is then right).
+                let rival = |best: usize, other: usize| {
+                    let ((ma, ca), (mb, cb)) = (&fused[&best], &fused[&other]);
+                    let d = ma - mb;
+                    (ca + cb)
+                        .try_inverse()
+                        .is_none_or(|inv| (d.transpose() * inv * d)[0] > association.gate_chi2)
+                };
+                let clear_best = open.first().filter(|best| {
+                    candidates
+                        .iter()
+                        .filter(|c| c.1 != best.1 && rival(best.1, c.1))
+                        .all(|second| second.0 - best.0 >= association.ambiguity_margin)
+                });
+                if let Some(best) = clear_best {
+                    best.1
+                } else if open.iter().any(|c| c.1 == current)
+                    || (!fused.contains_key(&current) && !taken.contains(&current))
+                {
+                    // Its own landmark still fits, or is its alone.
+                    current
+                } else {
+                    problem.landmarks.push(summaries[&key].mean);
+                    problem.landmarks.len() - 1
+                }
+            };
+            if target != current {
+                moved += 1;
+                problem.assignment.insert(key, target);
+            }
+            taken.insert(target);
+        }
+    }
+    moved
+}

@@ -1,0 +1,531 @@
+//! Offline EM refinement of a multi-robot landmark map, the scheme of Thrun, Burgard and Fox,
+//! "Probabilistic Algorithms for Mobile Robot Mapping" (IJCAI-01 tutorial, after Dempster et
+//! al. 1977; `../shared/seeds/001_…`, "Unknown Data Association: EM"):
+//!
+//! ```text
+//! E-step (localization):        p(s_τ | m, z, u) for every pose, the map held fixed
+//! M-step (mapping, known poses): m = argmax_m Σ_τ E[log p(z_τ | s_τ, m)]
+//! ```
+//!
+//! alternated until the map stops changing. Here the pose posterior is Gaussian: each robot's
+//! E-step is a Levenberg–Marquardt solve of its trajectory against the fixed landmarks
+//! (odometry between consecutive poses, one range-bearing factor per observation), whose
+//! normal equations are block-tridiagonal and solved, with every pose's marginal covariance,
+//! in O(N) by [`chain`]. The M-step re-estimates each landmark from all robots' observations
+//! of it at the E-step's mean poses (the linearized expectation: the pose covariance does not
+//! move the maximum of a measurement model linear in the landmark). Each step lowers the same
+//! cost, `Σ odometry χ² + Σ ρ(measurement χ²)` (ρ: Huber on the whitened residual), so without
+//! re-association the objective never rises (a test checks it).
+//!
+//! # Correspondence
+//! The map's landmarks are clusters of *tracks*: a track is one robot's landmark (its own id;
+//! every observation of it is the same physical landmark), and which tracks of different
+//! robots are one landmark is what the online alignment guessed. The EM's data-association
+//! E-step ([`assoc`]) revisits that guess with the smoothed poses: each track, summarized as a
+//! position and a covariance that includes its poses' marginal uncertainty, is compared by
+//! Mahalanobis distance with every landmark as the *other* robots' tracks place it; it moves
+//! to the nearest one that passes a χ² gate unambiguously, stays if its own still passes, and
+//! otherwise becomes a landmark of its own. One robot's tracks are distinct landmarks (each
+//! joins a different one). Robots are visited in turn and each move is seen by the next robot,
+//! so two halves of a duplicated landmark join rather than trade places.
+//!
+//! The gauge (a rigid motion of everything) is fixed by the initial map: each E-step holds the
+//! landmarks, each M-step the poses, so neither drifts.
+
+pub mod assoc;
+pub mod chain;
+
+use std::collections::BTreeMap;
+
+use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
+
+use crate::error::SlamError;
+use crate::estimator::RangeBearing;
+use crate::geometry::{Pose2, wrap_angle};
+use crate::measurement::RangeBearingModel;
+use crate::posegraph::linearize_between;
+pub use assoc::AssociationConfig;
+use chain::BlockTridiagonal;
+
+/// A relative-pose measurement between consecutive poses of one robot.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OdometryFactor {
+    /// Pose k+1 in the frame of pose k, as measured.
+    pub from_from_to: Pose2,
+    /// Its information `(x, y, θ)`, in the frame of pose k+1's error (see
+    /// [`crate::posegraph::between_error`]).
+    pub information: Matrix3<f64>,
+}
+
+/// One range-bearing observation of one of the robot's tracks.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackObservation {
+    /// Index of the observing pose in [`EmRobot::poses`].
+    pub pose: usize,
+    /// The robot's own landmark id.
+    pub track: u32,
+    /// The measurement.
+    pub z: RangeBearing,
+    /// Its information `(range, bearing)`.
+    pub information: Matrix2<f64>,
+}
+
+/// One robot's data: a trajectory in the world frame and what it measured along it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EmRobot {
+    /// `world_from_robot` at each pose time: the initial guess, replaced by the estimate.
+    pub poses: Vec<Pose2>,
+    /// `odometry[k]` links `poses[k]` to `poses[k + 1]`.
+    pub odometry: Vec<OdometryFactor>,
+    /// Its landmark observations.
+    pub observations: Vec<TrackObservation>,
+}
+
+/// A track: robot index in [`EmProblem::robots`] and the robot's landmark id.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct TrackKey {
+    /// Robot index.
+    pub robot: usize,
+    /// Its own landmark id.
+    pub track: u32,
+}
+
+/// The whole problem: robots, the merged landmarks, and which landmark each track is.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EmProblem {
+    /// Every robot's data.
+    pub robots: Vec<EmRobot>,
+    /// Landmark positions in the world frame.
+    pub landmarks: Vec<Vector2<f64>>,
+    /// Which landmark each observed track is (an index into `landmarks`).
+    pub assignment: BTreeMap<TrackKey, usize>,
+}
+
+/// Settings of [`refine`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EmConfig {
+    /// Most EM iterations (E-step + M-step).
+    pub max_iterations: usize,
+    /// Most Levenberg–Marquardt iterations of one robot's E-step.
+    pub pose_iterations: usize,
+    /// Most Gauss–Newton iterations of one landmark's M-step.
+    pub landmark_iterations: usize,
+    /// Stop when an iteration lowers the objective by less than this fraction (and moved no
+    /// track).
+    pub relative_tolerance: f64,
+    /// Huber threshold on the whitened measurement residual; `None`: plain least squares.
+    pub huber_k: Option<f64>,
+    /// Re-estimate correspondences every iteration; `None`: keep the given assignment.
+    pub association: Option<AssociationConfig>,
+}
+
+impl Default for EmConfig {
+    fn default() -> Self {
+        Self {
+            max_iterations: 100,
+            pose_iterations: 20,
+            landmark_iterations: 10,
+            relative_tolerance: 1e-7,
+            // The batch reference's robust loss (tools/gtsam_mrclam.py).
+            huber_k: Some(1.345),
+            association: Some(AssociationConfig::default()),
+        }
+    }
+}
+
+/// The cost terms at one estimate.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Cost {
+    /// `Σ eᵀ Ω e` over odometry factors.
+    pub odometry: f64,
+    /// `Σ ρ(eᵀ Ω e)` over observations.
+    pub measurement: f64,
+}
+
+impl Cost {
+    /// The objective EM lowers.
+    pub fn total(&self) -> f64 {
+        self.odometry + self.measurement
+    }
+}
+
+/// One EM iteration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EmIteration {
+    /// The cost after it.
+    pub cost: Cost,
+    /// Tracks the correspondence step moved to another landmark.
+    pub reassigned: usize,
+    /// Landmarks after it.
+    pub landmarks: usize,
+}
+
+/// What [`refine`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EmReport {
+    /// The cost of the given estimate.
+    pub initial: Cost,
+    /// Every iteration, in order.
+    pub iterations: Vec<EmIteration>,
+    /// Whether it stopped on the tolerance (not on `max_iterations`).
+    pub converged: bool,
+    /// Robots whose trajectory no observation fixes (left as given).
+    pub unconstrained_robots: Vec<usize>,
+}
+
+/// Huber's ρ on a squared whitened residual `s²`, in χ² units (`s²` inside `k`), and the
+/// IRLS weight `ρ'(s²)`.
+fn robust(squared: f64, huber_k: Option<f64>) -> (f64, f64) {
+    match huber_k {
+        Some(k) if squared > k * k => {
+            let s = squared.sqrt();
+            (2.0 * k * s - k * k, k / s)
+        }
+        _ => (squared, 1.0),
+    }
+}
+
+/// The model evaluations shared by the steps (its noise is unused: every observation has its
+/// own information).
+const MODEL: RangeBearingModel = RangeBearingModel { range_std_m: 1.0, bearing_std_rad: 1.0 };
+
+/// `h(x, m) − z` with the bearing wrapped.
+fn measurement_error(pose: &Pose2, landmark: &Vector2<f64>, z: &RangeBearing) -> Vector2<f64> {
+    -MODEL.innovation(z, &MODEL.predict(pose, landmark))
+}
+
+/// The cost of the problem as it stands.
+pub fn cost(problem: &EmProblem, huber_k: Option<f64>) -> Cost {
+    let mut total = Cost::default();
+    for (r, robot) in problem.robots.iter().enumerate() {
+        total.odometry += odometry_cost(robot);
+        total.measurement += measurement_cost(problem, r, huber_k);
+    }
+    total
+}
+
+/// `Σ ρ(eᵀ Ω e)` over robot `r`'s observations.
+fn measurement_cost(problem: &EmProblem, r: usize, huber_k: Option<f64>) -> f64 {
+    let robot = &problem.robots[r];
+    robot
+        .observations
+        .iter()
+        .map(|o| {
+            let landmark = &problem.landmarks[problem.assignment[&TrackKey { robot: r, track: o.track }]];
+            let e = measurement_error(&robot.poses[o.pose], landmark, &o.z);
+            robust((e.transpose() * o.information * e)[0], huber_k).0
+        })
+        .sum()
+}
+
+fn odometry_cost(robot: &EmRobot) -> f64 {
+    robot
+        .odometry
+        .iter()
+        .enumerate()
+        .map(|(k, f)| {
+            let e = linearize_between(&robot.poses[k], &robot.poses[k + 1], &f.from_from_to).error;
+            (e.transpose() * f.information * e)[0]
+        })
+        .sum()
+}
+
+/// Checks shapes and values; an error names the robot and the item.
+pub fn validate(problem: &EmProblem) -> Result<(), SlamError> {
+    let invalid = |reason: String| SlamError::InvalidParameter { name: "em problem", reason };
+    for (r, robot) in problem.robots.iter().enumerate() {
+        if robot.poses.is_empty() {
+            return Err(invalid(format!("robot {r} has no poses")));
+        }
+        if robot.odometry.len() + 1 != robot.poses.len() {
+            return Err(invalid(format!(
+                "robot {r}: {} odometry factors for {} poses (need one fewer)",
+                robot.odometry.len(),
+                robot.poses.len()
+            )));
+        }
+        if let Some(k) = robot.poses.iter().position(|p| !p.is_finite()) {
+            return Err(invalid(format!("robot {r}: pose {k} is not finite")));
+        }
+        for (k, f) in robot.odometry.iter().enumerate() {
+            if !f.from_from_to.is_finite() || f.information.iter().any(|v| !v.is_finite()) {
+                return Err(invalid(format!("robot {r}: odometry factor {k} is not finite")));
+            }
+        }
+        for (i, o) in robot.observations.iter().enumerate() {
+            if o.pose >= robot.poses.len() {
+                return Err(invalid(format!(
+                    "robot {r}: observation {i} names pose {} of {}",
+                    o.pose,
+                    robot.poses.len()
+                )));
+            }
+            if !(o.z.range_m.is_finite() && o.z.bearing_rad.is_finite() && o.z.range_m > 0.0)
+                || o.information.iter().any(|v| !v.is_finite())
+            {
+                return Err(invalid(format!(
+                    "robot {r}: observation {i} is not a finite positive range-bearing"
+                )));
+            }
+            match problem.assignment.get(&TrackKey { robot: r, track: o.track }) {
+                Some(&l) if l < problem.landmarks.len() => {}
+                Some(&l) => {
+                    return Err(invalid(format!(
+                        "robot {r}: track {} is assigned to landmark {l} of {}",
+                        o.track,
+                        problem.landmarks.len()
+                    )));
+                }
+                None => {
+                    return Err(invalid(format!(
+                        "robot {r}: track {} (observation {i}) has no landmark",
+                        o.track
+                    )));
+                }
+            }
+        }
+    }
+    if let Some(l) = problem.landmarks.iter().position(|m| !m.iter().all(|v| v.is_finite())) {
+        return Err(invalid(format!("landmark {l} is not finite")));
+    }
+    Ok(())
+}
+
+/// Runs EM on `problem` in place (see the module docs): its poses, landmarks and assignment
+/// become the estimate. Landmarks no track is assigned to are dropped at the end and the
+/// assignment renumbered.
+pub fn refine(problem: &mut EmProblem, config: &EmConfig) -> Result<EmReport, SlamError> {
+    validate(problem)?;
+    let initial = cost(problem, config.huber_k);
+    let mut report =
+        EmReport { initial, iterations: Vec::new(), converged: false, unconstrained_robots: Vec::new() };
+    let mut previous = initial.total();
+    for _ in 0..config.max_iterations {
+        let mut marginals = Vec::with_capacity(problem.robots.len());
+        report.unconstrained_robots.clear();
+        for r in 0..problem.robots.len() {
+            let m = localize(problem, r, config);
+            if m.is_none() {
+                report.unconstrained_robots.push(r);
+            }
+            marginals.push(m);
+        }
+        let reassigned = match &config.association {
+            Some(association) => assoc::reassociate(problem, &marginals, association, config),
+            None => 0,
+        };
+        map_landmarks(problem, config);
+        let cost = cost(problem, config.huber_k);
+        report.iterations.push(EmIteration { cost, reassigned, landmarks: used_landmarks(problem) });
+        let decrease = previous - cost.total();
+        previous = cost.total();
+        if reassigned == 0
+            && decrease.abs() <= config.relative_tolerance * cost.total().max(f64::MIN_POSITIVE)
+        {
+            report.converged = true;
+            break;
+        }
+    }
+    compact(problem);
+    Ok(report)
+}
+
+fn used_landmarks(problem: &EmProblem) -> usize {
+    let mut used: Vec<usize> = problem.assignment.values().copied().collect();
+    used.sort_unstable();
+    used.dedup();
+    used.len()
+}
+
+/// Drops landmarks without tracks and renumbers the assignment in the old order.
+fn compact(problem: &mut EmProblem) {
+    let mut used = vec![false; problem.landmarks.len()];
+    for &l in problem.assignment.values() {
+        used[l] = true;
+    }
+    let mut new_index = vec![usize::MAX; problem.landmarks.len()];
+    let mut kept = Vec::new();
+    for (l, m) in problem.landmarks.iter().enumerate() {
+        if used[l] {
+            new_index[l] = kept.len();
+            kept.push(*m);
+        }
+    }
+    problem.landmarks = kept;
+    for l in problem.assignment.values_mut() {
+        *l = new_index[*l];
+    }
+}
+
+/// The normal equations of robot `r`'s trajectory with the landmarks fixed, and its cost.
+fn linearize_robot(
+    problem: &EmProblem,
+    r: usize,
+    huber_k: Option<f64>,
+) -> (BlockTridiagonal, Vec<Vector3<f64>>) {
+    let robot = &problem.robots[r];
+    let n = robot.poses.len();
+    let mut h = BlockTridiagonal::zeros(n);
+    // −∇(½ cost): the right-hand side of H δ = g.
+    let mut g = vec![Vector3::zeros(); n];
+    for (k, f) in robot.odometry.iter().enumerate() {
+        let lin = linearize_between(&robot.poses[k], &robot.poses[k + 1], &f.from_from_to);
+        let (a, b) = (lin.d_error_d_i, lin.d_error_d_j);
+        let omega = f.information;
+        h.diagonal[k] += a.transpose() * omega * a;
+        h.diagonal[k + 1] += b.transpose() * omega * b;
+        h.upper[k] += a.transpose() * omega * b;
+        g[k] -= a.transpose() * omega * lin.error;
+        g[k + 1] -= b.transpose() * omega * lin.error;
+    }
+    for o in &robot.observations {
+        let landmark = &problem.landmarks[problem.assignment[&TrackKey { robot: r, track: o.track }]];
+        let pose = &robot.poses[o.pose];
+        let Some((h_x, _)) = MODEL.jacobians(pose, landmark) else { continue };
+        let e = measurement_error(pose, landmark, &o.z);
+        let (_, w) = robust((e.transpose() * o.information * e)[0], huber_k);
+        let omega = o.information * w;
+        h.diagonal[o.pose] += h_x.transpose() * omega * h_x;
+        g[o.pose] -= h_x.transpose() * omega * e;
+    }
+    (h, g)
+}
+
+fn robot_cost(problem: &EmProblem, r: usize, huber_k: Option<f64>) -> f64 {
+    odometry_cost(&problem.robots[r]) + measurement_cost(problem, r, huber_k)
+}
+
+/// The E-step for robot `r`: Levenberg–Marquardt on its poses against the fixed landmarks
+/// (steps that raise its cost are refused, so it never does). Returns every pose's marginal
+/// covariance at the result, or `None` (and the poses untouched) when the observations do not
+/// fix the trajectory.
+fn localize(problem: &mut EmProblem, r: usize, config: &EmConfig) -> Option<Vec<Matrix3<f64>>> {
+    // A trajectory the observations do not fix has a direction of zero information: damping
+    // would let it wander there, so it is left as given.
+    linearize_robot(problem, r, config.huber_k).0.factor()?;
+    let mut lambda = 1e-4;
+    let mut current = robot_cost(problem, r, config.huber_k);
+    for _ in 0..config.pose_iterations {
+        let (h, g) = linearize_robot(problem, r, config.huber_k);
+        let mut accepted = false;
+        // Marquardt's damping, scaled by the diagonal so units do not matter.
+        for _ in 0..10 {
+            let mut damped = h.clone();
+            for d in &mut damped.diagonal {
+                for i in 0..3 {
+                    d[(i, i)] += lambda * d[(i, i)].max(1e-9);
+                }
+            }
+            let Some(factored) = damped.factor() else {
+                lambda *= 10.0;
+                continue;
+            };
+            let step = factored.solve(&g);
+            let before = problem.robots[r].poses.clone();
+            for (pose, d) in problem.robots[r].poses.iter_mut().zip(&step) {
+                *pose = Pose2::new(pose.x + d[0], pose.y + d[1], wrap_angle(pose.theta + d[2]));
+            }
+            let trial = robot_cost(problem, r, config.huber_k);
+            if trial <= current {
+                let decrease = current - trial;
+                current = trial;
+                lambda = (lambda / 3.0).max(1e-12);
+                accepted = decrease > config.relative_tolerance * current.max(f64::MIN_POSITIVE);
+                break;
+            }
+            problem.robots[r].poses = before;
+            lambda *= 4.0;
+        }
+        if !accepted {
+            break;
+        }
+    }
+    let (h, _) = linearize_robot(problem, r, config.huber_k);
+    h.factor().map(|f| f.marginal_covariances())
+}
+
+/// Observations of every landmark: `(robot, observation index)` lists by landmark index.
+fn observations_by_landmark(problem: &EmProblem) -> Vec<Vec<(usize, usize)>> {
+    let mut by_landmark = vec![Vec::new(); problem.landmarks.len()];
+    for (r, robot) in problem.robots.iter().enumerate() {
+        for (i, o) in robot.observations.iter().enumerate() {
+            by_landmark[problem.assignment[&TrackKey { robot: r, track: o.track }]].push((r, i));
+        }
+    }
+    by_landmark
+}
+
+/// The M-step: every landmark by Gauss–Newton on its observations at the current poses
+/// (IRLS for the Huber loss; a step that raises its cost is halved until it does not).
+fn map_landmarks(problem: &mut EmProblem, config: &EmConfig) {
+    let by_landmark = observations_by_landmark(problem);
+    for (l, observed) in by_landmark.iter().enumerate() {
+        if observed.is_empty() {
+            continue;
+        }
+        let data: Vec<(Pose2, RangeBearing, Matrix2<f64>)> = observed
+            .iter()
+            .map(|&(r, i)| {
+                let o = &problem.robots[r].observations[i];
+                (problem.robots[r].poses[o.pose], o.z, o.information)
+            })
+            .collect();
+        problem.landmarks[l] =
+            fit_point(problem.landmarks[l], &data, config.huber_k, config.landmark_iterations).0;
+    }
+}
+
+/// Gauss–Newton (IRLS) for one point seen from known poses, from `start`; returns the point
+/// and its information `Σ w H_mᵀ Ω H_m` at the result.
+pub(crate) fn fit_point(
+    start: Vector2<f64>,
+    data: &[(Pose2, RangeBearing, Matrix2<f64>)],
+    huber_k: Option<f64>,
+    iterations: usize,
+) -> (Vector2<f64>, Matrix2<f64>) {
+    let point_cost = |m: &Vector2<f64>| -> f64 {
+        data.iter()
+            .map(|(pose, z, omega)| {
+                let e = measurement_error(pose, m, z);
+                robust((e.transpose() * omega * e)[0], huber_k).0
+            })
+            .sum()
+    };
+    let normal = |m: &Vector2<f64>| -> (Matrix2<f64>, Vector2<f64>) {
+        let (mut h, mut g) = (Matrix2::zeros(), Vector2::zeros());
+        for (pose, z, omega) in data {
+            let Some((_, h_m)) = MODEL.jacobians(pose, m) else { continue };
+            let e = measurement_error(pose, m, z);
+            let (_, w) = robust((e.transpose() * omega * e)[0], huber_k);
+            h += h_m.transpose() * omega * h_m * w;
+            g -= h_m.transpose() * omega * e * w;
+        }
+        (h, g)
+    };
+    let mut m = start;
+    let mut current = point_cost(&m);
+    for _ in 0..iterations {
+        let (h, g) = normal(&m);
+        let Some(step) = h.cholesky().map(|c| c.solve(&g)) else { break };
+        let mut scale = 1.0;
+        let mut moved = false;
+        while scale > 1e-3 {
+            let trial = m + step * scale;
+            let trial_cost = point_cost(&trial);
+            if trial_cost <= current {
+                moved = current - trial_cost > 1e-12 * current.max(f64::MIN_POSITIVE);
+                m = trial;
+                current = trial_cost;
+                break;
+            }
+            scale *= 0.5;
+        }
+        if !moved || step.norm() * scale < 1e-9 {
+            break;
+        }
+    }
+    (m, normal(&m).0)
+}
+
+#[cfg(test)]
+mod tests;

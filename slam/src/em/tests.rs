@@ -1,0 +1,306 @@
+//! EM against the joint least-squares optimum it should reach, and the correspondence step on
+//! the mistakes an online alignment makes (swapped and duplicated landmarks).
+
+use super::*;
+use nalgebra::{DMatrix, DVector};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use std::ops::AddAssign;
+
+const ODOMETRY_STD: [f64; 3] = [0.02, 0.01, 0.01];
+const RANGE_STD_M: f64 = 0.05;
+const BEARING_STD_RAD: f64 = 0.01;
+
+struct Scene {
+    problem: EmProblem,
+    true_poses: Vec<Vec<Pose2>>,
+    true_landmarks: Vec<Vector2<f64>>,
+}
+
+/// Robots driving circles among `landmarks`, each seeing those within 6 m from every pose;
+/// robot r's track id for landmark j is `j` (ids are per robot anyway). Poses start from dead
+/// reckoning from the true start, landmarks from the truth plus 0.1 m noise, every track in
+/// the landmark it truly is.
+fn scene(seed: u64, landmarks: &[[f64; 2]], circles: &[([f64; 2], f64)], poses: usize) -> Scene {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let unit = Normal::new(0.0, 1.0).unwrap();
+    let true_landmarks: Vec<Vector2<f64>> = landmarks.iter().map(|p| Vector2::new(p[0], p[1])).collect();
+    let mut robots = Vec::new();
+    let mut true_poses = Vec::new();
+    let mut assignment = BTreeMap::new();
+    for (r, &(center, radius)) in circles.iter().enumerate() {
+        let step = 2.0 * std::f64::consts::PI / poses as f64 * 1.1;
+        let truth: Vec<Pose2> = (0..poses)
+            .map(|k| {
+                let a = k as f64 * step;
+                Pose2::new(
+                    center[0] + radius * a.cos(),
+                    center[1] + radius * a.sin(),
+                    wrap_angle(a + std::f64::consts::FRAC_PI_2),
+                )
+            })
+            .collect();
+        let information = Matrix3::from_diagonal(&Vector3::from_fn(|i, _| ODOMETRY_STD[i].powi(-2)));
+        let odometry: Vec<OdometryFactor> = truth
+            .windows(2)
+            .map(|w| {
+                let exact = w[0].between(&w[1]);
+                let noisy = Pose2::new(
+                    exact.x + ODOMETRY_STD[0] * unit.sample(&mut rng),
+                    exact.y + ODOMETRY_STD[1] * unit.sample(&mut rng),
+                    wrap_angle(exact.theta + ODOMETRY_STD[2] * unit.sample(&mut rng)),
+                );
+                OdometryFactor { from_from_to: noisy, information }
+            })
+            .collect();
+        let mut dead_reckoning = vec![truth[0]];
+        for f in &odometry {
+            let last = *dead_reckoning.last().unwrap();
+            dead_reckoning.push(last.compose(&f.from_from_to));
+        }
+        let z_information = Matrix2::new(RANGE_STD_M.powi(-2), 0.0, 0.0, BEARING_STD_RAD.powi(-2));
+        let mut observations = Vec::new();
+        for (k, pose) in truth.iter().enumerate() {
+            for (j, m) in true_landmarks.iter().enumerate() {
+                if (m - pose.translation()).norm() > 6.0 {
+                    continue;
+                }
+                let exact = MODEL.predict(pose, m);
+                let z = RangeBearing {
+                    range_m: exact.range_m + RANGE_STD_M * unit.sample(&mut rng),
+                    bearing_rad: wrap_angle(exact.bearing_rad + BEARING_STD_RAD * unit.sample(&mut rng)),
+                };
+                observations.push(TrackObservation {
+                    pose: k,
+                    track: j as u32,
+                    z,
+                    information: z_information,
+                });
+                assignment.insert(TrackKey { robot: r, track: j as u32 }, j);
+            }
+        }
+        robots.push(EmRobot { poses: dead_reckoning, odometry, observations });
+        true_poses.push(truth);
+    }
+    let landmarks = true_landmarks
+        .iter()
+        .map(|m| m + Vector2::new(0.1 * unit.sample(&mut rng), 0.1 * unit.sample(&mut rng)))
+        .collect();
+    Scene { problem: EmProblem { robots, landmarks, assignment }, true_poses, true_landmarks }
+}
+
+const SIX: [[f64; 2]; 6] = [[0.0, 0.0], [4.0, 1.0], [2.0, 5.0], [-3.0, 3.0], [6.0, 4.0], [1.0, -3.0]];
+const TWO_CIRCLES: [([f64; 2], f64); 2] = [([0.5, 1.0], 2.5), ([2.5, 2.0], 3.0)];
+
+fn plain(max_iterations: usize) -> EmConfig {
+    EmConfig {
+        max_iterations,
+        huber_k: None,
+        association: None,
+        relative_tolerance: 1e-12,
+        ..EmConfig::default()
+    }
+}
+
+/// The joint least-squares optimum of all poses and landmarks by dense Gauss–Newton, robot 0's
+/// first pose held (the gauge); returns its cost.
+fn joint_optimum_cost(problem: &EmProblem) -> f64 {
+    let mut p = problem.clone();
+    let pose_offsets: Vec<usize> = p
+        .robots
+        .iter()
+        .scan(0, |acc, r| {
+            let o = *acc;
+            *acc += 3 * r.poses.len();
+            Some(o)
+        })
+        .collect();
+    let landmark_offset = 3 * p.robots.iter().map(|r| r.poses.len()).sum::<usize>();
+    let n = landmark_offset + 2 * p.landmarks.len();
+    for _ in 0..50 {
+        let mut h = DMatrix::<f64>::zeros(n, n);
+        let mut g = DVector::<f64>::zeros(n);
+        for (r, robot) in p.robots.iter().enumerate() {
+            for (k, f) in robot.odometry.iter().enumerate() {
+                let lin = linearize_between(&robot.poses[k], &robot.poses[k + 1], &f.from_from_to);
+                let (i, j) = (pose_offsets[r] + 3 * k, pose_offsets[r] + 3 * k + 3);
+                let blocks = [(i, lin.d_error_d_i), (j, lin.d_error_d_j)];
+                for &(a, ja) in &blocks {
+                    let ga = -(ja.transpose() * f.information * lin.error);
+                    for t in 0..3 {
+                        g[a + t] += ga[t];
+                    }
+                    for &(b, jb) in &blocks {
+                        let hab = ja.transpose() * f.information * jb;
+                        h.view_mut((a, b), (3, 3)).add_assign(&hab);
+                    }
+                }
+            }
+            for o in &robot.observations {
+                let l = p.assignment[&TrackKey { robot: r, track: o.track }];
+                let (pose, m) = (&robot.poses[o.pose], &p.landmarks[l]);
+                let (h_x, h_m) = MODEL.jacobians(pose, m).unwrap();
+                let e = measurement_error(pose, m, &o.z);
+                let (a, b) = (pose_offsets[r] + 3 * o.pose, landmark_offset + 2 * l);
+                let (ga, gb) =
+                    (-(h_x.transpose() * o.information * e), -(h_m.transpose() * o.information * e));
+                for t in 0..3 {
+                    g[a + t] += ga[t];
+                }
+                for t in 0..2 {
+                    g[b + t] += gb[t];
+                }
+                h.view_mut((a, a), (3, 3)).add_assign(&(h_x.transpose() * o.information * h_x));
+                h.view_mut((b, b), (2, 2)).add_assign(&(h_m.transpose() * o.information * h_m));
+                let hab = h_x.transpose() * o.information * h_m;
+                h.view_mut((a, b), (3, 2)).add_assign(&hab);
+                h.view_mut((b, a), (2, 3)).add_assign(&hab.transpose());
+            }
+        }
+        // The gauge: robot 0's first pose does not move.
+        for t in 0..3 {
+            h.row_mut(t).fill(0.0);
+            h.column_mut(t).fill(0.0);
+            h[(t, t)] = 1.0;
+            g[t] = 0.0;
+        }
+        let step = h.cholesky().expect("the joint problem is well posed").solve(&g);
+        for (r, robot) in p.robots.iter_mut().enumerate() {
+            for (k, pose) in robot.poses.iter_mut().enumerate() {
+                let o = pose_offsets[r] + 3 * k;
+                *pose =
+                    Pose2::new(pose.x + step[o], pose.y + step[o + 1], wrap_angle(pose.theta + step[o + 2]));
+            }
+        }
+        for (l, m) in p.landmarks.iter_mut().enumerate() {
+            m.x += step[landmark_offset + 2 * l];
+            m.y += step[landmark_offset + 2 * l + 1];
+        }
+        if step.norm() < 1e-12 {
+            break;
+        }
+    }
+    cost(&p, None).total()
+}
+
+#[test]
+fn without_reassociation_each_iteration_lowers_the_objective() {
+    let mut scene = scene(1, &SIX, &TWO_CIRCLES, 40);
+    let report = refine(&mut scene.problem, &plain(30)).unwrap();
+    let mut previous = report.initial.total();
+    assert!(report.iterations.len() >= 2);
+    for it in &report.iterations {
+        assert!(it.cost.total() <= previous * (1.0 + 1e-12), "{} after {previous}", it.cost.total());
+        previous = it.cost.total();
+    }
+    assert!(previous < 0.5 * report.initial.total(), "dead reckoning is far from the optimum");
+}
+
+#[test]
+fn em_reaches_the_joint_least_squares_optimum() {
+    for seed in [2, 3, 4] {
+        let mut scene = scene(seed, &SIX, &TWO_CIRCLES, 40);
+        let optimum = joint_optimum_cost(&scene.problem);
+        let report = refine(&mut scene.problem, &plain(2000)).unwrap();
+        let reached = report.iterations.last().unwrap().cost.total();
+        assert!(reached >= optimum * (1.0 - 1e-9), "below the optimum: {reached} < {optimum}");
+        assert!(
+            (reached - optimum) / optimum < 1e-6,
+            "seed {seed}: EM {reached} vs joint optimum {optimum} after {} iterations",
+            report.iterations.len()
+        );
+        // And the estimate is near the truth: within a few noise levels after the gauge.
+        let truth = &scene.true_poses[0][0];
+        let estimate = &scene.problem.robots[0].poses[0];
+        let truth_from_estimate = truth.compose(&estimate.inverse());
+        for (m, t) in scene.problem.landmarks.iter().zip(&scene.true_landmarks) {
+            assert!((truth_from_estimate.transform_point(m) - t).norm() < 0.15);
+        }
+    }
+}
+
+#[test]
+fn a_robot_without_observations_keeps_its_poses() {
+    let mut scene = scene(5, &SIX, &TWO_CIRCLES, 20);
+    scene.problem.robots[1].observations.clear();
+    scene.problem.assignment.retain(|k, _| k.robot == 0);
+    let before = scene.problem.robots[1].poses.clone();
+    let report = refine(&mut scene.problem, &plain(5)).unwrap();
+    assert_eq!(report.unconstrained_robots, vec![1]);
+    assert_eq!(scene.problem.robots[1].poses, before);
+}
+
+/// Tight pairs 0.35 m apart: the groups an alignment confuses.
+const PAIRS: [[f64; 2]; 6] = [[0.0, 0.0], [0.35, 0.0], [4.0, 1.0], [4.0, 1.35], [1.0, 5.0], [1.35, 5.0]];
+
+fn same_landmark(problem: &EmProblem, a: TrackKey, b: TrackKey) -> bool {
+    problem.assignment[&a] == problem.assignment[&b]
+}
+
+#[test]
+fn a_swap_within_a_tight_pair_is_undone() {
+    let mut scene = scene(6, &PAIRS, &TWO_CIRCLES, 60);
+    let p = &mut scene.problem;
+    // Robot 1's tracks 0 and 1 are in each other's landmark, as a wrong alignment left them.
+    p.assignment.insert(TrackKey { robot: 1, track: 0 }, 1);
+    p.assignment.insert(TrackKey { robot: 1, track: 1 }, 0);
+    let report = refine(p, &EmConfig::default()).unwrap();
+    assert!(report.iterations.iter().map(|i| i.reassigned).sum::<usize>() >= 2);
+    for j in 0..6 {
+        assert!(
+            same_landmark(p, TrackKey { robot: 0, track: j }, TrackKey { robot: 1, track: j }),
+            "landmark {j}"
+        );
+    }
+    assert_eq!(p.landmarks.len(), 6);
+}
+
+#[test]
+fn the_halves_of_a_duplicated_landmark_join() {
+    let mut scene = scene(7, &PAIRS, &TWO_CIRCLES, 60);
+    let p = &mut scene.problem;
+    // Robot 1's track 2 became a landmark of its own (a missed link), 0.3 m off.
+    p.landmarks.push(p.landmarks[2] + Vector2::new(0.3, 0.0));
+    p.assignment.insert(TrackKey { robot: 1, track: 2 }, 6);
+    refine(p, &EmConfig::default()).unwrap();
+    for j in 0..6 {
+        assert!(
+            same_landmark(p, TrackKey { robot: 0, track: j }, TrackKey { robot: 1, track: j }),
+            "landmark {j}"
+        );
+    }
+    assert_eq!(p.landmarks.len(), 6, "the duplicate is gone");
+}
+
+#[test]
+fn a_wrong_merge_of_distinct_landmarks_is_split() {
+    let mut scene = scene(8, &SIX, &TWO_CIRCLES, 40);
+    let p = &mut scene.problem;
+    // Robot 1's landmark 4 was merged into landmark 1, 3.6 m away; landmark 4 holds robot 0's
+    // track only.
+    p.assignment.insert(TrackKey { robot: 1, track: 4 }, 1);
+    refine(p, &EmConfig::default()).unwrap();
+    assert!(!same_landmark(p, TrackKey { robot: 1, track: 4 }, TrackKey { robot: 0, track: 1 }));
+    assert!(same_landmark(p, TrackKey { robot: 1, track: 4 }, TrackKey { robot: 0, track: 4 }));
+}
+
+#[test]
+fn bad_problems_are_refused_naming_the_robot_and_item() {
+    let base = scene(9, &SIX, &TWO_CIRCLES, 10).problem;
+    let mut p = base.clone();
+    p.robots[1].odometry.pop();
+    let e = refine(&mut p, &EmConfig::default()).unwrap_err().to_string();
+    assert!(e.contains("robot 1") && e.contains("odometry"), "{e}");
+    let mut p = base.clone();
+    p.robots[0].observations[3].pose = 99;
+    let e = refine(&mut p, &EmConfig::default()).unwrap_err().to_string();
+    assert!(e.contains("robot 0: observation 3"), "{e}");
+    let mut p = base.clone();
+    p.assignment.remove(&TrackKey { robot: 0, track: 0 });
+    let e = refine(&mut p, &EmConfig::default()).unwrap_err().to_string();
+    assert!(e.contains("track 0") && e.contains("no landmark"), "{e}");
+    let mut p = base;
+    p.robots[0].poses[2].x = f64::NAN;
+    assert!(refine(&mut p, &EmConfig::default()).is_err());
+}
