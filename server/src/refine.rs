@@ -19,7 +19,9 @@
 //! grid pose within 5 ms); between consecutive poses the velocity commands integrated exactly
 //! (zero-order hold), with σ = (0.0077, 0.0014, 0.0157)·√Δt in x, y, θ of the robot frame;
 //! each landmark observation with σ_r = 0.066 + 0.02·r m and σ_φ = 0.0083 rad, Huber
-//! k = 1.345 — the data README's fitted values. Robot-robot sightings are not used.
+//! k = 1.345 — the data README's fitted values. Robot-robot sightings (unless
+//! `--no-sightings`) between two refined robots, on the poses nearest their time, σ = 0.095 m
+//! and 0.0066 rad (the batch reference's `--sightings`).
 //!
 //! # Scores
 //! As `eval` scores the online map ([`crate::eval`]): landmark RMSE after one rigid fit onto
@@ -36,7 +38,8 @@ use fleetmap_agent::datasets::{ReplayEvent, TimedPose};
 use fleetmap_agent::eval_dataset::MAX_GROUND_TRUTH_GAP_S;
 use fleetmap_agent::report::{PlotData, PlotTrack, plot_trajectory};
 use fleetmap_slam::em::{
-    self, AssociationConfig, EmConfig, EmProblem, EmRobot, OdometryFactor, TrackKey, TrackObservation,
+    self, AssociationConfig, EmConfig, EmProblem, EmRobot, LocalSearchConfig, OdometryFactor, RobotSighting,
+    TrackKey, TrackObservation,
 };
 use fleetmap_slam::{LandmarkId, Pose2, RangeBearingModel, VelocityControl, VelocityMotionModel};
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
@@ -58,6 +61,12 @@ pub struct RefineArgs {
     /// Keep the server's correspondences (no data-association E-step).
     #[arg(long)]
     pub no_reassociate: bool,
+    /// Only the gated correspondence step, not the objective-scored local search after it.
+    #[arg(long)]
+    pub no_local_search: bool,
+    /// Let the local search also split a track off into a landmark of its own.
+    #[arg(long)]
+    pub splits: bool,
 }
 
 /// Pose grid spacing [s] (the batch reference's).
@@ -74,6 +83,8 @@ pub struct FactorNoise {
     pub range_std: (f64, f64),
     /// Bearing noise [rad].
     pub bearing_std_rad: f64,
+    /// Robot-robot sighting noise: range [m] and bearing [rad].
+    pub sighting_std: (f64, f64),
 }
 
 impl FactorNoise {
@@ -82,6 +93,7 @@ impl FactorNoise {
         odometry_std_per_sqrt_s: [0.0077, 0.0014, 0.0157],
         range_std: (0.066, 0.02),
         bearing_std_rad: 0.0083,
+        sighting_std: (0.095, 0.0066),
     };
 }
 
@@ -96,6 +108,8 @@ pub struct RefinedRobot {
     pub poses: usize,
     /// Landmark observations.
     pub observations: usize,
+    /// Its sightings of other refined robots, used as factors.
+    pub sightings: usize,
     /// ATE of the online filter (from the replay) [m].
     pub ate_online_m: Option<f64>,
     /// ATE of the refined trajectory [m].
@@ -117,6 +131,21 @@ pub struct MapScores {
     pub landmark_rmse_m: Option<f64>,
     /// That RMSE over the batch optimum's.
     pub ratio_to_batch: Option<f64>,
+    /// Every landmark: where it is and what it holds.
+    pub detail: Vec<LandmarkDetail>,
+}
+
+/// One landmark of a scored map.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct LandmarkDetail {
+    /// Its position mapped by the fit onto the survey (unfitted if there is none) [m].
+    pub position_m: [f64; 2],
+    /// The surveyed landmark it stands for (most of its members'), if any.
+    pub label: Option<u32>,
+    /// Its distance from that surveyed landmark after the fit [m].
+    pub error_m: Option<f64>,
+    /// Its members: robot, the robot's landmark id, and the surveyed landmark that is.
+    pub members: Vec<(String, LandmarkId, Option<u32>)>,
 }
 
 /// The result of `fleetmap-server refine`.
@@ -142,8 +171,10 @@ pub struct RefineReport {
     pub cost_initial: f64,
     /// Cost after the last iteration.
     pub cost_final: f64,
-    /// Tracks moved by the correspondence steps, summed over iterations.
+    /// Tracks moved by the gated correspondence steps, summed over iterations.
     pub reassigned: usize,
+    /// Moves the local search kept.
+    pub local_search_moves: usize,
     /// The cost after each iteration, and the tracks it moved.
     pub cost_by_iteration: Vec<(f64, usize)>,
     /// Wall time of the replay [s].
@@ -165,7 +196,11 @@ pub fn run(args: &RefineArgs) -> anyhow::Result<()> {
     let online = run_fleet(&robots, &truth, &settings)?;
     let config = EmConfig {
         max_iterations: args.iterations,
-        association: (!args.no_reassociate).then(AssociationConfig::default),
+        association: (!args.no_reassociate).then(|| AssociationConfig {
+            local_search: (!args.no_local_search)
+                .then_some(LocalSearchConfig { splits: args.splits, ..LocalSearchConfig::default() }),
+            ..AssociationConfig::default()
+        }),
         ..EmConfig::default()
     };
     let report = refine_fleet(&name, &robots, &truth, &online, &FactorNoise::MRCLAM, &config, batch_rmse_m)?;
@@ -221,7 +256,50 @@ pub fn build_problem(
         problem.robots.push(em_robot);
         which.push((k, times));
     }
+    add_sightings(&mut problem, robots, &which, noise);
     Ok((problem, which))
+}
+
+/// Each robot-robot sighting between two robots of the problem, on the poses nearest its time
+/// (at most half a grid step away; the robots move ≤ 0.1 m/s, so ≤ 1 cm).
+fn add_sightings(
+    problem: &mut EmProblem,
+    robots: &[FleetRobot],
+    which: &[(usize, Vec<f64>)],
+    noise: &FactorNoise,
+) {
+    let index_of: BTreeMap<&str, usize> =
+        which.iter().enumerate().map(|(r, (k, _))| (robots[*k].id.as_str(), r)).collect();
+    let nearest = |times: &[f64], t_s: f64| -> Option<usize> {
+        let after = times.partition_point(|&t| t < t_s);
+        let best = [after.checked_sub(1), Some(after)]
+            .into_iter()
+            .flatten()
+            .filter(|&i| i < times.len())
+            .min_by(|&a, &b| (times[a] - t_s).abs().total_cmp(&(times[b] - t_s).abs()))?;
+        ((times[best] - t_s).abs() <= 0.5 * GRID_S + MERGE_S).then_some(best)
+    };
+    let information = Matrix2::new(noise.sighting_std.0.powi(-2), 0.0, 0.0, noise.sighting_std.1.powi(-2));
+    for (r, (k, times)) in which.iter().enumerate() {
+        for sighting in &robots[*k].sightings {
+            let Some(&observed) = index_of.get(sighting.observed.as_str()) else { continue };
+            if observed == r || !(sighting.z.range_m.is_finite() && sighting.z.range_m > 0.0) {
+                continue;
+            }
+            let (Some(pose), Some(observed_pose)) =
+                (nearest(times, sighting.t_s), nearest(&which[observed].1, sighting.t_s))
+            else {
+                continue;
+            };
+            problem.robots[r].sightings.push(RobotSighting {
+                pose,
+                observed,
+                observed_pose,
+                z: sighting.z,
+                information,
+            });
+        }
+    }
 }
 
 /// Evaluations only; each observation carries its own noise.
@@ -303,7 +381,7 @@ fn robot_factors(
             }
         }
     }
-    Ok((EmRobot { poses, odometry, observations }, times))
+    Ok((EmRobot { poses, odometry, observations, sightings: Vec::new() }, times))
 }
 
 /// A landmark to score: its members `(robot id, the robot's landmark id)` and position.
@@ -322,8 +400,11 @@ fn score_map(
         robots.iter().map(|r| (r.id.as_str(), &r.subject_of_id)).collect();
     let (mut from, mut to) = (Vec::new(), Vec::new());
     let (mut wrong_members, mut per_subject) = (0, BTreeMap::<u32, usize>::new());
+    let mut labels = Vec::with_capacity(landmarks.len());
     for (members, mean) in landmarks {
-        let Some((subject, wrong)) = label_cluster(members, &subject_of) else { continue };
+        let label = label_cluster(members, &subject_of);
+        labels.push(label.map(|l| l.0));
+        let Some((subject, wrong)) = label else { continue };
         wrong_members += wrong;
         *per_subject.entry(subject).or_default() += 1;
         if let Some(t) = truth_of.get(&subject) {
@@ -332,6 +413,25 @@ fn score_map(
         }
     }
     let (fit, rmse) = fit_onto_survey(&from, &to);
+    let truth_from_world = fit.unwrap_or_default();
+    let detail = landmarks
+        .iter()
+        .zip(labels)
+        .map(|((members, mean), label)| {
+            let position = truth_from_world.transform_point(mean);
+            LandmarkDetail {
+                position_m: [position.x, position.y],
+                label,
+                error_m: label.and_then(|l| truth_of.get(&l)).map(|t| (position - t).norm()),
+                members: members
+                    .iter()
+                    .map(|&(robot, id)| {
+                        (robot.to_string(), id, subject_of.get(robot).and_then(|m| m.get(&id)).copied())
+                    })
+                    .collect(),
+            }
+        })
+        .collect();
     let scores = MapScores {
         landmarks: landmarks.len(),
         covered: per_subject.len(),
@@ -339,6 +439,7 @@ fn score_map(
         wrong_members,
         landmark_rmse_m: rmse,
         ratio_to_batch: rmse.zip(batch_rmse_m).map(|(r, b)| r / b),
+        detail,
     };
     (scores, fit, from)
 }
@@ -387,6 +488,7 @@ pub fn refine_fleet(
                 refined: false,
                 poses: 0,
                 observations: 0,
+                sightings: 0,
                 ate_online_m,
                 ate_refined_m: None,
             });
@@ -412,6 +514,7 @@ pub fn refine_fleet(
             refined: true,
             poses: em_robot.poses.len(),
             observations: em_robot.observations.len(),
+            sightings: em_robot.sightings.len(),
             ate_online_m,
             ate_refined_m: rmse_through(&truth_from_world, &positions, &reference),
         });
@@ -447,6 +550,7 @@ pub fn refine_fleet(
         cost_initial: em_report.initial.total(),
         cost_final: last.total(),
         reassigned: em_report.iterations.iter().map(|i| i.reassigned).sum(),
+        local_search_moves: em_report.local_search_moves,
         cost_by_iteration: em_report.iterations.iter().map(|i| (i.cost.total(), i.reassigned)).collect(),
         replay_wall_s: online.wall_s,
         em_wall_s,
@@ -456,7 +560,7 @@ pub fn refine_fleet(
 
 fn print_table(r: &RefineReport) {
     println!(
-        "{}: EM refinement of the {} fleet map: {} iterations ({}), cost {:.1} -> {:.1}, {} tracks moved, EM wall {:.1} s (replay {:.1} s)",
+        "{}: EM refinement of the {} fleet map: {} iterations ({}), cost {:.1} -> {:.1}, {} tracks moved by the gated step, {} by the local search, EM wall {:.1} s (replay {:.1} s)",
         r.name,
         r.filter,
         r.iterations,
@@ -464,6 +568,7 @@ fn print_table(r: &RefineReport) {
         r.cost_initial,
         r.cost_final,
         r.reassigned,
+        r.local_search_moves,
         r.em_wall_s,
         r.replay_wall_s
     );

@@ -197,6 +197,7 @@ const SYNTHETIC_NOISE: FactorNoise = FactorNoise {
     odometry_std_per_sqrt_s: [0.01, 0.01, 0.01],
     range_std: (RANGE_STD_M, 0.0),
     bearing_std_rad: BEARING_STD_RAD,
+    sighting_std: (RANGE_STD_M, BEARING_STD_RAD),
 };
 
 #[test]

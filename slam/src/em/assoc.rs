@@ -45,12 +45,45 @@ pub struct AssociationConfig {
     pub gate_chi2: f64,
     /// How much nearer than the runner-up the chosen landmark must be [χ² units].
     pub ambiguity_margin: f64,
+    /// After EM converges: search moves of single tracks scored by the objective itself
+    /// ([`local_search`]); `None`: none.
+    pub local_search: Option<LocalSearchConfig>,
 }
 
 impl Default for AssociationConfig {
     fn default() -> Self {
         // 99.9 % of correct pairings pass; a margin of 4 is a likelihood ratio of e² ≈ 7.4.
-        Self { gate_chi2: chi2_quantile(0.999, 2.0), ambiguity_margin: 4.0 }
+        Self {
+            gate_chi2: chi2_quantile(0.999, 2.0),
+            ambiguity_margin: 4.0,
+            local_search: Some(LocalSearchConfig::default()),
+        }
+    }
+}
+
+/// Settings of [`local_search`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LocalSearchConfig {
+    /// Candidate landmarks for a track lie within this distance of its current one [m].
+    pub radius_m: f64,
+    /// Most moves accepted in one search.
+    pub max_moves: usize,
+    /// Most Levenberg–Marquardt iterations when a trial re-localizes its robot.
+    pub pose_iterations: usize,
+    /// Least decrease of the objective a move must bring [χ² units]: 1 is a likelihood ratio
+    /// of e^½; without a floor the search trades tracks back and forth for round-off gains.
+    pub min_improvement: f64,
+    /// Also try splitting a track off into a landmark of its own. Off by default: on MR.CLAM
+    /// each robot's small systematic errors make a landmark per robot fit better than the
+    /// penalty charges (docs/BENCHMARKS.md), so splits multiply landmarks a user wants once.
+    pub splits: bool,
+}
+
+impl Default for LocalSearchConfig {
+    fn default() -> Self {
+        // 0.6 m spans MR.CLAM's tightest groups (2–3 landmarks 0.15–0.3 m apart) with room for
+        // a robot's residual error; further apart, the gated step above already decides.
+        Self { radius_m: 0.6, max_moves: 100, pose_iterations: 5, min_improvement: 1.0, splits: false }
     }
 }
 
@@ -207,4 +240,101 @@ pub(crate) fn reassociate(
         }
     }
     moved
+}
+
+/// Hard-EM local search over correspondences, scored by the objective itself: a track's move
+/// to a nearby landmark (swapping with the robot's own track there, if it has one), or, with
+/// [`LocalSearchConfig::splits`], out to a landmark of its own, is tried by re-estimating the landmarks and re-localizing the robot
+/// (the E- and M-steps restricted to what the move touches), and kept if it lowers
+///
+/// ```text
+/// J = cost + λ · (number of landmarks),   λ = 2 ln n   (n observations)
+/// ```
+///
+/// — the Bayesian information criterion (Schwarz 1978) in the cost's χ² units, two parameters
+/// per landmark — so a merge must explain the data nearly as well with one landmark fewer and
+/// a split must pay for its extra one. This is what the gated step cannot do: when several of
+/// one robot's tracks are consistently wrong within a tight group, its E-step bends its poses
+/// to fit them and every single track then agrees with its wrong landmark; only trying the
+/// move *with* the poses re-optimized shows the better explanation. Best improvement per
+/// robot, robots in turn, until no move helps; returns the moves kept.
+pub(crate) fn local_search(problem: &mut EmProblem, search: &LocalSearchConfig, config: &EmConfig) -> usize {
+    let observations: usize = problem.robots.iter().map(|r| r.observations.len()).sum();
+    let penalty = 2.0 * (observations.max(1) as f64).ln();
+    let settle_config = EmConfig { pose_iterations: search.pose_iterations, ..*config };
+    // Only the landmarks a move touches and the robot's poses are re-estimated; the rest
+    // stays at the EM optimum the search started from.
+    let settle = |p: &mut EmProblem, r: usize, touched: &[usize]| {
+        super::map_some_landmarks(p, &settle_config, touched);
+        super::localize(p, r, &settle_config);
+        super::map_some_landmarks(p, &settle_config, touched);
+    };
+    let objective =
+        |p: &EmProblem| super::cost(p, config.huber_k).total() + penalty * super::used_landmarks(p) as f64;
+    let mut moves = 0;
+    while moves < search.max_moves {
+        let mut improved = false;
+        for r in 0..problem.robots.len() {
+            if moves >= search.max_moves {
+                break;
+            }
+            let mut base = problem.clone();
+            let all: Vec<usize> = (0..base.landmarks.len()).collect();
+            settle(&mut base, r, &all);
+            let base_objective = objective(&base);
+            let mut best: Option<(f64, EmProblem)> = None;
+            let tracks: Vec<(TrackKey, usize)> =
+                base.assignment.iter().filter(|(k, _)| k.robot == r).map(|(k, &l)| (*k, l)).collect();
+            let robot_in: BTreeMap<usize, TrackKey> = tracks.iter().map(|&(k, l)| (l, k)).collect();
+            let shared = |l: usize| base.assignment.iter().filter(|&(_, &m)| m == l).count() > 1;
+            for &(key, current) in &tracks {
+                let here = base.landmarks[current];
+                let mut targets: Vec<Option<usize>> = robot_in
+                    .keys()
+                    .chain(base.assignment.values())
+                    .copied()
+                    .filter(|&l| l != current && (base.landmarks[l] - here).norm() <= search.radius_m)
+                    .map(Some)
+                    .collect();
+                targets.sort_unstable();
+                targets.dedup();
+                if search.splits && shared(current) {
+                    targets.push(None);
+                }
+                for target in targets {
+                    let mut trial = base.clone();
+                    let touched = match target {
+                        Some(l) => {
+                            trial.assignment.insert(key, l);
+                            if let Some(&other) = robot_in.get(&l) {
+                                trial.assignment.insert(other, current);
+                            }
+                            [current, l]
+                        }
+                        None => {
+                            trial.landmarks.push(here);
+                            trial.assignment.insert(key, trial.landmarks.len() - 1);
+                            [current, trial.landmarks.len() - 1]
+                        }
+                    };
+                    settle(&mut trial, r, &touched);
+                    let value = objective(&trial);
+                    if value < base_objective - search.min_improvement
+                        && best.as_ref().is_none_or(|(b, _)| value < *b)
+                    {
+                        best = Some((value, trial));
+                    }
+                }
+            }
+            if let Some((_, better)) = best {
+                *problem = better;
+                moves += 1;
+                improved = true;
+            }
+        }
+        if !improved {
+            break;
+        }
+    }
+    moves
 }

@@ -11,7 +11,8 @@
 //! E-step is a Levenberg–Marquardt solve of its trajectory against the fixed landmarks
 //! (odometry between consecutive poses, one range-bearing factor per observation), whose
 //! normal equations are block-tridiagonal and solved, with every pose's marginal covariance,
-//! in O(N) by [`chain`]. The M-step re-estimates each landmark from all robots' observations
+//! in O(N) by [`chain`]; robot-robot sightings ([`RobotSighting`]) are factors between two
+//! robots' trajectories and, the other robot held, unary on this one's. The M-step re-estimates each landmark from all robots' observations
 //! of it at the E-step's mean poses (the linearized expectation: the pose covariance does not
 //! move the maximum of a measurement model linear in the landmark). Each step lowers the same
 //! cost, `Σ odometry χ² + Σ ρ(measurement χ²)` (ρ: Huber on the whitened residual), so without
@@ -27,7 +28,10 @@
 //! to the nearest one that passes a χ² gate unambiguously, stays if its own still passes, and
 //! otherwise becomes a landmark of its own. One robot's tracks are distinct landmarks (each
 //! joins a different one). Robots are visited in turn and each move is seen by the next robot,
-//! so two halves of a duplicated landmark join rather than trade places.
+//! so two halves of a duplicated landmark join rather than trade places. Once EM has
+//! converged, [`assoc::local_search`] tries single moves and swaps scored by the objective
+//! itself (plus a BIC charge per landmark) with the robot re-localized, which catches what
+//! the gated step cannot: a robot whose poses were bent to fit several wrong links.
 //!
 //! The gauge (a rigid motion of everything) is fixed by the initial map: each E-step holds the
 //! landmarks, each M-step the poses, so neither drifts.
@@ -44,7 +48,7 @@ use crate::estimator::RangeBearing;
 use crate::geometry::{Pose2, wrap_angle};
 use crate::measurement::RangeBearingModel;
 use crate::posegraph::linearize_between;
-pub use assoc::AssociationConfig;
+pub use assoc::{AssociationConfig, LocalSearchConfig};
 use chain::BlockTridiagonal;
 
 /// A relative-pose measurement between consecutive poses of one robot.
@@ -79,6 +83,26 @@ pub struct EmRobot {
     pub odometry: Vec<OdometryFactor>,
     /// Its landmark observations.
     pub observations: Vec<TrackObservation>,
+    /// Its range-bearing sightings of other robots.
+    pub sightings: Vec<RobotSighting>,
+}
+
+/// One robot's range-bearing measurement of another robot's position: a factor between the
+/// two trajectories (the "landmark" is the other robot's pose at that time). With every other
+/// robot held, it is a unary factor on either robot's pose, so each E-step stays
+/// block-tridiagonal; EM's alternation between robots does the rest.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RobotSighting {
+    /// Index of the observing pose in this robot's [`EmRobot::poses`].
+    pub pose: usize,
+    /// The robot seen (an index into [`EmProblem::robots`], not this robot).
+    pub observed: usize,
+    /// Index of the seen robot's pose at that time.
+    pub observed_pose: usize,
+    /// The measurement, in the observer's body frame.
+    pub z: RangeBearing,
+    /// Its information `(range, bearing)`.
+    pub information: Matrix2<f64>,
 }
 
 /// A track: robot index in [`EmProblem::robots`] and the robot's landmark id.
@@ -138,14 +162,16 @@ impl Default for EmConfig {
 pub struct Cost {
     /// `Σ eᵀ Ω e` over odometry factors.
     pub odometry: f64,
-    /// `Σ ρ(eᵀ Ω e)` over observations.
+    /// `Σ ρ(eᵀ Ω e)` over landmark observations.
     pub measurement: f64,
+    /// `Σ ρ(eᵀ Ω e)` over robot-robot sightings.
+    pub sighting: f64,
 }
 
 impl Cost {
     /// The objective EM lowers.
     pub fn total(&self) -> f64 {
-        self.odometry + self.measurement
+        self.odometry + self.measurement + self.sighting
     }
 }
 
@@ -171,6 +197,8 @@ pub struct EmReport {
     pub converged: bool,
     /// Robots whose trajectory no observation fixes (left as given).
     pub unconstrained_robots: Vec<usize>,
+    /// Track moves the local search kept ([`assoc::local_search`]).
+    pub local_search_moves: usize,
 }
 
 /// Huber's ρ on a squared whitened residual `s²`, in χ² units (`s²` inside `k`), and the
@@ -200,8 +228,26 @@ pub fn cost(problem: &EmProblem, huber_k: Option<f64>) -> Cost {
     for (r, robot) in problem.robots.iter().enumerate() {
         total.odometry += odometry_cost(robot);
         total.measurement += measurement_cost(problem, r, huber_k);
+        total.sighting += robot.sightings.iter().map(|s| sighting_cost(problem, r, s, huber_k)).sum::<f64>();
     }
     total
+}
+
+/// `ρ(eᵀ Ω e)` of one sighting by robot `observer`.
+fn sighting_cost(problem: &EmProblem, observer: usize, s: &RobotSighting, huber_k: Option<f64>) -> f64 {
+    let seen = problem.robots[s.observed].poses[s.observed_pose].translation();
+    let e = measurement_error(&problem.robots[observer].poses[s.pose], &seen, &s.z);
+    robust((e.transpose() * s.information * e)[0], huber_k).0
+}
+
+/// The sightings that involve robot `r`, as observer or observed: `(observer, sighting)`.
+fn sightings_of(problem: &EmProblem, r: usize) -> impl Iterator<Item = (usize, &RobotSighting)> {
+    problem
+        .robots
+        .iter()
+        .enumerate()
+        .flat_map(|(q, robot)| robot.sightings.iter().map(move |s| (q, s)))
+        .filter(move |(q, s)| *q == r || s.observed == r)
 }
 
 /// `Σ ρ(eᵀ Ω e)` over robot `r`'s observations.
@@ -285,6 +331,23 @@ pub fn validate(problem: &EmProblem) -> Result<(), SlamError> {
             }
         }
     }
+    for (r, robot) in problem.robots.iter().enumerate() {
+        for (i, s) in robot.sightings.iter().enumerate() {
+            let seen = problem.robots.get(s.observed).filter(|_| s.observed != r);
+            let valid = s.pose < robot.poses.len()
+                && seen.is_some_and(|q| s.observed_pose < q.poses.len())
+                && s.z.range_m.is_finite()
+                && s.z.range_m > 0.0
+                && s.z.bearing_rad.is_finite()
+                && s.information.iter().all(|v| v.is_finite());
+            if !valid {
+                return Err(invalid(format!(
+                    "robot {r}: sighting {i} (pose {}, of robot {} pose {}) is out of range or not finite",
+                    s.pose, s.observed, s.observed_pose
+                )));
+            }
+        }
+    }
     if let Some(l) = problem.landmarks.iter().position(|m| !m.iter().all(|v| v.is_finite())) {
         return Err(invalid(format!("landmark {l} is not finite")));
     }
@@ -297,9 +360,39 @@ pub fn validate(problem: &EmProblem) -> Result<(), SlamError> {
 pub fn refine(problem: &mut EmProblem, config: &EmConfig) -> Result<EmReport, SlamError> {
     validate(problem)?;
     let initial = cost(problem, config.huber_k);
-    let mut report =
-        EmReport { initial, iterations: Vec::new(), converged: false, unconstrained_robots: Vec::new() };
+    let mut report = EmReport {
+        initial,
+        iterations: Vec::new(),
+        converged: false,
+        unconstrained_robots: Vec::new(),
+        local_search_moves: 0,
+    };
     let mut previous = initial.total();
+    // EM with the gated correspondence step until it converges (or `max_iterations`); then,
+    // if configured, the objective-scored local search, and after any move it kept EM again
+    // without the gated step (which judges tracks one at a time and could undo a move the
+    // objective preferred). Each phase has `max_iterations`; the searches `max_moves` in all.
+    report.converged = iterate(problem, config, &mut report, &mut previous);
+    if let Some(search) = config.association.and_then(|a| a.local_search) {
+        let polish = EmConfig { association: None, ..*config };
+        while report.local_search_moves < search.max_moves {
+            let budget =
+                LocalSearchConfig { max_moves: search.max_moves - report.local_search_moves, ..search };
+            let moved = assoc::local_search(problem, &budget, config);
+            report.local_search_moves += moved;
+            if moved == 0 {
+                break;
+            }
+            previous = cost(problem, config.huber_k).total();
+            report.converged = iterate(problem, &polish, &mut report, &mut previous);
+        }
+    }
+    compact(problem);
+    Ok(report)
+}
+
+/// EM iterations until convergence or `max_iterations`; returns whether it converged.
+fn iterate(problem: &mut EmProblem, config: &EmConfig, report: &mut EmReport, previous: &mut f64) -> bool {
     for _ in 0..config.max_iterations {
         let mut marginals = Vec::with_capacity(problem.robots.len());
         report.unconstrained_robots.clear();
@@ -317,17 +410,15 @@ pub fn refine(problem: &mut EmProblem, config: &EmConfig) -> Result<EmReport, Sl
         map_landmarks(problem, config);
         let cost = cost(problem, config.huber_k);
         report.iterations.push(EmIteration { cost, reassigned, landmarks: used_landmarks(problem) });
-        let decrease = previous - cost.total();
-        previous = cost.total();
+        let decrease = *previous - cost.total();
+        *previous = cost.total();
         if reassigned == 0
             && decrease.abs() <= config.relative_tolerance * cost.total().max(f64::MIN_POSITIVE)
         {
-            report.converged = true;
-            break;
+            return true;
         }
     }
-    compact(problem);
-    Ok(report)
+    false
 }
 
 fn used_landmarks(problem: &EmProblem) -> usize {
@@ -388,11 +479,31 @@ fn linearize_robot(
         h.diagonal[o.pose] += h_x.transpose() * omega * h_x;
         g[o.pose] -= h_x.transpose() * omega * e;
     }
+    for (q, s) in sightings_of(problem, r) {
+        let observer = &problem.robots[q].poses[s.pose];
+        let seen = problem.robots[s.observed].poses[s.observed_pose].translation();
+        let Some((h_x, h_m)) = MODEL.jacobians(observer, &seen) else { continue };
+        let e = measurement_error(observer, &seen, &s.z);
+        let (_, w) = robust((e.transpose() * s.information * e)[0], huber_k);
+        let omega = s.information * w;
+        // As the observer, the factor is on its pose; as the one seen, on its position only.
+        let (k, jacobian) = if q == r {
+            (s.pose, h_x)
+        } else {
+            (
+                s.observed_pose,
+                nalgebra::Matrix2x3::new(h_m[(0, 0)], h_m[(0, 1)], 0.0, h_m[(1, 0)], h_m[(1, 1)], 0.0),
+            )
+        };
+        h.diagonal[k] += jacobian.transpose() * omega * jacobian;
+        g[k] -= jacobian.transpose() * omega * e;
+    }
     (h, g)
 }
 
 fn robot_cost(problem: &EmProblem, r: usize, huber_k: Option<f64>) -> f64 {
-    odometry_cost(&problem.robots[r]) + measurement_cost(problem, r, huber_k)
+    let sightings: f64 = sightings_of(problem, r).map(|(q, s)| sighting_cost(problem, q, s, huber_k)).sum();
+    odometry_cost(&problem.robots[r]) + measurement_cost(problem, r, huber_k) + sightings
 }
 
 /// The E-step for robot `r`: Levenberg–Marquardt on its poses against the fixed landmarks
@@ -458,8 +569,15 @@ fn observations_by_landmark(problem: &EmProblem) -> Vec<Vec<(usize, usize)>> {
 /// The M-step: every landmark by Gauss–Newton on its observations at the current poses
 /// (IRLS for the Huber loss; a step that raises its cost is halved until it does not).
 fn map_landmarks(problem: &mut EmProblem, config: &EmConfig) {
+    let all: Vec<usize> = (0..problem.landmarks.len()).collect();
+    map_some_landmarks(problem, config, &all);
+}
+
+/// The M-step for the landmarks `which` only.
+fn map_some_landmarks(problem: &mut EmProblem, config: &EmConfig, which: &[usize]) {
     let by_landmark = observations_by_landmark(problem);
-    for (l, observed) in by_landmark.iter().enumerate() {
+    for &l in which {
+        let observed = &by_landmark[l];
         if observed.is_empty() {
             continue;
         }

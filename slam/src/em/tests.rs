@@ -80,7 +80,7 @@ fn scene(seed: u64, landmarks: &[[f64; 2]], circles: &[([f64; 2], f64)], poses: 
                 assignment.insert(TrackKey { robot: r, track: j as u32 }, j);
             }
         }
-        robots.push(EmRobot { poses: dead_reckoning, odometry, observations });
+        robots.push(EmRobot { poses: dead_reckoning, odometry, observations, sightings: Vec::new() });
         true_poses.push(truth);
     }
     let landmarks = true_landmarks
@@ -88,6 +88,36 @@ fn scene(seed: u64, landmarks: &[[f64; 2]], circles: &[([f64; 2], f64)], poses: 
         .map(|m| m + Vector2::new(0.1 * unit.sample(&mut rng), 0.1 * unit.sample(&mut rng)))
         .collect();
     Scene { problem: EmProblem { robots, landmarks, assignment }, true_poses, true_landmarks }
+}
+
+/// Every pose of robot a sees robot b's pose of the same index within 6 m (a → b only).
+fn add_sightings(scene: &mut Scene, seed: u64) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let unit = Normal::new(0.0, 1.0).unwrap();
+    let information = Matrix2::new(RANGE_STD_M.powi(-2), 0.0, 0.0, BEARING_STD_RAD.powi(-2));
+    let robots = scene.true_poses.len();
+    for a in 0..robots {
+        for b in (0..robots).filter(|&b| b != a) {
+            for k in 0..scene.true_poses[a].len().min(scene.true_poses[b].len()) {
+                let seen = scene.true_poses[b][k].translation();
+                if (seen - scene.true_poses[a][k].translation()).norm() > 6.0 || (a + k) % 3 != 0 {
+                    continue;
+                }
+                let exact = MODEL.predict(&scene.true_poses[a][k], &seen);
+                let z = RangeBearing {
+                    range_m: exact.range_m + RANGE_STD_M * unit.sample(&mut rng),
+                    bearing_rad: wrap_angle(exact.bearing_rad + BEARING_STD_RAD * unit.sample(&mut rng)),
+                };
+                scene.problem.robots[a].sightings.push(RobotSighting {
+                    pose: k,
+                    observed: b,
+                    observed_pose: k,
+                    z,
+                    information,
+                });
+            }
+        }
+    }
 }
 
 const SIX: [[f64; 2]; 6] = [[0.0, 0.0], [4.0, 1.0], [2.0, 5.0], [-3.0, 3.0], [6.0, 4.0], [1.0, -3.0]];
@@ -158,6 +188,29 @@ fn joint_optimum_cost(problem: &EmProblem) -> f64 {
                 h.view_mut((b, a), (2, 3)).add_assign(&hab.transpose());
             }
         }
+        for (r, robot) in p.robots.iter().enumerate() {
+            for sg in &robot.sightings {
+                let (observer, seen) =
+                    (&robot.poses[sg.pose], p.robots[sg.observed].poses[sg.observed_pose].translation());
+                let (h_x, h_m) = MODEL.jacobians(observer, &seen).unwrap();
+                let h_seen =
+                    nalgebra::Matrix2x3::new(h_m[(0, 0)], h_m[(0, 1)], 0.0, h_m[(1, 0)], h_m[(1, 1)], 0.0);
+                let e = measurement_error(observer, &seen, &sg.z);
+                let blocks = [
+                    (pose_offsets[r] + 3 * sg.pose, h_x),
+                    (pose_offsets[sg.observed] + 3 * sg.observed_pose, h_seen),
+                ];
+                for &(a, ja) in &blocks {
+                    let ga = -(ja.transpose() * sg.information * e);
+                    for t in 0..3 {
+                        g[a + t] += ga[t];
+                    }
+                    for &(b, jb) in &blocks {
+                        h.view_mut((a, b), (3, 3)).add_assign(&(ja.transpose() * sg.information * jb));
+                    }
+                }
+            }
+        }
         // The gauge: robot 0's first pose does not move.
         for t in 0..3 {
             h.row_mut(t).fill(0.0);
@@ -218,6 +271,43 @@ fn em_reaches_the_joint_least_squares_optimum() {
             assert!((truth_from_estimate.transform_point(m) - t).norm() < 0.15);
         }
     }
+}
+
+#[test]
+fn with_robot_sightings_em_still_reaches_the_joint_optimum() {
+    for seed in [12, 13] {
+        let mut scene = scene(seed, &SIX, &TWO_CIRCLES, 40);
+        add_sightings(&mut scene, seed);
+        assert!(scene.problem.robots.iter().all(|r| !r.sightings.is_empty()));
+        let optimum = joint_optimum_cost(&scene.problem);
+        let report = refine(&mut scene.problem, &plain(3000)).unwrap();
+        let last = report.iterations.last().unwrap().cost;
+        assert!(last.sighting > 0.0);
+        assert!(last.total() >= optimum * (1.0 - 1e-9), "below the optimum: {} < {optimum}", last.total());
+        assert!(
+            (last.total() - optimum) / optimum < 1e-6,
+            "seed {seed}: EM {} vs joint optimum {optimum}",
+            last.total()
+        );
+    }
+}
+
+#[test]
+fn a_robot_seen_by_another_is_fixed_by_the_sightings_alone() {
+    // Robot 1 sees no landmark, but robot 0 sees it: its trajectory is no longer free.
+    let mut scene = scene(14, &SIX, &TWO_CIRCLES, 40);
+    add_sightings(&mut scene, 14);
+    scene.problem.robots[1].observations.clear();
+    scene.problem.assignment.retain(|k, _| k.robot == 0);
+    let report = refine(&mut scene.problem, &plain(500)).unwrap();
+    assert!(report.unconstrained_robots.is_empty());
+    let ate = |p: &[Pose2], t: &[Pose2]| {
+        (p.iter().zip(t).map(|(a, b)| (a.translation() - b.translation()).norm_squared()).sum::<f64>()
+            / p.len() as f64)
+            .sqrt()
+    };
+    let error = ate(&scene.problem.robots[1].poses, &scene.true_poses[1]);
+    assert!(error < 0.1, "robot 1 ATE {error} m from sightings alone");
 }
 
 #[test]
@@ -300,7 +390,63 @@ fn bad_problems_are_refused_naming_the_robot_and_item() {
     p.assignment.remove(&TrackKey { robot: 0, track: 0 });
     let e = refine(&mut p, &EmConfig::default()).unwrap_err().to_string();
     assert!(e.contains("track 0") && e.contains("no landmark"), "{e}");
+    let mut p = base.clone();
+    p.robots[0].sightings.push(RobotSighting {
+        pose: 0,
+        observed: 0,
+        observed_pose: 0,
+        z: RangeBearing { range_m: 1.0, bearing_rad: 0.0 },
+        information: Matrix2::identity(),
+    });
+    let e = refine(&mut p, &EmConfig::default()).unwrap_err().to_string();
+    assert!(e.contains("robot 0: sighting 0"), "{e}");
     let mut p = base;
     p.robots[0].poses[2].x = f64::NAN;
     assert!(refine(&mut p, &EmConfig::default()).is_err());
+}
+
+#[test]
+fn the_local_search_undoes_a_swap_that_the_poses_were_bent_to_fit() {
+    let mut scene = scene(10, &PAIRS, &TWO_CIRCLES, 60);
+    let p = &mut scene.problem;
+    p.assignment.insert(TrackKey { robot: 1, track: 2 }, 3);
+    p.assignment.insert(TrackKey { robot: 1, track: 3 }, 2);
+    // EM without any correspondence step settles into the swap.
+    refine(p, &plain(200)).unwrap();
+    assert!(!same_landmark(p, TrackKey { robot: 0, track: 2 }, TrackKey { robot: 1, track: 2 }));
+    let before = cost(p, None).total();
+    let config = EmConfig { huber_k: None, ..EmConfig::default() };
+    let moved = assoc::local_search(p, &LocalSearchConfig::default(), &config);
+    assert!(moved >= 1);
+    assert!(cost(p, None).total() < before);
+    for j in 0..6 {
+        assert!(
+            same_landmark(p, TrackKey { robot: 0, track: j }, TrackKey { robot: 1, track: j }),
+            "landmark {j}"
+        );
+    }
+    // Without splits the number of landmarks never grows.
+    assert!(used_landmarks(p) <= 6);
+}
+
+#[test]
+fn with_splits_the_local_search_separates_two_distinct_landmarks() {
+    let mut scene = scene(11, &SIX, &TWO_CIRCLES, 40);
+    let p = &mut scene.problem;
+    // Robot 1's landmark 4 merged into landmark 1 (3.6 m away), then EM without a
+    // correspondence step: the wrong member stays, out of every other landmark's reach.
+    p.assignment.insert(TrackKey { robot: 1, track: 4 }, 1);
+    let config = EmConfig { association: None, ..EmConfig::default() };
+    refine(p, &config).unwrap();
+    let search = LocalSearchConfig { splits: false, ..LocalSearchConfig::default() };
+    assert_eq!(
+        assoc::local_search(&mut p.clone(), &search, &config),
+        0,
+        "no landmark within reach to move to"
+    );
+    let search = LocalSearchConfig { splits: true, ..LocalSearchConfig::default() };
+    assert!(assoc::local_search(p, &search, &config) >= 1);
+    assert!(!same_landmark(p, TrackKey { robot: 1, track: 4 }, TrackKey { robot: 0, track: 1 }));
+    // Split off, it settled where robot 0's landmark 4 is, and joined it.
+    assert!(same_landmark(p, TrackKey { robot: 1, track: 4 }, TrackKey { robot: 0, track: 4 }));
 }
