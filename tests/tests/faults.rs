@@ -14,7 +14,7 @@
 //! wall-clock seconds meets zenoh's real lease and reconnection timers; the 120 s partition is
 //! 120 s of *simulated* time at speed 10 (12 s of wall clock).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use fleetmap_agent::faults::FaultConfig;
@@ -38,9 +38,27 @@ async fn at(start: Instant, at_s: f64) {
     tokio::time::sleep_until((start + Duration::from_secs_f64(at_s)).into()).await;
 }
 
-/// The landmark count the reference must have for a run to mean anything.
-fn check_reference(reference: &LandmarkMap) {
+/// What every scenario starts from.
+struct Start {
+    /// The fleet's drive.
+    scenario: fleetmap_sim::Scenario,
+    /// Its fault-free map, the one a healed run must end with.
+    reference: LandmarkMap,
+    /// A fresh directory (removed when dropped) holding the server's store.
+    dir: tempfile::TempDir,
+    /// The server's store path in it.
+    store: PathBuf,
+}
+
+/// A `duration_s` drive of the fleet, its reference map, checked to have enough landmarks
+/// for a comparison to mean anything, and a fresh store path.
+async fn start(duration_s: f64) -> Start {
+    let scenario = harness::scenario(ROBOTS, duration_s);
+    let reference = harness::reference_map(&scenario, ROBOTS).await;
     assert!(reference.len() > 50, "only {} landmarks in the reference", reference.len());
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("server.redb");
+    Start { scenario, reference, dir, store }
 }
 
 /// Robots `r1..r3`, every one with `faults(i)` on its send path, all to `endpoint`.
@@ -59,11 +77,7 @@ fn spawn_fleet(
 
 /// Send-path loss `drop` on every robot, for the whole drive; healed at its end.
 async fn send_path_loss(name: &str, drop: f64) {
-    let scenario = harness::scenario(ROBOTS, 60.0);
-    let reference = harness::reference_map(&scenario, ROBOTS).await;
-    check_reference(&reference);
-    let dir = tempfile::tempdir().unwrap();
-    let store = dir.path().join("server.redb");
+    let Start { scenario, reference, dir: _dir, store } = start(60.0).await;
     let endpoint = format!("tcp/127.0.0.1:{}", harness::free_port());
     let mut server = TestServer::in_process(&endpoint, &store).await;
     let mut agents = spawn_fleet(&scenario, &endpoint, 20.0, |i| FaultConfig {
@@ -91,11 +105,7 @@ async fn send_path_loss_20_percent() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn duplicated_and_reordered_messages() {
-    let scenario = harness::scenario(ROBOTS, 60.0);
-    let reference = harness::reference_map(&scenario, ROBOTS).await;
-    check_reference(&reference);
-    let dir = tempfile::tempdir().unwrap();
-    let store = dir.path().join("server.redb");
+    let Start { scenario, reference, dir: _dir, store } = start(60.0).await;
     let port = harness::free_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let mut server = TestServer::in_process(&endpoint, &store).await;
@@ -128,11 +138,7 @@ async fn duplicated_and_reordered_messages() {
 /// r1 through a proxy that fails as `mode` from `from_s` for `for_s` wall seconds; r2 and r3
 /// direct. During the partition r2's and r3's acks must keep advancing.
 async fn partition(name: &str, mode: Mode, duration_s: f64, speed: f64, from_s: f64, for_s: f64) {
-    let scenario = harness::scenario(ROBOTS, duration_s);
-    let reference = harness::reference_map(&scenario, ROBOTS).await;
-    check_reference(&reference);
-    let dir = tempfile::tempdir().unwrap();
-    let store = dir.path().join("server.redb");
+    let Start { scenario, reference, dir: _dir, store } = start(duration_s).await;
     let port = harness::free_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let mut server = TestServer::in_process(&endpoint, &store).await;
@@ -192,11 +198,7 @@ async fn partition_of_one_robot_for_120_simulated_s() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn kill_9_of_the_server_mid_ingest_and_restart() {
-    let scenario = harness::scenario(ROBOTS, 60.0);
-    let reference = harness::reference_map(&scenario, ROBOTS).await;
-    check_reference(&reference);
-    let dir = tempfile::tempdir().unwrap();
-    let store = dir.path().join("server.redb");
+    let Start { scenario, reference, dir: _dir, store } = start(60.0).await;
     let mut child = ServerChild::start(node(), harness::free_port(), &store).await;
     let endpoint = child.endpoint();
     let start = Instant::now();
@@ -251,11 +253,7 @@ async fn kill_9_of_the_server_mid_ingest_and_restart() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn kill_9_of_an_agent_and_restart_with_its_state_dir() {
-    let scenario = harness::scenario(ROBOTS, 60.0);
-    let reference = harness::reference_map(&scenario, ROBOTS).await;
-    check_reference(&reference);
-    let dir = tempfile::tempdir().unwrap();
-    let store = dir.path().join("server.redb");
+    let Start { scenario, reference, dir, store } = start(60.0).await;
     let scenario_file = dir.path().join("scenario.toml");
     std::fs::write(&scenario_file, scenario.to_toml_string().unwrap()).unwrap();
     let state_dir = dir.path().join("r1-state");
@@ -348,11 +346,7 @@ impl Drop for KillOnDrop {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn server_stopped_with_sigstop_for_5_s() {
-    let scenario = harness::scenario(ROBOTS, 60.0);
-    let reference = harness::reference_map(&scenario, ROBOTS).await;
-    check_reference(&reference);
-    let dir = tempfile::tempdir().unwrap();
-    let store = dir.path().join("server.redb");
+    let Start { scenario, reference, dir: _dir, store } = start(60.0).await;
     let child = ServerChild::start(node(), harness::free_port(), &store).await;
     let endpoint = child.endpoint();
     let start = Instant::now();
@@ -397,11 +391,7 @@ async fn packet_loss(name: &str, percent: u32) {
         return;
     }
     let netns = Netns::create(percent).expect("network namespace");
-    let scenario = harness::scenario(ROBOTS, 60.0);
-    let reference = harness::reference_map(&scenario, ROBOTS).await;
-    check_reference(&reference);
-    let dir = tempfile::tempdir().unwrap();
-    let store = dir.path().join("server.redb");
+    let Start { scenario, reference, dir: _dir, store } = start(60.0).await;
     let port = harness::free_port();
     let endpoint = format!("tcp/{}:{port}", netns.host_ip());
     let mut server = TestServer::in_process(&endpoint, &store).await;
