@@ -33,19 +33,11 @@ ZENOH=${ZENOH:-tcp/127.0.0.1:17447}
 LOG=${LOG:-/tmp/fleetmap-http-load.log}
 command -v wrk >/dev/null || { echo "wrk not found: apt-get install -y wrk" >&2; exit 1; }
 
-# A private copy: another build into a shared target directory cannot swap the binary mid-run.
+. bench/lib.sh
 BIN=$(mktemp /tmp/fleetmap-server.XXXXXX)
 AGENT_BIN=$(mktemp /tmp/fleetmap-agent.XXXXXX)
 FLEET_TOML=$(mktemp /tmp/fleetmap-fleet100.XXXXXX.toml)
-if [ -n "${FLEETMAP_BIN:-}" ] && [ -n "${FLEETMAP_AGENT_BIN:-}" ]; then
-  cp "$FLEETMAP_BIN" "$BIN" # already built binaries of this checkout
-  cp "$FLEETMAP_AGENT_BIN" "$AGENT_BIN"
-else
-  cargo build --release -p fleetmap-server -p fleetmap-agent >&2
-  cp "${CARGO_TARGET_DIR:-target}/release/fleetmap-server" "$BIN"
-  cp "${CARGO_TARGET_DIR:-target}/release/fleetmap-agent" "$AGENT_BIN"
-fi
-chmod +x "$BIN" "$AGENT_BIN"
+private_binaries "$BIN" "$AGENT_BIN"
 # fleet_4_200 with 100 robots: the background robots' scenario (`count = 4` is the fleet size).
 sed 's/^count = 4$/count = 100/' sim/scenarios/fleet_4_200.toml >"$FLEET_TOML"
 grep -q '^count = 100$' "$FLEET_TOML" || { echo "could not set the fleet size in $FLEET_TOML" >&2; exit 1; }

@@ -38,17 +38,10 @@ done
 
 rm -rf "$OUT"
 mkdir -p "$OUT/agents"
-# Private copies: another build into a shared target directory cannot swap a binary mid-run.
+. bench/lib.sh
 BIN="$OUT/fleetmap-server"
 AGENT_BIN="$OUT/fleetmap-agent"
-if [ -n "${FLEETMAP_BIN:-}" ] && [ -n "${FLEETMAP_AGENT_BIN:-}" ]; then
-  cp "$FLEETMAP_BIN" "$BIN"
-  cp "$FLEETMAP_AGENT_BIN" "$AGENT_BIN"
-else
-  cargo build --release -p fleetmap-server -p fleetmap-agent >&2
-  cp "${CARGO_TARGET_DIR:-target}/release/fleetmap-server" "$BIN"
-  cp "${CARGO_TARGET_DIR:-target}/release/fleetmap-agent" "$AGENT_BIN"
-fi
+private_binaries "$BIN" "$AGENT_BIN"
 LOG="$OUT/log"
 STORE="$OUT/soak.redb"
 CSV="$OUT/soak.csv"

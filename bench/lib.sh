@@ -1,0 +1,18 @@
+# Shared by the bench scripts; source it from the repository root.
+
+# private_binaries SERVER_PATH AGENT_PATH: copies fleetmap-server and fleetmap-agent to the
+# given paths, private to this run, so that another build into a shared target directory
+# cannot swap a binary mid-run. FLEETMAP_BIN and FLEETMAP_AGENT_BIN (both set) name already
+# built binaries of this checkout; otherwise both are built in release mode first.
+private_binaries() {
+  local server=$1 agent=$2
+  if [ -n "${FLEETMAP_BIN:-}" ] && [ -n "${FLEETMAP_AGENT_BIN:-}" ]; then
+    cp "$FLEETMAP_BIN" "$server"
+    cp "$FLEETMAP_AGENT_BIN" "$agent"
+  else
+    cargo build --release -p fleetmap-server -p fleetmap-agent >&2
+    cp "${CARGO_TARGET_DIR:-target}/release/fleetmap-server" "$server"
+    cp "${CARGO_TARGET_DIR:-target}/release/fleetmap-agent" "$agent"
+  fi
+  chmod +x "$server" "$agent"
+}
