@@ -235,7 +235,7 @@ mod tests {
             counts[usize::from(i)] += 1;
         }
         assert!(counts.iter().all(|&c| c <= 2));
-        assert!(counts.iter().any(|&c| c == 2));
+        assert!(counts.contains(&2));
         // A message is delayed by a bounded number of others: held copies are released at
         // random, so "bounded" is probabilistic; with window 4 no displacement near 100.
         for (position, &i) in out.iter().enumerate() {

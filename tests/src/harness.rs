@@ -212,7 +212,7 @@ impl RobotCounters {
     }
 
     /// Sums counters of several robots or server runs (epoch and seq: the largest).
-    pub fn add(self, other: Self) -> Self {
+    pub fn combine(self, other: Self) -> Self {
         Self {
             messages: self.messages + other.messages,
             stale: self.stale + other.stale,
@@ -242,7 +242,7 @@ pub async fn robot_counters(addr: SocketAddr, robot: &str) -> Option<RobotCounte
 pub async fn fleet_counters(addr: SocketAddr, ids: &[String]) -> RobotCounters {
     let mut total = RobotCounters::default();
     for id in ids {
-        total = total.add(robot_counters(addr, id).await.unwrap_or_default());
+        total = total.combine(robot_counters(addr, id).await.unwrap_or_default());
     }
     total
 }
@@ -405,6 +405,8 @@ impl Drop for ServerChild {
 }
 
 /// The server of a scenario: in this process, or a child.
+// One per test: the in-process variant's size does not matter.
+#[allow(clippy::large_enum_variant)]
 pub enum TestServer {
     /// `Server::start` in this process (`None` once stopped).
     InProcess(Option<Server>, String),
@@ -467,17 +469,6 @@ pub struct AckCheck {
     pub checked: usize,
     /// Of those, landmarks whose stored entry is missing or older.
     pub lost: usize,
-}
-
-impl AckCheck {
-    /// Sums two checks.
-    pub fn add(self, other: Self) -> Self {
-        Self {
-            acknowledged: self.acknowledged + other.acknowledged,
-            checked: self.checked + other.checked,
-            lost: self.lost + other.lost,
-        }
-    }
 }
 
 /// Checks that `stored` holds, for every landmark of robot `robot`'s messages in `wire` at or
@@ -756,7 +747,7 @@ pub async fn finish(
         let counters = robot_counters(server.http_addr(), &id).await.unwrap_or_default();
         finals.insert(id, counters);
     }
-    let counters = finals.values().fold(earlier, |total, &c| total.add(c));
+    let counters = finals.values().fold(earlier, |total, &c| total.combine(c));
     server.stop().await;
 
     let stored = load_store(store);

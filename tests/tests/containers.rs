@@ -167,10 +167,10 @@ impl Fleet {
 
 impl Drop for Fleet {
     fn drop(&mut self) {
-        if std::thread::panicking() {
-            if let Ok(output) = self.compose().args(["logs", "--no-color", "--tail", "40"]).output() {
-                eprintln!("== the fleet's last logs\n{}", String::from_utf8_lossy(&output.stdout));
-            }
+        if std::thread::panicking()
+            && let Ok(output) = self.compose().args(["logs", "--no-color", "--tail", "40"]).output()
+        {
+            eprintln!("== the fleet's last logs\n{}", String::from_utf8_lossy(&output.stdout));
         }
         let _ = self.compose().args(["down", "--volumes", "--remove-orphans", "--timeout", "2"]).output();
         for program in ["fleetmap-server", "fleetmap-agent"] {
