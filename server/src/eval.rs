@@ -357,7 +357,16 @@ pub fn load_mrclam_fleet(
     let dataset = MrclamDataset::load(&args.path)?;
     let mut robots = Vec::with_capacity(usize::from(ROBOT_COUNT));
     for k in 1..=ROBOT_COUNT {
-        let robot = dataset.load_robot(k)?;
+        let robot = match dataset.load_robot(k) {
+            Ok(robot) => robot,
+            // A robot whose file is missing cannot run (MR.CLAM dataset 3 has no odometry of
+            // robot 4): the fleet is the others, with a warning naming the file.
+            Err(e @ fleetmap_agent::datasets::DatasetError::Missing { .. }) => {
+                tracing::warn!(robot = k, error = %e, "robot left out of the fleet");
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
         let (events, subject_of_id) = hide_ids(robot.events(), args.known_ids);
         let sightings = if args.no_sightings { Vec::new() } else { fleet_sightings(&robot.robot_sightings) };
         robots.push(FleetRobot {
@@ -367,6 +376,13 @@ pub fn load_mrclam_fleet(
             subject_of_id,
             sightings,
         });
+    }
+    if robots.len() < 2 {
+        anyhow::bail!(
+            "{}: only {} of the {ROBOT_COUNT} robots have all their files; a fleet needs two",
+            args.path.display(),
+            robots.len()
+        );
     }
     let truth: Vec<(u32, [f64; 2])> = dataset.landmarks.iter().map(|l| (l.subject, [l.x_m, l.y_m])).collect();
     let (motion, sensor) = mrclam_models();

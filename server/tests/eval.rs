@@ -253,3 +253,45 @@ fn em_refinement_undoes_a_wrong_merge_and_keeps_a_right_map_right() {
     assert_eq!((report.refined.duplicated, report.refined.wrong_members), (0, 0), "{:?}", report.refined);
     assert!(report.refined.landmark_rmse_m.unwrap() <= before * 1.05);
 }
+
+fn eval_args(path: std::path::PathBuf) -> fleetmap_server::eval::FleetEvalArgs {
+    fleetmap_server::eval::FleetEvalArgs {
+        dataset: fleetmap_server::eval::FleetDataset::Mrclam,
+        path,
+        filter: FilterKind::Ekf,
+        particles: 1,
+        active_landmarks: 8,
+        known_ids: false,
+        json: true,
+        report: None,
+        batch: None,
+        max_seconds: None,
+        seed: 0,
+        no_sightings: false,
+    }
+}
+
+#[test]
+fn a_robot_whose_files_are_missing_is_left_out_of_the_fleet_and_one_robot_is_refused() {
+    // The committed MR.CLAM 6 excerpt holds robots 1 and 2 only (agent/tests/data).
+    let excerpt =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../agent/tests/data/mrclam/MRCLAM_Dataset6");
+    let (_, robots, truth, _) =
+        fleetmap_server::eval::load_mrclam_fleet(&eval_args(excerpt.clone())).unwrap();
+    assert_eq!(robots.iter().map(|r| r.id.as_str()).collect::<Vec<_>>(), ["r1", "r2"]);
+    assert_eq!(truth.len(), 15);
+
+    // Robot 1's files alone are no fleet: refused, naming the directory.
+    let dir = tempfile::tempdir().unwrap();
+    for file in ["Barcodes.dat", "Landmark_Groundtruth.dat", "Robot1_Odometry.dat", "Robot1_Measurement.dat"]
+    {
+        std::fs::copy(excerpt.join(file), dir.path().join(file)).unwrap();
+    }
+    let error = fleetmap_server::eval::load_mrclam_fleet(&eval_args(dir.path().to_path_buf()))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("only 1 of the 5 robots") && error.contains(&dir.path().display().to_string()),
+        "{error}"
+    );
+}
