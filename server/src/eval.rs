@@ -652,6 +652,144 @@ pub(crate) fn rmse_through(
     rmse.value()
 }
 
+/// One map's scores.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct MapScores {
+    /// Landmarks.
+    pub landmarks: usize,
+    /// Surveyed landmarks some landmark stands for.
+    pub covered: usize,
+    /// Surveyed landmarks held by more than one.
+    pub duplicated: usize,
+    /// Members that are another surveyed landmark than their landmark's label.
+    pub wrong_members: usize,
+    /// RMSE after one rigid fit onto the survey [m].
+    pub landmark_rmse_m: Option<f64>,
+    /// That RMSE over the batch optimum's.
+    pub ratio_to_batch: Option<f64>,
+    /// Every landmark: where it is and what it holds.
+    pub detail: Vec<LandmarkDetail>,
+}
+
+/// One landmark of a scored map.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct LandmarkDetail {
+    /// Its position mapped by the fit onto the survey (unfitted if there is none) [m].
+    pub position_m: [f64; 2],
+    /// The surveyed landmark it stands for (most of its members'), if any.
+    pub label: Option<u32>,
+    /// Its distance from that surveyed landmark after the fit [m].
+    pub error_m: Option<f64>,
+    /// Its members: robot, the robot's landmark id, and the surveyed landmark that is.
+    pub members: Vec<(String, LandmarkId, Option<u32>)>,
+}
+
+/// A landmark to score: its members `(robot id, the robot's landmark id)` and position.
+pub(crate) type ScoredLandmark<'a> = (Vec<(&'a str, LandmarkId)>, Vector2<f64>);
+
+/// A scored map: its scores, the rigid fit `truth_from_world` onto the survey, and the
+/// labelled landmarks' estimated and surveyed positions the fit was made on.
+pub(crate) struct ScoredMap {
+    pub(crate) scores: MapScores,
+    pub(crate) fit: Option<Pose2>,
+    pub(crate) from: Vec<Vector2<f64>>,
+    pub(crate) to: Vec<Vector2<f64>>,
+}
+
+/// `merged` as [`score_map`] takes it.
+pub(crate) fn scored_view(merged: &[MergedLandmark]) -> Vec<ScoredLandmark<'_>> {
+    merged
+        .iter()
+        .map(|(members, mean)| {
+            (members.iter().map(|(r, id)| (r.as_str(), *id)).collect(), Vector2::new(mean[0], mean[1]))
+        })
+        .collect()
+}
+
+/// Labels and scores a map given as landmark positions and their members: each landmark is
+/// the surveyed one most of its members are ([`label_cluster`]), and the labelled ones are
+/// fitted onto the survey ([`fit_onto_survey`]).
+pub(crate) fn score_map(
+    landmarks: &[ScoredLandmark<'_>],
+    robots: &[FleetRobot],
+    truth: &[(u32, [f64; 2])],
+    batch_rmse_m: Option<f64>,
+) -> ScoredMap {
+    let truth_of: BTreeMap<u32, Vector2<f64>> =
+        truth.iter().map(|&(s, [x, y])| (s, Vector2::new(x, y))).collect();
+    let subject_of: BTreeMap<&str, &BTreeMap<LandmarkId, u32>> =
+        robots.iter().map(|r| (r.id.as_str(), &r.subject_of_id)).collect();
+    let (mut from, mut to) = (Vec::new(), Vec::new());
+    let (mut wrong_members, mut per_subject) = (0, BTreeMap::<u32, usize>::new());
+    let mut labels = Vec::with_capacity(landmarks.len());
+    for (members, mean) in landmarks {
+        let label = label_cluster(members, &subject_of);
+        labels.push(label.map(|l| l.0));
+        let Some((subject, wrong)) = label else { continue };
+        wrong_members += wrong;
+        *per_subject.entry(subject).or_default() += 1;
+        if let Some(t) = truth_of.get(&subject) {
+            from.push(*mean);
+            to.push(*t);
+        }
+    }
+    let (fit, rmse) = fit_onto_survey(&from, &to);
+    let truth_from_world = fit.unwrap_or_default();
+    let detail = landmarks
+        .iter()
+        .zip(labels)
+        .map(|((members, mean), label)| {
+            let position = truth_from_world.transform_point(mean);
+            LandmarkDetail {
+                position_m: [position.x, position.y],
+                label,
+                error_m: label.and_then(|l| truth_of.get(&l)).map(|t| (position - t).norm()),
+                members: members
+                    .iter()
+                    .map(|&(robot, id)| {
+                        (robot.to_string(), id, subject_of.get(robot).and_then(|m| m.get(&id)).copied())
+                    })
+                    .collect(),
+            }
+        })
+        .collect();
+    let scores = MapScores {
+        landmarks: landmarks.len(),
+        covered: per_subject.len(),
+        duplicated: per_subject.values().filter(|&&n| n > 1).count(),
+        wrong_members,
+        landmark_rmse_m: rmse,
+        ratio_to_batch: rmse.zip(batch_rmse_m).map(|(r, b)| r / b),
+        detail,
+    };
+    ScoredMap { scores, fit, from, to }
+}
+
+/// The fleet plot of a map: `landmarks` mapped by `truth_from_world` over the survey, and the
+/// robots' `tracks`.
+pub(crate) fn fleet_plot(
+    title: String,
+    truth_from_world: &Pose2,
+    landmarks: &[Vector2<f64>],
+    truth: &[(u32, [f64; 2])],
+    tracks: Vec<PlotTrack>,
+) -> PlotData {
+    PlotData {
+        title,
+        reference_label: "ground truth (Vicon)".into(),
+        estimated_landmarks: landmarks
+            .iter()
+            .map(|p| {
+                let q = truth_from_world.transform_point(p);
+                [q.x, q.y]
+            })
+            .collect(),
+        true_landmarks: truth.iter().map(|&(_, p)| p).collect(),
+        tracks,
+        ..PlotData::default()
+    }
+}
+
 /// Which surveyed landmark a merged landmark is: the one most of its members are (ties: the
 /// smallest subject), with the number of members that are another one.
 pub(crate) fn label_cluster(
@@ -680,29 +818,19 @@ fn score(
     scans_before_start: u64,
     started: Instant,
 ) -> anyhow::Result<FleetEvalReport> {
-    let truth_of: BTreeMap<u32, Vector2<f64>> =
-        landmarks_true.iter().map(|&(s, [x, y])| (s, Vector2::new(x, y))).collect();
-    let subject_of: BTreeMap<&str, &BTreeMap<LandmarkId, u32>> =
-        robots.iter().map(|r| (r.id.as_str(), &r.subject_of_id)).collect();
-
     // The final alignment as `GET /api/v1/alignment` serves it (references by robot id), and
     // the merged map of that alignment.
     let view = server.build_version(duration_s).alignment;
-    let merged = server.world_landmarks();
-    let mut labelled: Vec<(u32, Vector2<f64>)> = Vec::new();
-    let (mut wrong_members, mut clusters_per_subject) = (0usize, BTreeMap::<u32, usize>::new());
-    for (members, estimate) in &merged {
-        let members: Vec<(&str, LandmarkId)> = members.iter().map(|(r, key)| (r.as_str(), key.id)).collect();
-        let Some((subject, wrong)) = label_cluster(&members, &subject_of) else { continue };
-        wrong_members += wrong;
-        *clusters_per_subject.entry(subject).or_default() += 1;
-        if truth_of.contains_key(&subject) {
-            labelled.push((subject, Vector2::new(estimate.mean_m[0], estimate.mean_m[1])));
-        }
-    }
-    let (from, to): (Vec<Vector2<f64>>, Vec<Vector2<f64>>) =
-        labelled.iter().map(|(s, p)| (*p, truth_of[s])).unzip();
-    let (map_fit, landmark_rmse_m) = fit_onto_survey(&from, &to);
+    let merged: Vec<MergedLandmark> = server
+        .world_landmarks()
+        .into_iter()
+        .map(|(members, estimate)| {
+            (members.into_iter().map(|(r, key)| (r, key.id)).collect(), estimate.mean_m)
+        })
+        .collect();
+    let ScoredMap { scores, fit: map_fit, from, to } =
+        score_map(&scored_view(&merged), robots, landmarks_true, None);
+    let landmark_rmse_m = scores.landmark_rmse_m;
     let rmse_through = |truth_from_world: &Pose2| rmse_through(truth_from_world, &from, &to);
 
     let statuses: Vec<_> = robots.iter().map(|r| view.robots.iter().find(|v| v.id == r.id)).collect();
@@ -769,6 +897,19 @@ fn score(
         });
     }
     let stats = server.stats();
+    let plot = fleet_plot(
+        format!(
+            "fleet of {}, {}, ids {}: merged landmark RMSE {} m (rigid fit)",
+            robots.len(),
+            settings.filter.as_str(),
+            if settings.known_ids { "shared" } else { "hidden" },
+            landmark_rmse_m.map_or("n/a".into(), |v| format!("{v:.3}")),
+        ),
+        &truth_from_world,
+        &from,
+        landmarks_true,
+        tracks,
+    );
     let outcome = FleetOutcome {
         robots: runs
             .iter()
@@ -781,32 +922,7 @@ fn score(
                 }),
             })
             .collect(),
-        merged: merged
-            .iter()
-            .map(|(members, estimate)| {
-                (members.iter().map(|(r, key)| (r.clone(), key.id)).collect(), estimate.mean_m)
-            })
-            .collect(),
-    };
-    let plot = PlotData {
-        title: format!(
-            "fleet of {}, {}, ids {}: merged landmark RMSE {} m (rigid fit)",
-            robots.len(),
-            settings.filter.as_str(),
-            if settings.known_ids { "shared" } else { "hidden" },
-            landmark_rmse_m.map_or("n/a".into(), |v| format!("{v:.3}")),
-        ),
-        reference_label: "ground truth (Vicon)".into(),
-        estimated_landmarks: from
-            .iter()
-            .map(|p| {
-                let q = truth_from_world.transform_point(p);
-                [q.x, q.y]
-            })
-            .collect(),
-        true_landmarks: landmarks_true.iter().map(|&(_, p)| p).collect(),
-        tracks,
-        ..PlotData::default()
+        merged,
     };
     Ok(FleetEvalReport {
         dataset: "synthetic",
@@ -816,11 +932,11 @@ fn score(
         duration_s,
         all_aligned: results.iter().all(|r| r.aligned),
         robots: results,
-        landmarks_fused: merged.len(),
+        landmarks_fused: scores.landmarks,
         landmarks_true: landmarks_true.len(),
-        landmarks_covered: clusters_per_subject.len(),
-        wrong_members,
-        duplicate_landmarks: clusters_per_subject.values().filter(|&&n| n > 1).count(),
+        landmarks_covered: scores.covered,
+        wrong_members: scores.wrong_members,
+        duplicate_landmarks: scores.duplicated,
         landmark_rmse_m,
         map_fit: map_fit.map(|p| [p.x, p.y, p.theta]),
         landmark_rmse_anchor_start_m,

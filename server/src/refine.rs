@@ -45,9 +45,10 @@ use fleetmap_slam::{LandmarkId, Pose2, RangeBearingModel, VelocityControl, Veloc
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 
 use crate::eval::{
-    FleetEvalArgs, FleetEvalReport, FleetRobot, fit_onto_survey, fmt_opt, label_cluster, load_mrclam_fleet,
-    rmse_through, run_fleet,
+    FleetEvalArgs, FleetEvalReport, FleetRobot, ScoredMap, fleet_plot, fmt_opt, load_mrclam_fleet,
+    rmse_through, run_fleet, score_map, scored_view,
 };
+pub use crate::eval::{LandmarkDetail, MapScores};
 
 /// Arguments of `fleetmap-server refine`.
 #[derive(Debug, Clone, clap::Args)]
@@ -114,38 +115,6 @@ pub struct RefinedRobot {
     pub ate_online_m: Option<f64>,
     /// ATE of the refined trajectory [m].
     pub ate_refined_m: Option<f64>,
-}
-
-/// One map's scores.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct MapScores {
-    /// Landmarks.
-    pub landmarks: usize,
-    /// Surveyed landmarks some landmark stands for.
-    pub covered: usize,
-    /// Surveyed landmarks held by more than one.
-    pub duplicated: usize,
-    /// Members that are another surveyed landmark than their landmark's label.
-    pub wrong_members: usize,
-    /// RMSE after one rigid fit onto the survey [m].
-    pub landmark_rmse_m: Option<f64>,
-    /// That RMSE over the batch optimum's.
-    pub ratio_to_batch: Option<f64>,
-    /// Every landmark: where it is and what it holds.
-    pub detail: Vec<LandmarkDetail>,
-}
-
-/// One landmark of a scored map.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct LandmarkDetail {
-    /// Its position mapped by the fit onto the survey (unfitted if there is none) [m].
-    pub position_m: [f64; 2],
-    /// The surveyed landmark it stands for (most of its members'), if any.
-    pub label: Option<u32>,
-    /// Its distance from that surveyed landmark after the fit [m].
-    pub error_m: Option<f64>,
-    /// Its members: robot, the robot's landmark id, and the surveyed landmark that is.
-    pub members: Vec<(String, LandmarkId, Option<u32>)>,
 }
 
 /// The result of `fleetmap-server refine`.
@@ -384,66 +353,6 @@ fn robot_factors(
     Ok((EmRobot { poses, odometry, observations, sightings: Vec::new() }, times))
 }
 
-/// A landmark to score: its members `(robot id, the robot's landmark id)` and position.
-type ScoredLandmark<'a> = (Vec<(&'a str, LandmarkId)>, Vector2<f64>);
-
-/// Labels and scores a map given as landmark positions and their members.
-fn score_map(
-    landmarks: &[ScoredLandmark<'_>],
-    robots: &[FleetRobot],
-    truth: &[(u32, [f64; 2])],
-    batch_rmse_m: Option<f64>,
-) -> (MapScores, Option<Pose2>, Vec<Vector2<f64>>) {
-    let truth_of: BTreeMap<u32, Vector2<f64>> =
-        truth.iter().map(|&(s, [x, y])| (s, Vector2::new(x, y))).collect();
-    let subject_of: BTreeMap<&str, &BTreeMap<LandmarkId, u32>> =
-        robots.iter().map(|r| (r.id.as_str(), &r.subject_of_id)).collect();
-    let (mut from, mut to) = (Vec::new(), Vec::new());
-    let (mut wrong_members, mut per_subject) = (0, BTreeMap::<u32, usize>::new());
-    let mut labels = Vec::with_capacity(landmarks.len());
-    for (members, mean) in landmarks {
-        let label = label_cluster(members, &subject_of);
-        labels.push(label.map(|l| l.0));
-        let Some((subject, wrong)) = label else { continue };
-        wrong_members += wrong;
-        *per_subject.entry(subject).or_default() += 1;
-        if let Some(t) = truth_of.get(&subject) {
-            from.push(*mean);
-            to.push(*t);
-        }
-    }
-    let (fit, rmse) = fit_onto_survey(&from, &to);
-    let truth_from_world = fit.unwrap_or_default();
-    let detail = landmarks
-        .iter()
-        .zip(labels)
-        .map(|((members, mean), label)| {
-            let position = truth_from_world.transform_point(mean);
-            LandmarkDetail {
-                position_m: [position.x, position.y],
-                label,
-                error_m: label.and_then(|l| truth_of.get(&l)).map(|t| (position - t).norm()),
-                members: members
-                    .iter()
-                    .map(|&(robot, id)| {
-                        (robot.to_string(), id, subject_of.get(robot).and_then(|m| m.get(&id)).copied())
-                    })
-                    .collect(),
-            }
-        })
-        .collect();
-    let scores = MapScores {
-        landmarks: landmarks.len(),
-        covered: per_subject.len(),
-        duplicated: per_subject.values().filter(|&&n| n > 1).count(),
-        wrong_members,
-        landmark_rmse_m: rmse,
-        ratio_to_batch: rmse.zip(batch_rmse_m).map(|(r, b)| r / b),
-        detail,
-    };
-    (scores, fit, from)
-}
-
 /// EM from the end of an online replay, and both maps scored (see the module docs).
 #[allow(clippy::too_many_arguments)]
 pub fn refine_fleet(
@@ -455,15 +364,7 @@ pub fn refine_fleet(
     config: &EmConfig,
     batch_rmse_m: Option<f64>,
 ) -> anyhow::Result<RefineReport> {
-    let online_map: Vec<ScoredLandmark<'_>> = online
-        .outcome
-        .merged
-        .iter()
-        .map(|(members, mean)| {
-            (members.iter().map(|(r, id)| (r.as_str(), *id)).collect(), Vector2::new(mean[0], mean[1]))
-        })
-        .collect();
-    let (online_scores, _, _) = score_map(&online_map, robots, truth, batch_rmse_m);
+    let online_scores = score_map(&scored_view(&online.outcome.merged), robots, truth, batch_rmse_m).scores;
 
     let (mut problem, which) = build_problem(robots, online, noise)?;
     let started = Instant::now();
@@ -475,7 +376,8 @@ pub fn refine_fleet(
         members[l].push((robots[which[key.robot].0].id.as_str(), key.track));
     }
     let refined_map: Vec<_> = members.into_iter().zip(problem.landmarks.iter().copied()).collect();
-    let (refined_scores, fit, fitted_landmarks) = score_map(&refined_map, robots, truth, batch_rmse_m);
+    let ScoredMap { scores: refined_scores, fit, from: fitted_landmarks, .. } =
+        score_map(&refined_map, robots, truth, batch_rmse_m);
     let truth_from_world = fit.unwrap_or_default();
 
     let mut results = Vec::new();
@@ -520,24 +422,17 @@ pub fn refine_fleet(
         });
     }
     let last = em_report.iterations.last().map_or(em_report.initial, |i| i.cost);
-    let plot = PlotData {
-        title: format!(
+    let plot = fleet_plot(
+        format!(
             "EM-refined fleet map ({} robots): landmark RMSE {} m (rigid fit)",
             which.len(),
             refined_scores.landmark_rmse_m.map_or("n/a".into(), |v| format!("{v:.3}"))
         ),
-        reference_label: "ground truth (Vicon)".into(),
-        estimated_landmarks: fitted_landmarks
-            .iter()
-            .map(|p| {
-                let q = truth_from_world.transform_point(p);
-                [q.x, q.y]
-            })
-            .collect(),
-        true_landmarks: truth.iter().map(|&(_, p)| p).collect(),
+        &truth_from_world,
+        &fitted_landmarks,
+        truth,
         tracks,
-        ..PlotData::default()
-    };
+    );
     Ok(RefineReport {
         name: name.to_string(),
         filter: online.filter,

@@ -33,10 +33,8 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use nalgebra::{Matrix2, Matrix3, Vector2};
 
-use super::{EmConfig, EmProblem, MODEL, TrackKey, fit_point};
+use super::{EmConfig, EmProblem, MODEL, TrackKey, fit_point, point_data};
 use crate::association::chi2_quantile;
-use crate::estimator::RangeBearing;
-use crate::geometry::Pose2;
 
 /// Settings of the correspondence step.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -102,13 +100,7 @@ fn summarize(
     config: &EmConfig,
 ) -> Option<Summary> {
     let robot = &problem.robots[key.robot];
-    let data: Vec<(Pose2, RangeBearing, Matrix2<f64>)> = observations
-        .iter()
-        .map(|&i| {
-            let o = &robot.observations[i];
-            (robot.poses[o.pose], o.z, o.information)
-        })
-        .collect();
+    let data = point_data(problem, observations.iter().map(|&i| (key.robot, i)));
     let start = problem.landmarks[problem.assignment[&key]];
     let (mean, information) = fit_point(start, &data, config.huber_k, config.landmark_iterations);
     let noise = information.try_inverse()?;
@@ -121,6 +113,11 @@ fn summarize(
     from_poses /= observations.len() as f64;
     let covariance = noise + from_poses;
     covariance.iter().all(|v| v.is_finite()).then_some(Summary { mean, covariance })
+}
+
+/// `dᵀ S⁻¹ d`; `None` when `S` is singular.
+fn mahalanobis2(d: &Vector2<f64>, s: &Matrix2<f64>) -> Option<f64> {
+    s.try_inverse().map(|inv| (d.transpose() * inv * d)[0])
 }
 
 /// Re-estimates `problem.assignment` (see the module docs); returns how many tracks moved.
@@ -181,9 +178,7 @@ pub(crate) fn reassociate(
                     Some(s) => fused
                         .iter()
                         .filter_map(|(&l, (mean, covariance))| {
-                            let d = s.mean - mean;
-                            let inv = (s.covariance + covariance).try_inverse()?;
-                            let d2 = (d.transpose() * inv * d)[0];
+                            let d2 = mahalanobis2(&(s.mean - mean), &(s.covariance + covariance))?;
                             (d2 <= association.gate_chi2).then_some((d2, l))
                         })
                         .collect(),
@@ -209,10 +204,7 @@ pub(crate) fn reassociate(
                 // duplicate is consistent with the best, and joining one is then right).
                 let rival = |best: usize, other: usize| {
                     let ((ma, ca), (mb, cb)) = (&fused[&best], &fused[&other]);
-                    let d = ma - mb;
-                    (ca + cb)
-                        .try_inverse()
-                        .is_none_or(|inv| (d.transpose() * inv * d)[0] > association.gate_chi2)
+                    mahalanobis2(&(ma - mb), &(ca + cb)).is_none_or(|d2| d2 > association.gate_chi2)
                 };
                 let clear_best = open.first().filter(|best| {
                     candidates
@@ -244,8 +236,9 @@ pub(crate) fn reassociate(
 
 /// Hard-EM local search over correspondences, scored by the objective itself: a track's move
 /// to a nearby landmark (swapping with the robot's own track there, if it has one), or, with
-/// [`LocalSearchConfig::splits`], out to a landmark of its own, is tried by re-estimating the landmarks and re-localizing the robot
-/// (the E- and M-steps restricted to what the move touches), and kept if it lowers
+/// [`LocalSearchConfig::splits`], out to a landmark of its own, is tried by re-estimating the
+/// landmarks and re-localizing the robot (the E- and M-steps restricted to what the move
+/// touches), and kept if it lowers
 ///
 /// ```text
 /// J = cost + λ · (number of landmarks),   λ = 2 ln n   (n observations)
@@ -289,9 +282,9 @@ pub(crate) fn local_search(problem: &mut EmProblem, search: &LocalSearchConfig, 
             let shared = |l: usize| base.assignment.iter().filter(|&(_, &m)| m == l).count() > 1;
             for &(key, current) in &tracks {
                 let here = base.landmarks[current];
-                let mut targets: Vec<Option<usize>> = robot_in
-                    .keys()
-                    .chain(base.assignment.values())
+                let mut targets: Vec<Option<usize>> = base
+                    .assignment
+                    .values()
                     .copied()
                     .filter(|&l| l != current && (base.landmarks[l] - here).norm() <= search.radius_m)
                     .map(Some)

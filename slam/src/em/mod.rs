@@ -511,14 +511,17 @@ fn robot_cost(problem: &EmProblem, r: usize, huber_k: Option<f64>) -> f64 {
 /// covariance at the result, or `None` (and the poses untouched) when the observations do not
 /// fix the trajectory.
 fn localize(problem: &mut EmProblem, r: usize, config: &EmConfig) -> Option<Vec<Matrix3<f64>>> {
+    // One linearization per point the poses reach: it gives the next step and, at the end,
+    // the marginals at the result.
+    let (mut h, mut g) = linearize_robot(problem, r, config.huber_k);
     // A trajectory the observations do not fix has a direction of zero information: damping
     // would let it wander there, so it is left as given.
-    linearize_robot(problem, r, config.huber_k).0.factor()?;
+    h.factor()?;
     let mut lambda = 1e-4;
     let mut current = robot_cost(problem, r, config.huber_k);
     for _ in 0..config.pose_iterations {
-        let (h, g) = linearize_robot(problem, r, config.huber_k);
-        let mut accepted = false;
+        let mut moved = false;
+        let mut progressed = false;
         // Marquardt's damping, scaled by the diagonal so units do not matter.
         for _ in 0..10 {
             let mut damped = h.clone();
@@ -541,17 +544,20 @@ fn localize(problem: &mut EmProblem, r: usize, config: &EmConfig) -> Option<Vec<
                 let decrease = current - trial;
                 current = trial;
                 lambda = (lambda / 3.0).max(1e-12);
-                accepted = decrease > config.relative_tolerance * current.max(f64::MIN_POSITIVE);
+                moved = true;
+                progressed = decrease > config.relative_tolerance * current.max(f64::MIN_POSITIVE);
                 break;
             }
             problem.robots[r].poses = before;
             lambda *= 4.0;
         }
-        if !accepted {
+        if moved {
+            (h, g) = linearize_robot(problem, r, config.huber_k);
+        }
+        if !progressed {
             break;
         }
     }
-    let (h, _) = linearize_robot(problem, r, config.huber_k);
     h.factor().map(|f| f.marginal_covariances())
 }
 
@@ -581,16 +587,24 @@ fn map_some_landmarks(problem: &mut EmProblem, config: &EmConfig, which: &[usize
         if observed.is_empty() {
             continue;
         }
-        let data: Vec<(Pose2, RangeBearing, Matrix2<f64>)> = observed
-            .iter()
-            .map(|&(r, i)| {
-                let o = &problem.robots[r].observations[i];
-                (problem.robots[r].poses[o.pose], o.z, o.information)
-            })
-            .collect();
+        let data = point_data(problem, observed.iter().copied());
         problem.landmarks[l] =
             fit_point(problem.landmarks[l], &data, config.huber_k, config.landmark_iterations).0;
     }
+}
+
+/// What [`fit_point`] takes for the observations `(robot, observation index)`: each one's
+/// observing pose, measurement and information.
+pub(crate) fn point_data(
+    problem: &EmProblem,
+    observed: impl Iterator<Item = (usize, usize)>,
+) -> Vec<(Pose2, RangeBearing, Matrix2<f64>)> {
+    observed
+        .map(|(r, i)| {
+            let o = &problem.robots[r].observations[i];
+            (problem.robots[r].poses[o.pose], o.z, o.information)
+        })
+        .collect()
 }
 
 /// Gauss–Newton (IRLS) for one point seen from known poses, from `start`; returns the point
