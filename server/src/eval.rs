@@ -128,6 +128,10 @@ pub struct FleetEvalArgs {
     /// Leave the robot-robot sightings out (landmark alignment only).
     #[arg(long)]
     pub no_sightings: bool,
+    /// The robot whose start frame is the world frame (`r1`…); default: the first to send, as
+    /// a server without `--anchor` does. A robot of the fleet, or the run is refused.
+    #[arg(long, value_name = "ROBOT")]
+    pub anchor: Option<String>,
 }
 
 /// One robot's input to [`run_fleet`].
@@ -179,6 +183,8 @@ pub struct FleetSettings {
     pub quiet: bool,
     /// The server's sighting pairing; `None`: sightings are not replayed.
     pub sightings: Option<SightingConfig>,
+    /// The anchor robot's id (`CoreConfig::anchor_robot`); `None`: the first to send.
+    pub anchor: Option<String>,
 }
 
 /// One robot's results.
@@ -384,6 +390,12 @@ pub fn load_mrclam_fleet(
             robots.len()
         );
     }
+    if let Some(anchor) = &args.anchor
+        && !robots.iter().any(|r| &r.id == anchor)
+    {
+        let ids: Vec<&str> = robots.iter().map(|r| r.id.as_str()).collect();
+        anyhow::bail!("--anchor {anchor}: not a robot of this fleet ({})", ids.join(", "));
+    }
     let truth: Vec<(u32, [f64; 2])> = dataset.landmarks.iter().map(|l| (l.subject, [l.x_m, l.y_m])).collect();
     let (motion, sensor) = mrclam_models();
     let settings = FleetSettings {
@@ -403,6 +415,7 @@ pub fn load_mrclam_fleet(
             max_turn_rate_radps: MRCLAM_MAX_TURN_RATE_RADPS,
             ..SightingConfig::default()
         }),
+        anchor: args.anchor.clone(),
     };
     Ok((dataset.name(), robots, truth, settings))
 }
@@ -489,6 +502,7 @@ pub fn run_fleet(
         start_pose: StartPoseMode::Estimate,
         alignment: AlignmentConfig { known_ids: settings.known_ids, ..AlignmentConfig::default() },
         sightings: settings.sightings.clone().unwrap_or_default(),
+        anchor_robot: settings.anchor.clone(),
         ..CoreConfig::default()
     });
     let fleet = server.config().fleet.clone();

@@ -112,6 +112,7 @@ fn settings() -> FleetSettings {
         max_seconds: None,
         quiet: true,
         sightings: None,
+        anchor: None,
     }
 }
 
@@ -189,6 +190,16 @@ fn a_synthetic_fleet_with_unknown_starts_is_aligned_and_merged_correctly() {
     }
     assert_eq!(report.bytes_sent, report.robots.iter().map(|r| r.bytes_sent).sum::<u64>());
     assert_eq!(report.server_accepted, report.messages);
+
+    // A configured anchor (`--anchor`) fixes the world frame instead of the first to send.
+    let first_anchor = report.robots.iter().find(|r| r.anchor).map(|r| r.id.clone()).unwrap();
+    let other = robots.iter().map(|r| r.id.clone()).find(|id| *id != first_anchor).unwrap();
+    let anchored =
+        run_fleet(&robots, &landmarks, &FleetSettings { anchor: Some(other.clone()), ..settings() }).unwrap();
+    let anchors: Vec<&str> = anchored.robots.iter().filter(|r| r.anchor).map(|r| r.id.as_str()).collect();
+    assert_eq!(anchors, [other.as_str()]);
+    assert!(anchored.all_aligned, "{:#?}", anchored.robots);
+    assert!(anchored.landmark_rmse_m.unwrap() < 0.05, "{:?}", anchored.landmark_rmse_m);
 }
 
 /// The synthetic robots' noise as the refinement's factors (their controls' 0.01 noise at
@@ -268,11 +279,12 @@ fn eval_args(path: std::path::PathBuf) -> fleetmap_server::eval::FleetEvalArgs {
         max_seconds: None,
         seed: 0,
         no_sightings: false,
+        anchor: None,
     }
 }
 
 #[test]
-fn a_robot_whose_files_are_missing_is_left_out_of_the_fleet_and_one_robot_is_refused() {
+fn a_robot_whose_files_are_missing_is_left_out_of_the_fleet_one_robot_and_a_stranger_anchor_are_refused() {
     // The committed MR.CLAM 6 excerpt holds robots 1 and 2 only (agent/tests/data).
     let excerpt =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../agent/tests/data/mrclam/MRCLAM_Dataset6");
@@ -280,6 +292,14 @@ fn a_robot_whose_files_are_missing_is_left_out_of_the_fleet_and_one_robot_is_ref
         fleetmap_server::eval::load_mrclam_fleet(&eval_args(excerpt.clone())).unwrap();
     assert_eq!(robots.iter().map(|r| r.id.as_str()).collect::<Vec<_>>(), ["r1", "r2"]);
     assert_eq!(truth.len(), 15);
+    // An anchor that is not in the fleet is refused, naming it and the fleet.
+    let args =
+        fleetmap_server::eval::FleetEvalArgs { anchor: Some("r4".into()), ..eval_args(excerpt.clone()) };
+    let error = fleetmap_server::eval::load_mrclam_fleet(&args).unwrap_err().to_string();
+    assert!(error.contains("--anchor r4") && error.contains("r1, r2"), "{error}");
+    let args =
+        fleetmap_server::eval::FleetEvalArgs { anchor: Some("r2".into()), ..eval_args(excerpt.clone()) };
+    assert_eq!(fleetmap_server::eval::load_mrclam_fleet(&args).unwrap().3.anchor.as_deref(), Some("r2"));
 
     // Robot 1's files alone are no fleet: refused, naming the directory.
     let dir = tempfile::tempdir().unwrap();
