@@ -23,11 +23,23 @@
 //! degenerate covariance, so single sightings are kept but not used. The mutual pair gives
 //! `b`'s heading too (Zhou & Roumeliotis 2006; see `sighting.rs`).
 //!
-//! Consecutive sightings of one encounter share most of their error (both robots' pose
-//! estimates barely change within a second), so they are not independent evidence: per pair,
-//! at most one candidate per [`SightingConfig::spacing_s`] window of `t_a` (the pair with the
-//! smallest gap, ties the earlier), and the newest [`SightingConfig::max_candidates_per_pair`]
-//! windows. Each candidate is `a_from_b` from [`mutual_sighting_candidate`] with the two
+//! The sightings of one *encounter* share most of their error: both robots' pose estimates,
+//! and whatever is wrong with them, barely change while the two see each other. Several
+//! candidates of one encounter are therefore one piece of evidence seen several times, and
+//! PCM, which counts agreeing candidates as independent sources, must not be shown them as
+//! several. On MR.CLAM dataset 9, whose robots' own EKFs jump by metres, one encounter's
+//! candidates (three to eight, one per second) agreed with each other and aligned four robots
+//! wrongly, one 55.8 m out. So per robot pair the mutual pairs, in order of `t_a`, are cut
+//! into encounters:
+//! - a new encounter begins when `t_a` is more than [`SightingConfig::encounter_gap_s`] after
+//!   the previous mutual pair's;
+//! - one lasting longer than [`SightingConfig::max_encounter_s`] is cut into pieces that long
+//!   (robots travelling together keep re-observing landmarks, so their errors change).
+//!
+//! Each encounter gives one candidate, its pair with the smallest gap (ties: the earlier), and
+//! the newest [`SightingConfig::max_candidates_per_pair`] encounters are kept. Agreement
+//! between encounters is then a real test: a robot whose estimate jumped between two
+//! encounters gives two disagreeing candidates. Each candidate is `a_from_b` from [`mutual_sighting_candidate`] with the two
 //! observers' poses at their own stamps. Neither robot stood still between `t_a` and `t_b`:
 //! with speed and turn rate bounded by [`SightingConfig::max_speed_mps`] and
 //! [`SightingConfig::max_turn_rate_radps`], each measurement's noise is inflated to first
@@ -66,9 +78,13 @@ pub struct SightingConfig {
     pub max_speed_mps: f64,
     /// Fastest a robot turns, for the gap's noise inflation \[rad/s\]. Default 1 rad/s.
     pub max_turn_rate_radps: f64,
-    /// At most one candidate per robot pair in every window this long \[s\]. Default 1 s.
-    pub spacing_s: f64,
-    /// Candidates kept per robot pair (the newest windows). Default 8.
+    /// A mutual pair more than this after the previous one of the same robot pair begins a
+    /// new encounter \[s\]. Default 10 s: MR.CLAM's robots see each other in bursts a few
+    /// seconds long, with sightings about a second apart within one.
+    pub encounter_gap_s: f64,
+    /// An encounter longer than this is cut into pieces this long \[s\]. Default 30 s.
+    pub max_encounter_s: f64,
+    /// Candidates kept per robot pair, one per encounter (the newest encounters). Default 8.
     pub max_candidates_per_pair: usize,
     /// Sightings kept per observer (the newest by stamp). Default 4096.
     pub max_per_observer: usize,
@@ -81,7 +97,8 @@ impl Default for SightingConfig {
             noise: SightingNoise { range_std_m: 0.1, bearing_std_rad: 0.01 },
             max_speed_mps: 0.5,
             max_turn_rate_radps: 1.0,
-            spacing_s: 1.0,
+            encounter_gap_s: 10.0,
+            max_encounter_s: 30.0,
             max_candidates_per_pair: 8,
             max_per_observer: 4096,
         }
@@ -291,23 +308,29 @@ impl SightingStore {
                 if seen_by_b.is_empty() {
                     continue;
                 }
-                // Per window of `t_a`: the pair with the smallest gap (ties: the earlier t_a).
-                let mut windows: BTreeMap<i64, (&Stored, &Stored, f64)> = BTreeMap::new();
+                // Per encounter (module docs): the pair with the smallest gap (ties: the earlier
+                // t_a, which comes first). `seen_by_a` is in stamp order.
+                let mut encounters: Vec<(&Stored, &Stored, f64)> = Vec::new();
+                let (mut start_s, mut last_s) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
                 for &sa in &seen_by_a {
                     let Some((sb, gap)) = nearest(&seen_by_b, sa.t_s, self.config.max_gap_s) else {
                         continue;
                     };
                     mutual_pairs += 1;
-                    let window = (sa.t_s / self.config.spacing_s).floor() as i64;
-                    let better = windows.get(&window).is_none_or(|&(best_a, _, best_gap)| {
-                        gap < best_gap || (gap == best_gap && sa.t_s < best_a.t_s)
-                    });
-                    if better {
-                        windows.insert(window, (sa, sb, gap));
+                    let new_encounter = sa.t_s - last_s > self.config.encounter_gap_s
+                        || sa.t_s - start_s > self.config.max_encounter_s;
+                    last_s = sa.t_s;
+                    if new_encounter {
+                        start_s = sa.t_s;
+                        encounters.push((sa, sb, gap));
+                    } else if let Some(best) = encounters.last_mut()
+                        && gap < best.2
+                    {
+                        *best = (sa, sb, gap);
                     }
                 }
-                let skip = windows.len().saturating_sub(self.config.max_candidates_per_pair);
-                for (sa, sb, gap) in windows.into_values().skip(skip) {
+                let skip = encounters.len().saturating_sub(self.config.max_candidates_per_pair);
+                for (sa, sb, gap) in encounters.into_iter().skip(skip) {
                     if let Some(candidate) = self.candidate(sa, sb, gap) {
                         out.push(PairCandidate {
                             robot_a: a.clone(),
@@ -464,34 +487,44 @@ mod tests {
     }
 
     #[test]
-    fn one_candidate_per_window_the_nearest_in_time() {
-        // Sightings of a at 10.0, 10.3, 10.6 (one window), partners at 10.28.
-        let (by_a, by_b, _) = encounter(&[10.0, 10.3, 10.6, 12.5], &[10.28, 12.5]);
+    fn one_candidate_per_encounter_the_nearest_in_time() {
+        // One encounter at 10.0-12.5 s (its best pair: 10.3 ↔ 10.28), a second from 40 s (more
+        // than 10 s after the first's last pair; its best 41.0 ↔ 41.1), and a long third one
+        // of a pair every second from 100 s to 165 s, all with the same gap, cut at 30 s:
+        // pieces starting at 100, 131 and 162 s, each represented by its first pair.
+        let long: Vec<f64> = (100..=165).map(f64::from).collect();
+        let mut times_a = vec![10.0, 10.3, 10.6, 12.5, 40.0, 41.0];
+        times_a.extend(&long);
+        let mut times_b = vec![10.28, 12.6, 40.2, 41.1];
+        times_b.extend(long.iter().map(|t| t + 0.125));
+        let (by_a, by_b, _) = encounter(&times_a, &times_b);
         let mut store = SightingStore::new(SightingConfig::default());
         store.apply("a", 1, &by_a);
         store.apply("b", 1, &by_b);
         let pairs = store.pair(all_known);
         let stamps: Vec<f64> = pairs.iter().map(|p| p.t_s).collect();
-        assert_eq!(stamps, vec![10.3, 12.5]);
-        assert_eq!(store.stats().mutual_pairs, 4);
-        // Only the newest windows are kept.
-        let config = SightingConfig { max_candidates_per_pair: 1, ..SightingConfig::default() };
+        assert_eq!(stamps, vec![10.3, 41.0, 100.0, 131.0, 162.0]);
+        assert_eq!(store.stats().mutual_pairs, 6 + long.len());
+        // Only the newest encounters are kept.
+        let config = SightingConfig { max_candidates_per_pair: 2, ..SightingConfig::default() };
         let mut store = SightingStore::new(config);
         store.apply("a", 1, &by_a);
         store.apply("b", 1, &by_b);
-        assert_eq!(store.pair(all_known).iter().map(|p| p.t_s).collect::<Vec<_>>(), vec![12.5]);
+        assert_eq!(store.pair(all_known).iter().map(|p| p.t_s).collect::<Vec<_>>(), vec![131.0, 162.0]);
     }
 
     #[test]
     fn duplicates_and_reordering_give_the_same_candidates() {
-        let times: Vec<f64> = (0..30).map(|i| 5.0 + 0.37 * f64::from(i)).collect();
+        // Ten encounters 20 s apart, three sightings 0.37 s apart in each.
+        let times: Vec<f64> =
+            (0..30).map(|i| 5.0 + 20.0 * f64::from(i / 3) + 0.37 * f64::from(i % 3)).collect();
         let shifted: Vec<f64> = times.iter().map(|t| t + 0.05).collect();
         let (by_a, by_b, _) = encounter(&times, &shifted);
         let mut reference = SightingStore::new(SightingConfig::default());
         reference.apply("a", 1, &by_a);
         reference.apply("b", 1, &by_b);
         let expected = reference.pair(all_known);
-        assert!(expected.len() >= 8);
+        assert_eq!(expected.len(), 8);
         // Messages of 3 entries, each sent twice, in a scrambled order, with other seqs.
         let mut messages: Vec<(&str, u64, Vec<SightingEntry>)> = Vec::new();
         for (robot, entries) in [("a", &by_a), ("b", &by_b)] {

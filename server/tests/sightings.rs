@@ -2,10 +2,11 @@
 //! poses and no landmarks in common are aligned by mutual sightings alone; wrong sightings are
 //! kept out by PCM; duplicated and reordered sighting messages give the same alignment; bad
 //! sighting messages are rejected and counted, and change nothing; a server restarted on its
-//! store keeps the sightings and the alignment they gave.
+//! store keeps the sightings and the alignment they gave; the sightings of one encounter
+//! count as one piece of evidence, so an estimate that jumped cannot align a robot alone.
 //!
 //! The scene is built by hand (seeded ChaCha8): robot r1's map frame is the world, robot r2's
-//! is `WORLD_FROM_R2`; both drive circles near each other and see each other every 2 s, r2
+//! is `WORLD_FROM_R2`; both drive circles near each other and see each other every 12 s, r2
 //! 0.05 s after r1, with range and bearing noise. Each robot reports its own pose in its own map
 //! frame (exact, with a small covariance).
 
@@ -25,8 +26,9 @@ const WORLD_FROM_R2: [f64; 3] = [3.0, -2.0, 1.1];
 /// Measurement noise of the simulated sightings (below the server's default model).
 const RANGE_STD_M: f64 = 0.05;
 const BEARING_STD_RAD: f64 = 0.005;
-/// Time between encounters \[s\] and r2's delay after r1 \[s\].
-const ENCOUNTER_S: f64 = 2.0;
+/// Time between encounters \[s\] (more than the server's 10 s `encounter_gap_s`, so each is
+/// its own) and r2's delay after r1 \[s\].
+const ENCOUNTER_S: f64 = 12.0;
 const DELAY_S: f64 = 0.05;
 
 fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
@@ -74,20 +76,30 @@ fn sight(
     }
 }
 
-/// Each robot's sightings of the other at the encounters `0, 2, …` up to `until_s`.
-fn encounters(rng: &mut ChaCha8Rng, until_s: f64) -> (Vec<proto::SightingEntry>, Vec<proto::SightingEntry>) {
+/// Each robot's sightings of the other at `times`, r2's reported pose displaced in its map by
+/// `r2_jump` (an estimate that jumped: `jump ⊕ true pose in the map`).
+fn mutual(
+    rng: &mut ChaCha8Rng,
+    times: &[f64],
+    r2_jump: &Pose2,
+) -> (Vec<proto::SightingEntry>, Vec<proto::SightingEntry>) {
     let map_from_world = world_from_r2().inverse();
     let (mut by_r1, mut by_r2) = (Vec::new(), Vec::new());
-    let mut t = 0.0;
-    while t <= until_s {
+    for &t in times {
         let (a, b) = (r1_at(t), r2_at(t));
         by_r1.push(sight(rng, t, "r2", &a, &b, &a));
         let t2 = t + DELAY_S;
         let (a2, b2) = (r1_at(t2), r2_at(t2));
-        by_r2.push(sight(rng, t2, "r1", &b2, &a2, &map_from_world.compose(&b2)));
-        t += ENCOUNTER_S;
+        by_r2.push(sight(rng, t2, "r1", &b2, &a2, &r2_jump.compose(&map_from_world.compose(&b2))));
     }
     (by_r1, by_r2)
+}
+
+/// Each robot's sightings of the other at `count` encounters `0, 12, 24, …` s (each a single
+/// mutual pair), r2's estimate right.
+fn encounters(rng: &mut ChaCha8Rng, count: usize) -> (Vec<proto::SightingEntry>, Vec<proto::SightingEntry>) {
+    let times: Vec<f64> = (0..count).map(|k| k as f64 * ENCOUNTER_S).collect();
+    mutual(rng, &times, &Pose2::identity())
 }
 
 /// `robot`'s messages carrying `entries`, 3 per message, seqs from `first_seq`.
@@ -106,6 +118,13 @@ fn messages(robot: &str, first_seq: u64, entries: &[proto::SightingEntry]) -> Ve
             (key.clone(), proto::encode(&envelope).unwrap())
         })
         .collect()
+}
+
+/// r1's messages carrying `by_r1`, then r2's carrying `by_r2`.
+fn both(by_r1: &[proto::SightingEntry], by_r2: &[proto::SightingEntry]) -> Vec<(String, Vec<u8>)> {
+    let mut msgs = messages("r1", 0, by_r1);
+    msgs.extend(messages("r2", 0, by_r2));
+    msgs
 }
 
 /// `one` (a one-entry sightings envelope of robot "r1", epoch 1, seq < 251) with 8 more copies
@@ -158,10 +177,9 @@ fn assert_close(got: &Pose2, want: &Pose2, xy_m: f64, theta_rad: f64) {
 #[test]
 fn mutual_sightings_alone_align_two_robots_without_shared_landmarks() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
-    let (by_r1, by_r2) = encounters(&mut rng, 30.0);
+    let (by_r1, by_r2) = encounters(&mut rng, 16);
     // Nothing else is sent: no landmark of either robot, so no landmark alignment can run.
-    let mut msgs = messages("r1", 0, &by_r1);
-    msgs.extend(messages("r2", 0, &by_r2));
+    let msgs = both(&by_r1, &by_r2);
     let mut core = run(&msgs);
     let status = core.alignment_status("r2").unwrap();
     assert!(status.aligned, "{status:?}");
@@ -179,15 +197,13 @@ fn mutual_sightings_alone_align_two_robots_without_shared_landmarks() {
     assert_eq!((r2.evidence.accepted.landmarks, r2.reference.as_deref()), (0, Some("r1")));
 
     // Fewer than PCM's three consistent candidates: not aligned.
-    let (few_r1, few_r2) = encounters(&mut ChaCha8Rng::seed_from_u64(12), 2.0);
-    let mut msgs = messages("r1", 0, &few_r1);
-    msgs.extend(messages("r2", 0, &few_r2));
+    let (few_r1, few_r2) = encounters(&mut ChaCha8Rng::seed_from_u64(12), 2);
+    let msgs = both(&few_r1, &few_r2);
     assert!(!run(&msgs).alignment_status("r2").unwrap().aligned);
     // Each side's sightings 0.95 s apart from the other's (beyond the 0.5 s gap): no mutual
     // pair, nothing to align with.
     let late: Vec<_> = by_r2.iter().map(|e| proto::SightingEntry { t_s: e.t_s + 0.9, ..e.clone() }).collect();
-    let mut msgs = messages("r1", 0, &by_r1);
-    msgs.extend(messages("r2", 0, &late));
+    let msgs = both(&by_r1, &late);
     let core = run(&msgs);
     assert!(!core.alignment_status("r2").unwrap().aligned);
     assert_eq!(core.sighting_stats().mutual_pairs, 0);
@@ -196,15 +212,14 @@ fn mutual_sightings_alone_align_two_robots_without_shared_landmarks() {
 #[test]
 fn wrong_sightings_are_rejected_by_pcm_and_do_not_move_the_transform() {
     let mut rng = ChaCha8Rng::seed_from_u64(21);
-    let (mut by_r1, by_r2) = encounters(&mut rng, 30.0);
+    let (mut by_r1, by_r2) = encounters(&mut rng, 16);
     // Three of the newest encounters: r1 saw some other robot (at another place) and labelled
     // it r2; r2 really saw r1 then, so each pairs into a wrong candidate.
     for k in [11, 13, 15] {
         by_r1[k].range_m += 1.5;
         by_r1[k].bearing_rad = wrap_angle(by_r1[k].bearing_rad + 0.6);
     }
-    let mut msgs = messages("r1", 0, &by_r1);
-    msgs.extend(messages("r2", 0, &by_r2));
+    let msgs = both(&by_r1, &by_r2);
     let mut core = run(&msgs);
     let status = core.alignment_status("r2").unwrap();
     assert!(status.aligned, "{status:?}");
@@ -215,13 +230,12 @@ fn wrong_sightings_are_rejected_by_pcm_and_do_not_move_the_transform() {
 
     // As many wrong as right among the kept candidates, wrong ones mutually inconsistent: the
     // right clique still wins; every wrong one is outside it.
-    let (mut by_r1, by_r2) = encounters(&mut ChaCha8Rng::seed_from_u64(22), 30.0);
+    let (mut by_r1, by_r2) = encounters(&mut ChaCha8Rng::seed_from_u64(22), 16);
     for (i, k) in [9, 11, 13, 15].into_iter().enumerate() {
         by_r1[k].range_m += 0.8 + 0.7 * i as f64;
         by_r1[k].bearing_rad = wrap_angle(by_r1[k].bearing_rad - 0.4 * (i as f64 + 1.0));
     }
-    let mut msgs = messages("r1", 0, &by_r1);
-    msgs.extend(messages("r2", 0, &by_r2));
+    let msgs = both(&by_r1, &by_r2);
     let core = run(&msgs);
     let status = core.alignment_status("r2").unwrap();
     assert!(status.aligned, "{status:?}");
@@ -230,11 +244,45 @@ fn wrong_sightings_are_rejected_by_pcm_and_do_not_move_the_transform() {
 }
 
 #[test]
+fn one_encounter_is_one_piece_of_evidence_so_a_jumped_estimate_aligns_nothing() {
+    // MR.CLAM dataset 9's failure: r2's estimate jumped (here 1.5 m and 0.4 rad in its map)
+    // and the two robots then saw each other every second for 8 s. Every mutual pair of that
+    // encounter gives the same wrong transform, so they agree with each other.
+    let jump = Pose2::new(1.5, -0.5, 0.4);
+    let burst: Vec<f64> = (0..9).map(f64::from).collect();
+    // The burst, then single-pair encounters at `later` s after r2's estimate recovered.
+    let burst_then = |seed: u64, later: &[f64]| {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (mut by_r1, mut by_r2) = mutual(&mut rng, &burst, &jump);
+        let (later_r1, later_r2) = mutual(&mut rng, later, &Pose2::identity());
+        by_r1.extend(later_r1);
+        by_r2.extend(later_r2);
+        run(&both(&by_r1, &by_r2))
+    };
+    let core = burst_then(51, &[]);
+    assert_eq!((core.sighting_stats().mutual_pairs, core.sighting_stats().candidates), (9, 1));
+    assert!(
+        !core.alignment_status("r2").unwrap().aligned,
+        "one encounter is one candidate, fewer than PCM's three"
+    );
+
+    // Three encounters after the burst: the burst disagrees with them, and they align r2
+    // correctly without it.
+    let status = burst_then(52, &[30.0, 45.0, 60.0]).alignment_status("r2").unwrap();
+    assert!(status.aligned, "{status:?}");
+    assert_close(&status.world_from_robot, &world_from_r2(), 0.15, 0.03);
+    assert_eq!(status.tally.rejected(CandidateKind::Sighting), 1);
+
+    // Two good encounters and the jumped one: no three agree, so r2 stays unaligned rather
+    // than trusting either side.
+    assert!(!burst_then(53, &[30.0, 45.0]).alignment_status("r2").unwrap().aligned);
+}
+
+#[test]
 fn duplicated_and_reordered_sighting_messages_give_the_same_alignment() {
     let mut rng = ChaCha8Rng::seed_from_u64(31);
-    let (by_r1, by_r2) = encounters(&mut rng, 30.0);
-    let mut msgs = messages("r1", 0, &by_r1);
-    msgs.extend(messages("r2", 0, &by_r2));
+    let (by_r1, by_r2) = encounters(&mut rng, 16);
+    let msgs = both(&by_r1, &by_r2);
     let reference = run(&msgs).alignment_status("r2").unwrap();
     assert!(reference.aligned);
     for seed in 0..4 {
@@ -256,9 +304,8 @@ fn duplicated_and_reordered_sighting_messages_give_the_same_alignment() {
 #[test]
 fn bad_sighting_messages_are_rejected_counted_and_change_nothing() {
     let mut rng = ChaCha8Rng::seed_from_u64(41);
-    let (by_r1, by_r2) = encounters(&mut rng, 30.0);
-    let mut msgs = messages("r1", 0, &by_r1);
-    msgs.extend(messages("r2", 0, &by_r2));
+    let (by_r1, by_r2) = encounters(&mut rng, 16);
+    let msgs = both(&by_r1, &by_r2);
     let mut core = run(&msgs);
     let before = (core.alignment_status("r2").unwrap(), core.sighting_stats(), core.stats().accepted);
 
@@ -333,9 +380,8 @@ fn a_server_restarted_on_its_store_keeps_the_sightings_and_their_alignment() {
     use fleetmap_server::sightings::SightingConfig;
     use fleetmap_server::store::Store;
     let mut rng = ChaCha8Rng::seed_from_u64(41);
-    let (by_r1, by_r2) = encounters(&mut rng, 60.0);
-    let mut msgs = messages("r1", 0, &by_r1);
-    msgs.extend(messages("r2", 0, &by_r2));
+    let (by_r1, by_r2) = encounters(&mut rng, 31);
+    let mut msgs = both(&by_r1, &by_r2);
     msgs.shuffle(&mut ChaCha8Rng::seed_from_u64(42));
     // A bound below the 31 sightings per robot, so the store also sees evictions.
     let config = || CoreConfig {
@@ -381,7 +427,7 @@ fn a_server_restarted_on_its_store_keeps_the_sightings_and_their_alignment() {
     // r2's new epoch (a new map frame) deletes its stored sightings; r1's stay.
     drop(store);
     let mut store = Store::open(&path, proto::keys::DEFAULT_FLEET).unwrap();
-    let (next, _) = encounters(&mut rng, 0.0);
+    let (next, _) = encounters(&mut rng, 1);
     let key = proto::keys::robot_topic(proto::keys::DEFAULT_FLEET, "r2", TopicKind::Sightings);
     let body = proto::Body::RobotSightings(proto::RobotSightings { pose: next[0].pose, entries: vec![] });
     let envelope = proto::Envelope::new("r2".into(), 2, 0, 70.0, body);
