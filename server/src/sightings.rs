@@ -39,11 +39,11 @@
 //! Each encounter gives one candidate, its pair with the smallest gap (ties: the earlier), and
 //! the newest [`SightingConfig::max_candidates_per_pair`] encounters are kept. Agreement
 //! between encounters is then a real test: a robot whose estimate jumped between two
-//! encounters gives two disagreeing candidates. Each candidate is `a_from_b` from [`mutual_sighting_candidate`] with the two
-//! observers' poses at their own stamps. Neither robot stood still between `t_a` and `t_b`:
-//! with speed and turn rate bounded by [`SightingConfig::max_speed_mps`] and
-//! [`SightingConfig::max_turn_rate_radps`], each measurement's noise is inflated to first
-//! order by the motion the gap `g` allows,
+//! encounters gives two disagreeing candidates. Each candidate is `a_from_b` from
+//! [`mutual_sighting_candidate`] with the two observers' poses at their own stamps. Neither
+//! robot stood still between `t_a` and `t_b`: with speed and turn rate bounded by
+//! [`SightingConfig::max_speed_mps`] and [`SightingConfig::max_turn_rate_radps`], each
+//! measurement's noise is inflated to first order by the motion the gap `g` allows,
 //!
 //! ```text
 //! σ_r² = σ_r0² + (v g)²,    σ_φ² = σ_φ0² + (ω g)² + (v g / r)²     (r: the shorter range)
