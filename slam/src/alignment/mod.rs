@@ -14,6 +14,10 @@
 //!   nearest neighbours in a Mahalanobis gate, refinement) and the accept/refuse decision
 //!   (minimum inliers, significance against chance agreement, ambiguity against the
 //!   second-best distinct hypothesis).
+//! - [`grids`]: occupancy-grid map alignment without a prior (a global correlative search
+//!   over all rotations at a coarse resolution, refined by the scan matcher; accepted only
+//!   when the maps' free space does not contradict it and no distinct rival fits nearly as
+//!   well), a [`CandidateKind::Grid`] candidate.
 //! - [`sighting`]: the relative pose of two map frames from a mutual robot-robot sighting and
 //!   both robots' pose estimates, with its covariance (a [`CandidateKind::Sighting`] candidate).
 //! - [`pcm`] and [`clique`]: pairwise consistency maximization over candidate relative poses
@@ -30,6 +34,7 @@
 //! perturbation, the convention of the rest of the crate (see [`se2`]).
 
 pub mod clique;
+pub mod grids;
 pub mod landmarks;
 pub mod pcm;
 pub mod procrustes;
@@ -42,6 +47,10 @@ use nalgebra::{Matrix2, Matrix3};
 use std::fmt;
 use thiserror::Error;
 
+pub use grids::{
+    GridAlignment, GridAlignmentConfig, GridAlignmentError, GridAlignmentOutcome, GridRefusal,
+    GridRefusalReason, align_grids,
+};
 pub use landmarks::{
     AlignmentOutcome, AlignmentStatistics, Correspondence, LandmarkAlignment, LandmarkAlignmentConfig,
     Refusal, RefusalReason, align_landmarks,

@@ -129,6 +129,41 @@ impl OccupancyGrid {
         Ok(Self { config, tiles: BTreeMap::new(), revision: 0 })
     }
 
+    /// A grid holding the given tiles' log-odds (each clamped to the config's range), at
+    /// revision 1 (0 if there are none): how a grid received tile by tile (the server's copy
+    /// of a robot's map) becomes one the scan matcher can search. A tile given twice keeps the
+    /// last copy; a non-finite value is an error naming its cell.
+    pub fn from_tiles(
+        config: GridConfig,
+        tiles: impl IntoIterator<Item = (TileIndex, [f32; TILE_CELLS])>,
+    ) -> Result<Self, GridError> {
+        let mut grid = Self::new(config)?;
+        let (l_min, l_max) = (config.log_odds_min, config.log_odds_max);
+        for (index, mut log_odds) in tiles {
+            let side = i64::from(TILE_SIDE);
+            let (x, y) = (i64::from(index.x) * side, i64::from(index.y) * side);
+            if x.abs() >= MAX_CELL_COORD || y.abs() >= MAX_CELL_COORD {
+                return Err(GridError::OutOfBounds {
+                    what: "tile",
+                    x_m: x as f64 * config.resolution_m,
+                    y_m: y as f64 * config.resolution_m,
+                });
+            }
+            for (k, l) in log_odds.iter_mut().enumerate() {
+                if !l.is_finite() {
+                    return Err(GridError::InvalidParameter {
+                        name: "log-odds",
+                        reason: format!("{l} at {:?}", index.cell_at(k)),
+                    });
+                }
+                *l = l.clamp(l_min, l_max);
+            }
+            grid.tiles.insert(index, Arc::new(Tile { version: 1, log_odds }));
+        }
+        grid.revision = u32::from(!grid.tiles.is_empty());
+        Ok(grid)
+    }
+
     /// The grid's resolution and clamps.
     pub fn config(&self) -> &GridConfig {
         &self.config

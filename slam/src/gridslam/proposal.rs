@@ -47,7 +47,9 @@ use crate::grid::{
 use crate::motion::{OdometryControl, OdometryMotionModel};
 #[cfg(doc)]
 use crate::scanmatch::match_scan_with_prior;
-use crate::scanmatch::{ScanMatchConfig, ScanMatchError, floor_coord, match_points, prior_information};
+use crate::scanmatch::{
+    MatchOptions, ScanMatchConfig, ScanMatchError, floor_coord, match_points, prior_information,
+};
 use nalgebra::{Matrix3, Vector2, Vector3};
 use rand::Rng;
 
@@ -249,8 +251,11 @@ pub(crate) fn plan(
             &predicted.compose(robot_from_sensor),
             sensor_prior_information.as_ref(),
             &scan_match,
-            models.likelihood_max_distance_m,
-            false,
+            MatchOptions {
+                distance_cap_m: models.likelihood_max_distance_m,
+                with_covariance: false,
+                free_penalty: None,
+            },
         ) {
             Ok((m, pyramid)) => {
                 let matched = m.world_from_sensor.compose(&robot_from_sensor.inverse());

@@ -37,6 +37,21 @@ pub(crate) struct LookupPyramid {
     log_kernel_per_cell_sq: f64,
 }
 
+/// Free space as evidence against a pose: a cell the map has seen free (log-odds below
+/// `free_log_odds`) and more than 1.5 σ from every obstacle reads `−penalty` in the table
+/// instead of its (near-zero) kernel value, so a point that lands where the map saw through
+/// costs as much as a point on a wall earns. The pooled levels stay upper bounds: they are
+/// maxima of whatever level 0 holds. Used to match whole maps ([`crate::alignment::grids`]),
+/// where "walls on walls somewhere" is cheap and "walls across the other map's free space"
+/// is what gives a wrong fit away; a scan's own free space is not modelled this way.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct FreeSpacePenalty {
+    /// Cells below this log-odds are free.
+    pub(crate) free_log_odds: f32,
+    /// What a point on such a cell scores, negated.
+    pub(crate) penalty: f32,
+}
+
 impl LookupPyramid {
     /// The table over `rect` of `grid` with Gaussian kernel std `kernel_sigma_m`, and `depth`
     /// pooled levels.
@@ -48,7 +63,7 @@ impl LookupPyramid {
         occupied_log_odds: f32,
         depth: u32,
     ) -> Result<Self, GridError> {
-        Self::build_with(grid, rect, kernel_sigma_m, occupied_log_odds, depth, 0.0)
+        Self::build_with(grid, rect, kernel_sigma_m, occupied_log_odds, depth, 0.0, None)
     }
 
     /// [`Self::build`], keeping the squared distances over `rect` exact up to the larger of the
@@ -61,6 +76,7 @@ impl LookupPyramid {
         occupied_log_odds: f32,
         depth: u32,
         distance_cap_m: f64,
+        free_penalty: Option<FreeSpacePenalty>,
     ) -> Result<Self, GridError> {
         let kernel_cap_m = KERNEL_CAP_SIGMAS * kernel_sigma_m;
         let squared_cells =
@@ -86,6 +102,20 @@ impl LookupPyramid {
             squared_cells.raster.map(|v| by_value[v.clamp(0, unreached) as usize])
         } else {
             squared_cells.raster.map(kernel)
+        };
+        let base = match free_penalty {
+            None => base,
+            Some(free) => {
+                let log_odds = grid.log_odds_raster(rect)?;
+                let far = (-(1.5f64 * 1.5 / 2.0)).exp() as f32;
+                let mut base = base;
+                for (value, &l) in base.values_mut().iter_mut().zip(log_odds.values()) {
+                    if l < free.free_log_odds && *value < far {
+                        *value = -free.penalty;
+                    }
+                }
+                base
+            }
         };
         let mut levels = Vec::with_capacity(depth as usize + 1);
         levels.push(base);
@@ -181,5 +211,40 @@ mod tests {
         let neighbours =
             [(1, 0), (-1, 0), (0, 1), (0, -1)].map(|(dx, dy)| base.get(occupied.offset(dx, dy)).unwrap());
         assert!(neighbours.iter().any(|&v| (v - (-0.5f32).exp()).abs() < 1e-6), "{neighbours:?}");
+    }
+
+    #[test]
+    fn free_space_far_from_obstacles_scores_the_penalty_and_pooling_still_bounds() {
+        // A wall along x = 0 and free space from x = 1 to 10 (σ = one cell).
+        let mut grid = OccupancyGrid::new(GridConfig::default()).unwrap();
+        let mut updates: Vec<_> = (0..8).map(|y| (CellIndex::new(0, y), 2.0)).collect();
+        updates.extend((0..8).flat_map(|y| (1..=10).map(move |x| (CellIndex::new(x, y), -1.0))));
+        grid.add_log_odds(&updates).unwrap();
+        let rect = CellRect::spanning(CellIndex::new(-4, -2), CellIndex::new(14, 10));
+        let free = FreeSpacePenalty { free_log_odds: -0.5, penalty: 4.0 };
+        let pyramid = LookupPyramid::build_with(&grid, rect, 0.05, 0.0, 3, 0.0, Some(free)).unwrap();
+        let plain = LookupPyramid::build(&grid, rect, 0.05, 0.0, 3).unwrap();
+        let (base, plain_base) = (pyramid.level(0), plain.level(0));
+        for cell in rect.cells() {
+            let (value, kernel) = (base.get(cell).unwrap(), plain_base.get(cell).unwrap());
+            let seen_free = grid.log_odds(cell) < -0.5;
+            // More than 1.5 cells from the wall is x ≥ 2 on the free rows.
+            if seen_free && cell.x >= 2 {
+                assert_eq!(value, -4.0, "{cell:?}");
+            } else {
+                assert_eq!(value, kernel, "{cell:?}: near the wall or not seen free keeps its kernel value");
+            }
+        }
+        for h in 1..=3u32 {
+            let block = 1i32 << h;
+            for cell in rect.cells() {
+                let expected = (0..block)
+                    .flat_map(|j| (0..block).map(move |i| cell.offset(i, j)))
+                    .filter_map(|c| base.get(c))
+                    .fold(f32::NEG_INFINITY, f32::max);
+                // Beyond the raster the pooled level reads what max_pool copies (the row's own).
+                assert!(pyramid.level(h).get(cell).unwrap() >= expected, "level {h} at {cell:?}");
+            }
+        }
     }
 }

@@ -45,7 +45,7 @@
 
 mod bicubic;
 mod correlative;
-mod lookup;
+pub(crate) mod lookup;
 mod refine;
 
 use crate::geometry::Pose2;
@@ -227,7 +227,7 @@ pub fn match_scan(
     config.validate()?;
     scan.validate()?;
     let points = scan.hit_points_in_sensor();
-    Ok(match_points(map, &points, world_from_sensor_prior, None, config, 0.0, true)?.0)
+    Ok(match_points(map, &points, world_from_sensor_prior, None, config, MatchOptions::FULL)?.0)
 }
 
 /// [`match_scan`] with a Gaussian prior `N(world_from_sensor_prior, prior_covariance)` on the
@@ -252,7 +252,7 @@ pub fn match_scan_with_prior(
     scan.validate()?;
     let information = prior_information(prior_covariance)?;
     let points = scan.hit_points_in_sensor();
-    Ok(match_points(map, &points, world_from_sensor_prior, Some(&information), config, 0.0, true)?.0)
+    Ok(match_points(map, &points, world_from_sensor_prior, Some(&information), config, MatchOptions::FULL)?.0)
 }
 
 /// `Σ⁻¹` of a prior covariance, or an error naming it when it is not symmetric positive
@@ -280,21 +280,39 @@ pub(crate) fn floor_coord(v: f64) -> Option<i32> {
     Some((if (t as f64) > v { t - 1 } else { t }) as i32)
 }
 
+/// What [`match_points`] computes beyond the match itself.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct MatchOptions {
+    /// Keep the table's squared distances exact up to this distance too [m] (0: the kernel's
+    /// cap only).
+    pub(crate) distance_cap_m: f64,
+    /// Compute the lattice part of the covariance.
+    pub(crate) with_covariance: bool,
+    /// Score points on the map's free space negatively.
+    pub(crate) free_penalty: Option<lookup::FreeSpacePenalty>,
+}
+
+impl MatchOptions {
+    /// What [`match_scan`] uses: the full covariance, nothing else.
+    pub(crate) const FULL: Self = Self { distance_cap_m: 0.0, with_covariance: true, free_penalty: None };
+}
+
 /// [`match_scan`] on end points already in the sensor frame (`config` and the scan already
 /// validated), also returning the lookup table, whose squared distances are exact up to
 /// `distance_cap_m` as well as the kernel's cap (see `LookupPyramid::build_with`). Without
 /// `with_covariance` the match's covariance is only its within-cell part (module docs, step
 /// 4; `lattice_poses` 0), for callers that account for the lattice's spread themselves. `prior_information` is the inverse covariance of a Gaussian prior
-/// at `world_from_sensor_prior` ([`match_scan_with_prior`]).
+/// at `world_from_sensor_prior` ([`match_scan_with_prior`]). With `free_penalty`, points on
+/// the map's free space score negatively (see `lookup::FreeSpacePenalty`).
 pub(crate) fn match_points(
     map: &OccupancyGrid,
     points: &[Vector2<f64>],
     world_from_sensor_prior: &Pose2,
     prior_information: Option<&Matrix3<f64>>,
     config: &ScanMatchConfig,
-    distance_cap_m: f64,
-    with_covariance: bool,
+    options: MatchOptions,
 ) -> Result<(Match, lookup::LookupPyramid), ScanMatchError> {
+    let MatchOptions { distance_cap_m, with_covariance, free_penalty } = options;
     let prior = world_from_sensor_prior;
     if !prior.is_finite() {
         return Err(ScanMatchError::NonFinitePrior { x: prior.x, y: prior.y, theta: prior.theta });
@@ -353,6 +371,7 @@ pub(crate) fn match_points(
         config.occupied_log_odds,
         config.branch_depth,
         distance_cap_m,
+        free_penalty,
     )?;
     let width = rect.width();
     let rotations = correlative::Rotations {
