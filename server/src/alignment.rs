@@ -24,8 +24,8 @@
 //! covariance `Λ⁻¹`, ordered by key (global ids, then local ids). Every accepted alignment is
 //! kept as a [`StoredCandidate`] `r_from_b` with its inlier correspondences (at most
 //! [`AlignmentConfig::max_candidates_per_robot`], the oldest dropped first). Candidates of
-//! other kinds (grid matching) can be added with [`Aligner::add_candidate`]; invalid ones are
-//! refused with an error and counted.
+//! other kinds (grid alignments, [`crate::grid_alignment`]) are added with
+//! [`Aligner::add_candidate`]; invalid ones are refused with an error and counted.
 //!
 //! Mutual robot-robot sightings ([`crate::sightings`]) are a set of their own per robot,
 //! replaced as a whole from the stored sightings ([`Aligner::set_sighting_candidates`]), so
@@ -84,8 +84,12 @@
 //! then differ in history, not in the rule.
 //!
 //! # Grid
-//! Occupancy-grid alignment is not part of this module: in `Estimate` mode only the anchor's
-//! tiles go into the merged grid (the other robots' tiles are kept in their own layers).
+//! Occupancy-grid alignment runs in [`crate::grid_alignment`] on the same references and
+//! hands its accepted results to [`Aligner::add_candidate`] as
+//! [`CandidateKind::Grid`] candidates, decided by PCM with the rest. When a clique holds
+//! both, the newest landmark alignment is the accepted member (its inliers link landmarks),
+//! then the newest grid alignment, then the newest sighting. An aligned robot's tiles are
+//! merged in the world frame ([`crate::grid::GridStore::place_robot`]).
 
 use std::collections::BTreeMap;
 
@@ -130,6 +134,8 @@ pub struct AlignmentConfig {
     pub pcm: PcmConfig,
     /// Seed mixed into the RNG of `align_landmarks` (used for sets over 35 landmarks).
     pub seed: u64,
+    /// When and how robots' occupancy grids are aligned ([`crate::grid_alignment`]).
+    pub grid: crate::grid_alignment::GridAlignmentSettings,
 }
 
 impl Default for AlignmentConfig {
@@ -142,6 +148,7 @@ impl Default for AlignmentConfig {
             landmarks: LandmarkAlignmentConfig::default(),
             pcm: PcmConfig::default(),
             seed: 0x5eed_a11e,
+            grid: crate::grid_alignment::GridAlignmentSettings::default(),
         }
     }
 }
@@ -604,6 +611,16 @@ impl Aligner {
             .collect()
     }
 
+    /// The robots robot `b` can be aligned against now (aligned, not `b`, not aligned through
+    /// `b`), each with its transform version (which changes whenever its decision does), in
+    /// index order; empty for the anchor.
+    pub fn usable_references(&self, b: u32) -> Vec<(u32, u64)> {
+        if Some(b) == self.anchor || b as usize >= self.robots.len() {
+            return Vec::new();
+        }
+        self.references(b).into_iter().map(|r| (r, self.robots[r as usize].status_version)).collect()
+    }
+
     /// Whether some robot is waiting for its rate limit to pass (a poll at a later `now_s`
     /// would attempt an alignment): the shell should poll again.
     pub fn pending(&self, robots: &[RobotLandmarks]) -> bool {
@@ -756,12 +773,17 @@ impl Aligner {
                 Ok(outcome) => {
                     next.tally = outcome.tally;
                     if outcome.accepted().is_some() {
-                        // The newest stored member (landmark alignments: by serial) if the
-                        // clique has one, since its inliers link the robots' landmarks;
-                        // otherwise the newest sighting (by stamp), which links none.
+                        // The newest landmark alignment (by serial) if the clique has one,
+                        // since its inliers link the robots' landmarks; else the newest grid
+                        // alignment; else the newest sighting (by stamp), which links none.
                         let rank = |k: usize| {
                             let (c, from_list) = usable[k];
-                            if from_list { (true, 0.0, c.serial) } else { (false, c.created_s, c.serial) }
+                            let kind = match c.kind {
+                                CandidateKind::Landmarks => 2,
+                                CandidateKind::Grid => 1,
+                                CandidateKind::Sighting => 0,
+                            };
+                            if from_list { (kind, 0.0, c.serial) } else { (kind, c.created_s, c.serial) }
                         };
                         let newest = outcome.clique.iter().copied().max_by(|&i, &j| {
                             let (x, y) = (rank(i), rank(j));

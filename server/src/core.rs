@@ -36,7 +36,10 @@
 //! ([`crate::alignment::information_to_world`]) — and every unaligned robot's landmarks in its
 //! own layer and frame. The alignment is polled in [`ServerCore::snapshot`] (rate-limited by
 //! `now_s`); [`ServerCore::has_changes`] stays true while an attempt waits for its rate limit.
-//! Only the anchor's grid tiles are merged in that mode.
+//! Grids count as evidence too ([`crate::grid_alignment`]: robots' occupancy grids aligned
+//! with each other, as candidates for the same decision), and an aligned robot's tiles are
+//! merged in the world frame ([`crate::grid::GridStore::place_robot`]); an unaligned robot's
+//! tiles are only in its own layer.
 //!
 //! Fusion is incremental: applying a message only marks the landmarks it touched dirty;
 //! [`ServerCore::snapshot`] recomputes those from the stored per-robot entries (a sum over at
@@ -92,6 +95,7 @@ use crate::durable::{
     DurableBatch, LandmarkRecord, PendingChanges, RobotRecord, RobotSnapshot, StoredState, TileRecord,
 };
 use crate::grid::{GridStore, TileOutcome};
+use crate::grid_alignment::{GridAligner, GridAlignmentCounts};
 use crate::map::{
     AlignmentView, LandmarkView, LayerView, MapVersion, MapView, RobotAlignmentView, RobotStatus, RobotView,
 };
@@ -524,6 +528,8 @@ pub struct ServerCore {
     changed: bool,
     /// Frame alignment (`Estimate` mode).
     aligner: Aligner,
+    /// When robots' grids are aligned, feeding `aligner` (`Estimate` mode).
+    grid_aligner: GridAligner,
     /// Each robot's landmark set as the aligner sees it, rebuilt when its generation moved.
     landmark_sets: Vec<RobotLandmarks>,
     /// The aligner has an attempt waiting for its rate limit.
@@ -550,6 +556,7 @@ impl ServerCore {
             version: 0,
             changed: false,
             aligner: Aligner::new(config.alignment.clone()),
+            grid_aligner: GridAligner::new(config.alignment.grid.clone()),
             landmark_sets: Vec::new(),
             alignment_pending: false,
             change_log: ChangeLog::default(),
@@ -741,7 +748,7 @@ impl ServerCore {
         };
         self.aligner.add_robot(index, anchor, now_s);
         if self.config.start_pose == StartPoseMode::Estimate && !anchor {
-            // Grid alignment is not implemented: only the anchor's tiles are merged.
+            // Merged once aligned, in the world frame (`GridStore::place_robot`).
             self.grid.exclude_from_merge(index);
         }
         self.robots.push(RobotState {
@@ -940,6 +947,7 @@ impl ServerCore {
         self.pending.reset(robot);
         self.discard_robot_entries(robot);
         self.aligner.reset_robot(robot, now_s);
+        self.grid_aligner.reset_robot(robot);
         self.sightings.reset_observer(&self.robots[robot as usize].id);
         self.grid.discard_robot(robot);
         let state = &mut self.robots[robot as usize];
@@ -1169,10 +1177,24 @@ impl ServerCore {
         if self.sightings.is_dirty() {
             self.feed_sightings();
         }
+        let ids: Vec<String> = self.robots.iter().map(|r| r.id.clone()).collect();
+        self.grid_aligner.poll(now_s, &ids, &self.grid, &mut self.aligner);
         let changed = self.aligner.poll(now_s, &self.landmark_sets);
+        // Aligned robots' grids join the merged grid in the world frame.
+        for robot in 0..self.robots.len() as u32 {
+            let world_from_robot =
+                self.aligner.status(robot).filter(|a| a.aligned).map(|a| a.world_from_robot);
+            self.grid.place_robot(robot, world_from_robot);
+        }
         self.changed |= changed;
-        self.alignment_pending = self.aligner.pending(&self.landmark_sets);
+        self.alignment_pending = self.aligner.pending(&self.landmark_sets)
+            || self.grid_aligner.pending(self.robots.len(), &self.grid, &self.aligner);
         changed
+    }
+
+    /// Grid-alignment counters of robot `robot_id` (`None` if unknown).
+    pub fn grid_alignment_counts(&self, robot_id: &str) -> Option<GridAlignmentCounts> {
+        self.robot_index.get(robot_id).map(|&i| self.grid_aligner.counts(i))
     }
 
     /// Pairs the stored sightings and hands each robot its sighting candidates (see

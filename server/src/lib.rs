@@ -53,6 +53,7 @@ pub mod eval;
 pub mod events;
 pub mod export;
 pub mod grid;
+pub mod grid_alignment;
 pub mod grid_render;
 pub mod http;
 pub mod http_client;

@@ -44,7 +44,9 @@
 //!    steps), with the matcher's covariance, and scored again at the refined pose.
 //! 5. **Decision.** The refined hypothesis is accepted only if all of these hold:
 //!    - *overlap*: each direction has at least [`GridAlignmentConfig::min_overlap_cells`]
-//!      overlapping cells (two maps that share a corner are not evidence);
+//!      overlapping cells (two maps that share a corner are not evidence), and they are at
+//!      least [`GridAlignmentConfig::min_overlap_share`] of one map's occupied cells (a
+//!      room-sized coincidence covers a small share of both maps);
 //!    - *agreement*: in each direction at least [`GridAlignmentConfig::min_agreement`] of
 //!      the overlap agrees;
 //!    - *no contradiction*: in each direction at most
@@ -100,6 +102,15 @@ pub struct GridAlignmentConfig {
     pub free_log_odds: f32,
     /// Fewest overlapping cells per direction. Default 30.
     pub min_overlap_cells: usize,
+    /// Least share of a map's occupied cells that overlap the other map, for the map where
+    /// the share is larger (the smaller map, or the one inside the other). Default 0.25.
+    /// Buildings repeat themselves at the scale of a room or two: a room and a corridor
+    /// corner of one map fit some part of most other maps, with their mirror images among
+    /// them. Such a fit covers a small share of both maps; a true overlap of two robots
+    /// that explored the same place covers a large share of at least one. On the Intel
+    /// excerpt cut into two robots, the true fits covered 37–84 % of the smaller map and
+    /// the fits of a mirror-image copy 5–16 % (`server/tests/grid_alignment.rs`).
+    pub min_overlap_share: f64,
     /// Least agreeing fraction of the overlap per direction. Default 0.6.
     pub min_agreement: f64,
     /// Largest contradicting fraction of the overlap per direction. Default 0.15.
@@ -142,6 +153,7 @@ impl Default for GridAlignmentConfig {
             occupied_log_odds: 0.5,
             free_log_odds: -0.5,
             min_overlap_cells: 30,
+            min_overlap_share: 0.25,
             min_agreement: 0.6,
             max_contradiction: 0.15,
             min_shared_free_cells: 100,
@@ -196,6 +208,7 @@ impl GridAlignmentConfig {
         }
         for (name, v) in [
             ("min_agreement", self.min_agreement),
+            ("min_overlap_share", self.min_overlap_share),
             ("max_contradiction", self.max_contradiction),
             ("max_rival_ratio", self.max_rival_ratio),
         ] {
@@ -519,7 +532,11 @@ pub fn align_grids(
         .max_by(f64::total_cmp);
 
     let directions = [b_in_a, a_in_b];
-    let reason = if directions.iter().any(|d| d.overlap() < config.min_overlap_cells) {
+    let share = (b_in_a.overlap() as f64 / coarse_b.occupied.len() as f64)
+        .max(a_in_b.overlap() as f64 / coarse_a.occupied.len() as f64);
+    let reason = if directions.iter().any(|d| d.overlap() < config.min_overlap_cells)
+        || share < config.min_overlap_share
+    {
         Some(GridRefusalReason::TooLittleOverlap)
     } else if directions.iter().any(|d| d.agreement() < config.min_agreement) {
         Some(GridRefusalReason::Disagreement)
