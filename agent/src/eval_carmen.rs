@@ -114,6 +114,30 @@ fn quantile(values: &[f64], p: f64) -> f64 {
     sorted[rank.clamp(1, sorted.len()) - 1]
 }
 
+/// The grid RBPF's configuration for CARMEN logs: the defaults, `particles`, and beams used
+/// up to [`USABLE_RANGE_M`].
+pub fn carmen_slam_config(particles: usize) -> GridSlamConfig {
+    GridSlamConfig {
+        particles,
+        sensor_model: InverseSensorModel {
+            usable_range_m: Some(USABLE_RANGE_M),
+            ..InverseSensorModel::default()
+        },
+        ..GridSlamConfig::default()
+    }
+}
+
+/// Each scan's time from the log's first scan [s]: the log's timestamps where they are usable
+/// ([`CarmenLog::timestamps_usable`]), else [`NOMINAL_SCAN_PERIOD_S`] apart.
+pub fn scan_times(log: &CarmenLog) -> Vec<f64> {
+    let t0_s = log.scans.first().map_or(0.0, |s| s.t_s);
+    if log.timestamps_usable() {
+        log.scans.iter().map(|s| s.t_s - t0_s).collect()
+    } else {
+        (0..log.scans.len()).map(|k| k as f64 * NOMINAL_SCAN_PERIOD_S).collect()
+    }
+}
+
 /// Runs the CARMEN evaluation of `args` (a `--filter grid-rbpf` run).
 pub fn evaluate_carmen(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalReport> {
     if !args.filter.is_grid() {
@@ -139,19 +163,9 @@ pub fn evaluate_carmen(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalRepo
     let load_s = load_started.elapsed().as_secs_f64();
 
     let start = first.world_from_laser;
-    let t0_s = first.t_s;
-    let times_usable = log.timestamps_usable();
-    let time_of = |index: usize, scan: &LaserScan| {
-        if times_usable { scan.t_s - t0_s } else { index as f64 * NOMINAL_SCAN_PERIOD_S }
-    };
-    let slam_config = GridSlamConfig {
-        particles: args.particles,
-        sensor_model: InverseSensorModel {
-            usable_range_m: Some(USABLE_RANGE_M),
-            ..InverseSensorModel::default()
-        },
-        ..GridSlamConfig::default()
-    };
+    let times = scan_times(&log);
+    let time_of = |index: usize, _: &LaserScan| times[index];
+    let slam_config = carmen_slam_config(args.particles);
     let config = GridCoreConfig { robot_id: "r1".into(), ..GridCoreConfig::default() };
     let mut core = GridCore::new(
         config.clone(),

@@ -1402,7 +1402,12 @@ impl ServerCore {
                 .map(|s| {
                     let status = self.alignment_status(&s.id).expect("a known robot");
                     let reference = status.reference.map(|r| self.robots[r as usize].id.clone());
-                    RobotAlignmentView::new(&s.id, &status, reference)
+                    RobotAlignmentView::new(
+                        &s.id,
+                        &status,
+                        reference,
+                        self.grid_aligner.counts(self.robot_index[&s.id]),
+                    )
                 })
                 .collect(),
         };

@@ -85,6 +85,9 @@ use crate::sightings::{SightingConfig, SightingStats};
 pub enum FleetDataset {
     /// UTIAS MR.CLAM: a `MRCLAM_DatasetN/` directory, all five robots.
     Mrclam,
+    /// A CARMEN laser log (`--filter grid-rbpf`) cut into `--robots` robots that start at
+    /// unknown poses and are aligned by their grids ([`crate::eval_grid`]).
+    Carmen,
 }
 
 /// Arguments of `fleetmap-server eval`.
@@ -132,6 +135,16 @@ pub struct FleetEvalArgs {
     /// a server without `--anchor` does. A robot of the fleet, or the run is refused.
     #[arg(long, value_name = "ROBOT")]
     pub anchor: Option<String>,
+    /// CARMEN: robots the log is cut into.
+    #[arg(long, default_value_t = 2)]
+    pub robots: usize,
+    /// CARMEN: share of a robot's piece of the log that the next robot replays too.
+    #[arg(long, default_value_t = 0.2)]
+    pub overlap: f64,
+    /// CARMEN: the last robot replays its piece mirrored, the map of a mirror-image building
+    /// that must never be aligned (a negative control).
+    #[arg(long)]
+    pub mirror_last: bool,
 }
 
 /// One robot's input to [`run_fleet`].
@@ -327,6 +340,20 @@ pub struct RobotOutcome {
 pub fn run(args: &FleetEvalArgs) -> anyhow::Result<()> {
     let mut report = match args.dataset {
         FleetDataset::Mrclam => evaluate_mrclam(args)?,
+        FleetDataset::Carmen => {
+            let report = crate::eval_grid::evaluate(args)?;
+            if let Some(dir) = &args.report {
+                let path = dir.join("metrics.json");
+                std::fs::write(&path, serde_json::to_string_pretty(&report)?)
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+            if args.json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                crate::eval_grid::print_table(&report);
+            }
+            return Ok(());
+        }
     };
     if let Some(path) = &args.batch {
         report.batch = Some(read_batch(path, report.landmark_rmse_m)?);
@@ -357,6 +384,12 @@ pub fn evaluate_mrclam(args: &FleetEvalArgs) -> anyhow::Result<FleetEvalReport> 
 pub fn load_mrclam_fleet(
     args: &FleetEvalArgs,
 ) -> anyhow::Result<(String, Vec<FleetRobot>, Vec<(u32, [f64; 2])>, FleetSettings)> {
+    if args.dataset != FleetDataset::Mrclam {
+        anyhow::bail!(
+            "this command replays MR.CLAM landmark fleets; --dataset {:?} is not one",
+            args.dataset
+        );
+    }
     if args.filter.is_grid() {
         anyhow::bail!("MR.CLAM has landmark observations only; grid-rbpf cannot run on it");
     }
@@ -968,7 +1001,7 @@ fn score(
 }
 
 /// The report's name of a candidate kind.
-fn kind_name(kind: CandidateKind) -> &'static str {
+pub(crate) fn kind_name(kind: CandidateKind) -> &'static str {
     match kind {
         CandidateKind::Landmarks => "landmarks",
         CandidateKind::Grid => "grid",

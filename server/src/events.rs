@@ -341,7 +341,7 @@ mod tests {
                 .map(|&(id, aligned, changed)| {
                     let status =
                         AlignmentStatus { aligned, last_changed_s: changed, ..AlignmentStatus::unaligned() };
-                    RobotAlignmentView::new(id, &status, None)
+                    RobotAlignmentView::new(id, &status, None, Default::default())
                 })
                 .collect();
             v.alignment = Arc::new(crate::map::AlignmentView {

@@ -240,6 +240,7 @@ mod tests {
             candidates: 0,
             attempts: 0,
             refusals: 0,
+            grid_alignment: Default::default(),
         }
     }
 

@@ -49,7 +49,7 @@ impl Default for GridAlignmentSettings {
 }
 
 /// Counters of the grid alignment, per robot.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, utoipa::ToSchema)]
 pub struct GridAlignmentCounts {
     /// `align_grids` runs (one per reference per attempt).
     pub attempts: u64,

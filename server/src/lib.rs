@@ -50,6 +50,7 @@ pub mod delta;
 pub mod demo;
 pub mod durable;
 pub mod eval;
+pub mod eval_grid;
 pub mod events;
 pub mod export;
 pub mod grid;

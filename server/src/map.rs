@@ -183,11 +183,19 @@ pub struct RobotAlignmentView {
     pub attempts: u64,
     /// Of which refused.
     pub refusals: u64,
+    /// Grid alignments attempted, accepted (handed to PCM) and refused by reason.
+    pub grid_alignment: crate::grid_alignment::GridAlignmentCounts,
 }
 
 impl RobotAlignmentView {
-    /// The view of `status`; `reference` is the id of `status.reference`.
-    pub fn new(id: &str, status: &crate::alignment::AlignmentStatus, reference: Option<String>) -> Self {
+    /// The view of `status`; `reference` is the id of `status.reference`, `grid` the robot's
+    /// grid-alignment counters.
+    pub fn new(
+        id: &str,
+        status: &crate::alignment::AlignmentStatus,
+        reference: Option<String>,
+        grid: crate::grid_alignment::GridAlignmentCounts,
+    ) -> Self {
         let p = status.world_from_robot;
         let c = &status.covariance;
         Self {
@@ -205,6 +213,7 @@ impl RobotAlignmentView {
             candidates: status.candidates,
             attempts: status.attempts,
             refusals: status.refusals,
+            grid_alignment: grid,
         }
     }
 }

@@ -280,6 +280,9 @@ fn eval_args(path: std::path::PathBuf) -> fleetmap_server::eval::FleetEvalArgs {
         seed: 0,
         no_sightings: false,
         anchor: None,
+        robots: 2,
+        overlap: 0.2,
+        mirror_last: false,
     }
 }
 
@@ -314,4 +317,44 @@ fn a_robot_whose_files_are_missing_is_left_out_of_the_fleet_one_robot_and_a_stra
         error.contains("only 1 of the 5 robots") && error.contains(&dir.path().display().to_string()),
         "{error}"
     );
+}
+
+#[test]
+fn the_carmen_fleet_eval_refuses_bad_arguments_naming_them() {
+    let excerpt =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../agent/tests/data/carmen/intel-excerpt.log");
+    let carmen = |change: &dyn Fn(&mut fleetmap_server::eval::FleetEvalArgs)| {
+        let mut args = fleetmap_server::eval::FleetEvalArgs {
+            dataset: fleetmap_server::eval::FleetDataset::Carmen,
+            filter: FilterKind::GridRbpf,
+            ..eval_args(excerpt.clone())
+        };
+        change(&mut args);
+        fleetmap_server::eval_grid::evaluate(&args).unwrap_err().to_string()
+    };
+    assert!(carmen(&|a| a.robots = 1).contains("--robots 1"));
+    assert!(carmen(&|a| a.overlap = 1.0).contains("--overlap"));
+    assert!(carmen(&|a| a.filter = FilterKind::Ekf).contains("grid-rbpf"));
+    assert!(carmen(&|a| a.anchor = Some("r9".into())).contains("r9"));
+    assert!(carmen(&|a| a.path = "/nonexistent.log".into()).contains("/nonexistent.log"));
+    // And MR.CLAM's loader refuses a CARMEN fleet instead of reading it as one.
+    let args = fleetmap_server::eval::FleetEvalArgs {
+        dataset: fleetmap_server::eval::FleetDataset::Carmen,
+        ..eval_args(excerpt.clone())
+    };
+    let err = fleetmap_server::eval::load_mrclam_fleet(&args).err().unwrap().to_string();
+    assert!(err.contains("MR.CLAM"), "{err}");
+}
+
+#[test]
+fn a_log_is_cut_into_overlapping_pieces_that_cover_it() {
+    use fleetmap_server::eval_grid::pieces;
+    assert_eq!(pieces(100, 2, 0.0), vec![0..50, 50..100]);
+    assert_eq!(pieces(100, 2, 0.2), vec![0..55, 45..100]);
+    let three = pieces(910, 3, 0.5);
+    assert_eq!(three.first().unwrap().start, 0);
+    assert_eq!(three.last().unwrap().end, 910);
+    for pair in three.windows(2) {
+        assert!(pair[1].start < pair[0].end, "consecutive pieces overlap: {three:?}");
+    }
 }
