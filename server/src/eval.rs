@@ -518,9 +518,32 @@ struct RobotRun {
     sightings: u64,
     sighting_messages: u64,
     sighting_bytes: u64,
-    aligned_after_s: Option<f64>,
+    watch: AlignmentWatch,
+}
+
+/// When a robot of a replayed fleet was first aligned, and how often it lost it again.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct AlignmentWatch {
+    /// Fleet time of the first poll that held it aligned.
+    pub(crate) aligned_after_s: Option<f64>,
     aligned_now: bool,
-    unaligned_again: u32,
+    /// Times it was aligned, then not.
+    pub(crate) unaligned_again: u32,
+}
+
+impl AlignmentWatch {
+    /// Notes robot `robot_id`'s alignment after the poll at `now_s` (logging the changes).
+    pub(crate) fn note(&mut self, server: &ServerCore, robot_id: &str, now_s: f64) {
+        let aligned = server.alignment_status(robot_id).is_some_and(|s| s.aligned);
+        if aligned && !self.aligned_now && self.aligned_after_s.is_none() {
+            self.aligned_after_s = Some(now_s);
+            tracing::info!(robot = %robot_id, fleet_s = now_s, "aligned");
+        } else if !aligned && self.aligned_now {
+            self.unaligned_again += 1;
+            tracing::warn!(robot = %robot_id, fleet_s = now_s, "alignment lost");
+        }
+        self.aligned_now = aligned;
+    }
 }
 
 /// Replays `robots` as one fleet through agent cores and a server core (see the module docs)
@@ -571,9 +594,7 @@ pub fn run_fleet(
             sightings: 0,
             sighting_messages: 0,
             sighting_bytes: 0,
-            aligned_after_s: None,
-            aligned_now: false,
-            unaligned_again: 0,
+            watch: AlignmentWatch::default(),
         });
     }
     let fleet_start_s = runs.iter().map(|r| r.start_s).fold(f64::INFINITY, f64::min);
@@ -666,15 +687,7 @@ pub fn run_fleet(
 /// Records, after a poll, which robots are aligned now.
 fn note_alignment(server: &ServerCore, runs: &mut [RobotRun], robots: &[FleetRobot], now_s: f64) {
     for (run, robot) in runs.iter_mut().zip(robots) {
-        let aligned = server.alignment_status(&robot.id).is_some_and(|s| s.aligned);
-        if aligned && !run.aligned_now && run.aligned_after_s.is_none() {
-            run.aligned_after_s = Some(now_s);
-            tracing::info!(robot = %robot.id, fleet_s = now_s, "aligned");
-        } else if !aligned && run.aligned_now {
-            run.unaligned_again += 1;
-            tracing::warn!(robot = %robot.id, fleet_s = now_s, "alignment lost");
-        }
-        run.aligned_now = aligned;
+        run.watch.note(server, &robot.id, now_s);
     }
 }
 
@@ -917,8 +930,8 @@ fn score(
             id: robot.id.clone(),
             anchor: status.is_some_and(|s| s.anchor),
             aligned,
-            aligned_after_s: run.aligned_after_s,
-            unaligned_again: run.unaligned_again,
+            aligned_after_s: run.watch.aligned_after_s,
+            unaligned_again: run.watch.unaligned_again,
             reference: status.and_then(|s| s.reference.clone()),
             aligned_via: server
                 .alignment_status(&robot.id)

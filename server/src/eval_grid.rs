@@ -47,7 +47,7 @@ use rand::SeedableRng;
 
 use crate::alignment::{AlignmentConfig, StartPoseMode};
 use crate::core::{CoreConfig, ServerCore};
-use crate::eval::{FleetEvalArgs, fmt_opt};
+use crate::eval::{AlignmentWatch, FleetEvalArgs, fmt_opt};
 use crate::grid_alignment::GridAlignmentCounts;
 use crate::grid_render::{GridQuery, Plan};
 
@@ -74,7 +74,7 @@ pub struct GridRobotResult {
     /// The kind of the accepted candidate at the end.
     pub aligned_via: Option<&'static str>,
     /// Times it was aligned, then not.
-    pub unaligned_again: u64,
+    pub unaligned_again: u32,
     /// Its final `world_from_robot` `[x, y, θ]`.
     pub world_from_robot: Option<[f64; 3]>,
     /// Error of its start pose through `world_from_robot` [m] (not for mirrored robots).
@@ -115,6 +115,10 @@ pub struct GridFleetReport {
     pub duration_s: f64,
     /// Wall time of the run [s].
     pub wall_s: f64,
+    /// Of which in the server's alignment polls (grid alignments and PCM) [s].
+    pub alignment_s: f64,
+    /// The longest alignment poll [ms] (the fusion task holds messages back that long).
+    pub alignment_poll_max_ms: f64,
     /// Tiles of the merged grid.
     pub merged_tiles: usize,
     /// Robots aligned (the anchor included).
@@ -136,9 +140,7 @@ struct Run {
     track: Vec<(usize, Pose2)>,
     messages: u64,
     bytes: u64,
-    aligned_after_s: Option<f64>,
-    aligned_now: bool,
-    unaligned_again: u64,
+    watch: AlignmentWatch,
 }
 
 /// A scan seen in a mirror: beam angles negated.
@@ -217,9 +219,7 @@ pub fn evaluate(args: &FleetEvalArgs) -> anyhow::Result<GridFleetReport> {
             track: Vec::new(),
             messages: 0,
             bytes: 0,
-            aligned_after_s: None,
-            aligned_now: false,
-            unaligned_again: 0,
+            watch: AlignmentWatch::default(),
         });
     }
 
@@ -239,7 +239,7 @@ pub fn evaluate(args: &FleetEvalArgs) -> anyhow::Result<GridFleetReport> {
     let started = Instant::now();
     let progress = Progress::new(order.len() as u64, args.json, "scans");
     let odometry = OdometryMotionModel::default();
-    let mut fleet_s = 0.0;
+    let (mut fleet_s, mut alignment_s, mut alignment_poll_max_s) = (0.0, 0.0f64, 0.0f64);
     for (step, &(now_s, r, k)) in order.iter().enumerate() {
         if now_s > end_s {
             break;
@@ -264,7 +264,10 @@ pub fn evaluate(args: &FleetEvalArgs) -> anyhow::Result<GridFleetReport> {
             run.bytes += bytes.len() as u64;
             // A rejection is counted by the core (and would show as missing tiles).
             let _ = server.handle_keyed_message(now_s, &run.key, &bytes);
+            let poll_started = Instant::now();
             server.poll_alignment(now_s);
+            let poll_s = poll_started.elapsed().as_secs_f64();
+            (alignment_s, alignment_poll_max_s) = (alignment_s + poll_s, alignment_poll_max_s.max(poll_s));
             note_alignment(&server, &mut runs, now_s);
         }
         progress.tick(step as u64 + 1);
@@ -333,9 +336,9 @@ pub fn evaluate(args: &FleetEvalArgs) -> anyhow::Result<GridFleetReport> {
             mirrored: run.mirrored,
             anchor,
             aligned,
-            aligned_after_s: run.aligned_after_s,
+            aligned_after_s: run.watch.aligned_after_s,
             aligned_via: status.as_ref().and_then(|s| s.accepted_kind).map(crate::eval::kind_name),
-            unaligned_again: run.unaligned_again,
+            unaligned_again: run.watch.unaligned_again,
             world_from_robot: world_from_robot.map(|w| [w.x, w.y, w.theta]),
             start_error_m,
             start_error_deg,
@@ -356,6 +359,8 @@ pub fn evaluate(args: &FleetEvalArgs) -> anyhow::Result<GridFleetReport> {
         overlap: args.overlap,
         duration_s: fleet_s,
         wall_s,
+        alignment_s,
+        alignment_poll_max_ms: alignment_poll_max_s * 1e3,
         merged_tiles: grid.merged.tiles.len(),
         aligned: results.iter().filter(|r| r.aligned).count(),
         wrong_alignments: results.iter().filter(|r| r.wrong).count(),
@@ -372,15 +377,7 @@ pub fn evaluate(args: &FleetEvalArgs) -> anyhow::Result<GridFleetReport> {
 /// Records, after a poll, which robots are aligned now.
 fn note_alignment(server: &ServerCore, runs: &mut [Run], now_s: f64) {
     for run in runs {
-        let aligned = server.alignment_status(&run.id).is_some_and(|s| s.aligned);
-        if aligned && run.aligned_after_s.is_none() {
-            run.aligned_after_s = Some(now_s);
-            tracing::info!(robot = %run.id, fleet_s = now_s, "aligned");
-        } else if !aligned && run.aligned_now {
-            run.unaligned_again += 1;
-            tracing::warn!(robot = %run.id, fleet_s = now_s, "alignment lost");
-        }
-        run.aligned_now = aligned;
+        run.watch.note(server, &run.id, now_s);
     }
 }
 
@@ -451,5 +448,8 @@ pub fn print_table(r: &GridFleetReport) {
             if robot.mirrored { "  (mirrored)" } else { "" },
         );
     }
-    println!("merged grid: {} tiles; wrong alignments: {}", r.merged_tiles, r.wrong_alignments);
+    println!(
+        "merged grid: {} tiles; wrong alignments: {}; alignment polls {:.1} s in all, longest {:.0} ms",
+        r.merged_tiles, r.wrong_alignments, r.alignment_s, r.alignment_poll_max_ms
+    );
 }

@@ -178,6 +178,14 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
+    /// The largest level-0 value of the `block × block` cells starting at `cell`.
+    fn block_max(base: &Raster<f32>, cell: CellIndex, block: i32) -> f32 {
+        (0..block)
+            .flat_map(|j| (0..block).map(move |i| cell.offset(i, j)))
+            .filter_map(|c| base.get(c))
+            .fold(f32::NEG_INFINITY, f32::max)
+    }
+
     #[test]
     fn pooled_levels_are_block_maxima_of_level_zero() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
@@ -192,10 +200,7 @@ mod tests {
         for h in 0..=4u32 {
             let block = 1i32 << h;
             for cell in rect.cells() {
-                let expected = (0..block)
-                    .flat_map(|j| (0..block).map(move |i| cell.offset(i, j)))
-                    .filter_map(|c| base.get(c))
-                    .fold(0.0f32, f32::max);
+                let expected = block_max(base, cell, block);
                 assert_eq!(pyramid.level(h).get(cell), Some(expected), "level {h} at {cell:?}");
             }
         }
@@ -238,10 +243,7 @@ mod tests {
         for h in 1..=3u32 {
             let block = 1i32 << h;
             for cell in rect.cells() {
-                let expected = (0..block)
-                    .flat_map(|j| (0..block).map(move |i| cell.offset(i, j)))
-                    .filter_map(|c| base.get(c))
-                    .fold(f32::NEG_INFINITY, f32::max);
+                let expected = block_max(base, cell, block);
                 // Beyond the raster the pooled level reads what max_pool copies (the row's own).
                 assert!(pyramid.level(h).get(cell).unwrap() >= expected, "level {h} at {cell:?}");
             }
