@@ -19,8 +19,7 @@
 //!    seen of it was free). B's occupied coarse cells, centred on their centroid `c̄_b`, are
 //!    the search points (at most [`GridAlignmentConfig::max_points`], evenly thinned).
 //! 2. **Hypotheses.** The full circle is cut into sectors of at most
-//!    [`GridAlignmentConfig::max_sector_rad`] (narrower if the translation window is so wide
-//!    that a sector's lattice would exceed [`crate::scanmatch::MAX_LATTICE_POSES`]); in each,
+//!    [`GridAlignmentConfig::max_sector_rad`]; in each,
 //!    the correlative search finds the lattice optimum over the translation window that
 //!    covers every overlap of the two maps. One optimum per sector: a map matches itself
 //!    once, so the true pose wins its sector while every other sector's optimum is a chance
@@ -78,6 +77,10 @@ use nalgebra::{Matrix3, Vector2, Vector3};
 use std::collections::BTreeMap;
 use std::f64::consts::PI;
 use thiserror::Error;
+
+/// Most lattice poses of one sector's search (2²⁸: a ±400-cell window, 80 m either way at
+/// 0.2 m, times 400 rotations).
+const SEARCH_LATTICE_POSES: usize = 1 << 28;
 
 /// Settings of [`align_grids`]. See the [module docs](self) for what each step does.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -247,7 +250,7 @@ pub enum GridAlignmentError {
     Resolution(String),
     /// The maps are too large for the search lattice at this resolution.
     #[error(
-        "a translation window of ±{window_cells} cells at {resolution_m} m is more than {MAX_LATTICE_POSES} poses for one rotation; use a coarser search_resolution_m"
+        "a translation window of ±{window_cells} cells at {resolution_m} m is more than {MAX_LATTICE_POSES} cells; use a coarser search_resolution_m"
     )]
     TooLarge {
         /// Half-width of the window in coarse cells.
@@ -423,15 +426,11 @@ pub fn align_grids(
     let window_cells = (half_window_m / coarse_m).ceil() as i64;
     let per_rotation = (2 * window_cells + 1).pow(2) as usize;
     let angular_step = (1.0 - coarse_m * coarse_m / (2.0 * reach_b.max(coarse_m).powi(2))).acos();
-    // Rotations per sector that keep a sector's lattice within the matcher's bound; the
-    // matcher counts `2⌈α/δθ⌉ + 1` rotations for a half-width α.
-    let rotations_allowed = MAX_LATTICE_POSES / per_rotation;
-    if rotations_allowed < 3 {
+    // The lookup table spans the window: bound it like one rotation of a covariance lattice.
+    if per_rotation > MAX_LATTICE_POSES {
         return Err(GridAlignmentError::TooLarge { window_cells, resolution_m: coarse_m });
     }
-    let max_half_steps = ((rotations_allowed - 1) / 2 - 1).max(1) as f64;
-    let sector = config.max_sector_rad.min(2.0 * max_half_steps * angular_step);
-    let sectors = (2.0 * PI / sector).ceil() as usize;
+    let sectors = (2.0 * PI / config.max_sector_rad).ceil() as usize;
     let sector = 2.0 * PI / sectors as f64;
     let search = ScanMatchConfig {
         linear_window_m: window_cells as f64 * coarse_m,
@@ -448,8 +447,14 @@ pub fn align_grids(
     search.validate()?;
     let free_penalty =
         FreeSpacePenalty { free_log_odds: config.free_log_odds, penalty: config.contradiction_weight as f32 };
-    let search_options =
-        MatchOptions { distance_cap_m: 0.0, with_covariance: false, free_penalty: Some(free_penalty) };
+    // Branch and bound scores a small part of the lattice, so a sector may span far more poses
+    // than a covariance lattice could.
+    let search_options = MatchOptions {
+        distance_cap_m: 0.0,
+        with_covariance: false,
+        free_penalty: Some(free_penalty),
+        max_lattice_poses: SEARCH_LATTICE_POSES,
+    };
     let mut hypotheses: Vec<(Pose2, f64, bool)> = Vec::with_capacity(sectors);
     for s in 0..sectors {
         let theta = wrap_angle(-PI + (s as f64 + 0.5) * sector);

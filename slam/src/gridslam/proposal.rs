@@ -255,6 +255,7 @@ pub(crate) fn plan(
                 distance_cap_m: models.likelihood_max_distance_m,
                 with_covariance: false,
                 free_penalty: None,
+                max_lattice_poses: crate::scanmatch::MAX_LATTICE_POSES,
             },
         ) {
             Ok((m, pyramid)) => {

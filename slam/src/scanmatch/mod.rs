@@ -290,11 +290,20 @@ pub(crate) struct MatchOptions {
     pub(crate) with_covariance: bool,
     /// Score points on the map's free space negatively.
     pub(crate) free_penalty: Option<lookup::FreeSpacePenalty>,
+    /// Most lattice poses the search may span. [`MAX_LATTICE_POSES`] where the covariance
+    /// scores every pose; a search without it only scores what branch and bound visits, and
+    /// may span more.
+    pub(crate) max_lattice_poses: usize,
 }
 
 impl MatchOptions {
     /// What [`match_scan`] uses: the full covariance, nothing else.
-    pub(crate) const FULL: Self = Self { distance_cap_m: 0.0, with_covariance: true, free_penalty: None };
+    pub(crate) const FULL: Self = Self {
+        distance_cap_m: 0.0,
+        with_covariance: true,
+        free_penalty: None,
+        max_lattice_poses: MAX_LATTICE_POSES,
+    };
 }
 
 /// [`match_scan`] on end points already in the sensor frame (`config` and the scan already
@@ -312,7 +321,9 @@ pub(crate) fn match_points(
     config: &ScanMatchConfig,
     options: MatchOptions,
 ) -> Result<(Match, lookup::LookupPyramid), ScanMatchError> {
-    let MatchOptions { distance_cap_m, with_covariance, free_penalty } = options;
+    let MatchOptions { distance_cap_m, with_covariance, free_penalty, max_lattice_poses } = options;
+    let max_lattice_poses =
+        if with_covariance { max_lattice_poses.min(MAX_LATTICE_POSES) } else { max_lattice_poses };
     let prior = world_from_sensor_prior;
     if !prior.is_finite() {
         return Err(ScanMatchError::NonFinitePrior { x: prior.x, y: prior.y, theta: prior.theta });
@@ -331,12 +342,12 @@ pub(crate) fn match_points(
         if config.angular_window_rad > 0.0 { (config.angular_window_rad / angular_step).ceil() } else { 0.0 };
     let window_cells = (config.linear_window_m / resolution).ceil();
     let lattice_poses = (2.0 * window_cells + 1.0).powi(2) * (2.0 * angular_steps + 1.0);
-    if lattice_poses > MAX_LATTICE_POSES as f64 {
+    if lattice_poses > max_lattice_poses as f64 {
         return Err(ScanMatchError::InvalidParameter {
             name: "linear_window_m, angular_window_rad",
             reason: format!(
                 "±{window_cells} cells × ±{angular_steps} steps of {angular_step} rad is {lattice_poses} poses, \
-                 more than {MAX_LATTICE_POSES}"
+                 more than {max_lattice_poses}"
             ),
         });
     }
