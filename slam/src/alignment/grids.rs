@@ -24,7 +24,10 @@
 //!    covers every overlap of the two maps. One optimum per sector: a map matches itself
 //!    once, so the true pose wins its sector while every other sector's optimum is a chance
 //!    fit — the rivals the decision compares against. An optimum on a sector's outermost
-//!    rotation is the shoulder of a peak in the next sector and is no rival.
+//!    rotation is the shoulder of a peak in the next sector and is no rival. Each sector's
+//!    search starts from a bound of half the best mean score found so far (at most 0.7 of
+//!    [`GridAlignmentConfig::max_rival_ratio`]): what scores below it is neither the best nor
+//!    a rival, and branch and bound prunes it early.
 //! 3. **Scoring both ways.** Each hypothesis is scored in A's coarse map for B's occupied
 //!    cells and in B's for A's (the inverse transform). An occupied cell that lands within
 //!    one coarse cell of an occupied cell of the other map *agrees*; one that lands on a
@@ -90,7 +93,7 @@ pub struct GridAlignmentConfig {
     pub search_resolution_m: f64,
     /// Widest rotation sector of one correlative search [rad]. Default 30° (12 hypotheses).
     pub max_sector_rad: f64,
-    /// Most of B's occupied coarse cells used as search points. Default 600.
+    /// Most of B's occupied coarse cells used as search points. Default 400 (80 m of wall).
     pub max_points: usize,
     /// Fewest occupied coarse cells each map must have. Default 40 (8 m of wall at 0.2 m).
     pub min_points: usize,
@@ -149,7 +152,7 @@ impl Default for GridAlignmentConfig {
         Self {
             search_resolution_m: 0.2,
             max_sector_rad: 30f64.to_radians(),
-            max_points: 600,
+            max_points: 400,
             min_points: 40,
             max_refine_points: 3000,
             refine_window_cells: 2,
@@ -456,11 +459,18 @@ pub fn align_grids(
         max_lattice_poses: SEARCH_LATTICE_POSES,
     };
     let mut hypotheses: Vec<(Pose2, f64, bool)> = Vec::with_capacity(sectors);
+    // A sector's search starts from a bound of a share of the best mean score found so far:
+    // an optimum below it can be neither the best nor a rival (rivals count from
+    // `max_rival_ratio` of the best), and branch and bound then prunes most of the sector.
+    let prune_share = (0.7 * config.max_rival_ratio).min(0.5);
+    let mut best_mean = 0.0f64;
     for s in 0..sectors {
         let theta = wrap_angle(-PI + (s as f64 + 0.5) * sector);
         let prior = Pose2::new(centre_a.x, centre_a.y, theta);
+        let search = ScanMatchConfig { min_score: search.min_score.max(prune_share * best_mean), ..search };
         match match_points(&coarse_a.grid, &points_b, &prior, None, &search, search_options) {
             Ok((m, _)) => {
+                best_mean = best_mean.max(m.correlative_score);
                 let pose = a_from_centred(&m.correlative_pose);
                 let support = agreement_both(&coarse_a, &coarse_b, &pose, config.contradiction_weight).2;
                 // An optimum on the sector's outermost rotation is the shoulder of a peak in
