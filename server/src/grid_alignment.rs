@@ -6,10 +6,12 @@
 //! Like the landmark alignment ([`crate::alignment`]), for every robot `b` that is not the
 //! anchor, [`GridAligner::poll`] aligns `b`'s grid against each *reference* — an aligned robot
 //! not aligned through `b` — when all of these hold:
-//! - at least [`GridAlignmentSettings::interval_s`] passed since `b`'s last grid attempt
-//!   (a global search over a map pair takes tens to hundreds of milliseconds, so it is rarer
-//!   than a landmark alignment);
-//! - `b`'s tiles, a reference's tiles or a reference's transform changed since that attempt;
+//! - at least [`GridAlignmentSettings::interval_s`] passed since `b`'s last grid attempt;
+//! - since that attempt the set of references or a reference's transform changed, or `b`'s or
+//!   a reference's grid grew by [`GridAlignmentSettings::min_growth`] of its tiles, or any
+//!   tile changed and [`GridAlignmentSettings::refresh_s`] passed. A global search over a
+//!   40 m map pair takes about a second (`docs/BENCHMARKS.md`), in the fusion task, so it is
+//!   repeated when the maps have something new to say, not on every change;
 //! - both hold at least [`GridAlignmentSettings::min_tiles`] tiles.
 //!
 //! The grids are the server's copies of the robots' maps (quantized log-odds, the same
@@ -36,6 +38,11 @@ use crate::grid::GridStore;
 pub struct GridAlignmentSettings {
     /// Least time between two grid-alignment attempts of one robot \[s\]. Default 5 s.
     pub interval_s: f64,
+    /// A grid that grew by this share of its tiles since the last attempt (the robot's or a
+    /// reference's) is attempted again. Default 0.1.
+    pub min_growth: f64,
+    /// Any other change of the grids is attempted again after this long \[s\]. Default 60 s.
+    pub refresh_s: f64,
     /// Grids with fewer tiles are not aligned. Default 12 (about 30 m² at 5 cm).
     pub min_tiles: usize,
     /// Settings of `align_grids`.
@@ -44,7 +51,13 @@ pub struct GridAlignmentSettings {
 
 impl Default for GridAlignmentSettings {
     fn default() -> Self {
-        Self { interval_s: 5.0, min_tiles: 12, config: GridAlignmentConfig::default() }
+        Self {
+            interval_s: 5.0,
+            min_growth: 0.1,
+            refresh_s: 60.0,
+            min_tiles: 12,
+            config: GridAlignmentConfig::default(),
+        }
     }
 }
 
@@ -88,9 +101,39 @@ impl GridAlignmentCounts {
     }
 }
 
-/// What an attempt saw: the robot's tile generation and `(reference, its tile generation,
-/// its transform version)` per reference.
-type AttemptKey = (u64, Vec<(u32, u64, u64)>);
+/// What an attempt saw of one grid: its tile count and tile generation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct GridSeen {
+    tiles: usize,
+    generation: u64,
+}
+
+/// What an attempt saw: the robot's grid and `(reference, its grid, its transform version)`
+/// per reference.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct AttemptKey {
+    own: GridSeen,
+    refs: Vec<(u32, GridSeen, u64)>,
+}
+
+impl AttemptKey {
+    /// Whether `self` (now) warrants a new attempt after `last`, `since_s` after it: another
+    /// reference set or reference transform, a grid grown by `min_growth`, or any change once
+    /// `refresh_s` passed.
+    fn due_after(&self, last: &AttemptKey, since_s: f64, settings: &GridAlignmentSettings) -> bool {
+        let grown = |now: &GridSeen, then: &GridSeen| {
+            now.tiles as f64 >= (1.0 + settings.min_growth) * then.tiles as f64
+        };
+        let same_refs = self.refs.len() == last.refs.len()
+            && self.refs.iter().zip(&last.refs).all(|(a, b)| a.0 == b.0 && a.2 == b.2);
+        if !same_refs {
+            return true;
+        }
+        let any_grown =
+            grown(&self.own, &last.own) || self.refs.iter().zip(&last.refs).any(|(a, b)| grown(&a.1, &b.1));
+        any_grown || (self != last && since_s >= settings.refresh_s)
+    }
+}
 
 #[derive(Debug, Clone, Default)]
 struct RobotGridAlignment {
@@ -129,28 +172,35 @@ impl GridAligner {
         }
     }
 
-    /// The attempt key if robot `b` should be attempted once its rate limit allows.
-    fn wants_attempt(&self, b: u32, grids: &GridStore, aligner: &Aligner) -> Option<AttemptKey> {
+    /// The attempt key if robot `b` should be attempted at `now_s` once its rate limit
+    /// allows (see [`AttemptKey::due_after`]).
+    fn wants_attempt(&self, b: u32, now_s: f64, grids: &GridStore, aligner: &Aligner) -> Option<AttemptKey> {
         if grids.robot_tile_count(b) < self.settings.min_tiles {
             return None;
         }
-        let refs: Vec<(u32, u64, u64)> = aligner
+        let seen =
+            |r: u32| GridSeen { tiles: grids.robot_tile_count(r), generation: grids.robot_generation(r) };
+        let refs: Vec<(u32, GridSeen, u64)> = aligner
             .usable_references(b)
             .into_iter()
             .filter(|&(r, _)| grids.robot_tile_count(r) >= self.settings.min_tiles)
-            .map(|(r, version)| (r, grids.robot_generation(r), version))
+            .map(|(r, version)| (r, seen(r), version))
             .collect();
         if refs.is_empty() {
             return None;
         }
-        let key = (grids.robot_generation(b), refs);
-        let attempted = self.robots.get(b as usize).and_then(|r| r.attempted.as_ref());
-        (attempted != Some(&key)).then_some(key)
+        let key = AttemptKey { own: seen(b), refs };
+        let state = self.robots.get(b as usize);
+        match state.and_then(|r| r.attempted.as_ref().zip(r.last_attempt_s)) {
+            Some((last, at_s)) if !key.due_after(last, now_s - at_s, &self.settings) => None,
+            _ => Some(key),
+        }
     }
 
-    /// Whether some robot waits for its rate limit: the shell should poll again later.
+    /// Whether some robot's grid changed since its last attempt: the shell should poll again
+    /// later (an attempt may come due with the rate limit or the refresh time).
     pub fn pending(&self, robots: usize, grids: &GridStore, aligner: &Aligner) -> bool {
-        (0..robots as u32).any(|b| self.wants_attempt(b, grids, aligner).is_some())
+        (0..robots as u32).any(|b| self.wants_attempt(b, f64::INFINITY, grids, aligner).is_some())
     }
 
     /// Runs the grid alignments that are due (see the module docs) and hands the accepted
@@ -174,8 +224,8 @@ impl GridAligner {
             if !due {
                 continue;
             }
-            let Some(key) = self.wants_attempt(b, grids, aligner) else { continue };
-            let mut refs: Vec<u32> = key.1.iter().map(|&(r, _, _)| r).collect();
+            let Some(key) = self.wants_attempt(b, now_s, grids, aligner) else { continue };
+            let mut refs: Vec<u32> = key.refs.iter().map(|&(r, _, _)| r).collect();
             refs.sort_by(|&x, &y| robot_ids[x as usize].cmp(&robot_ids[y as usize]));
             let grid_b = self.grid_of(b, grids, resolution_mm);
             for r in refs {
