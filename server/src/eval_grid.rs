@@ -143,8 +143,9 @@ struct Run {
     watch: AlignmentWatch,
 }
 
-/// A scan seen in a mirror: beam angles negated.
-fn mirrored(scan: Scan) -> Scan {
+/// A scan seen in a mirror (beam angles negated): with turns negated too, the scans of a
+/// building that is this one's mirror image.
+pub fn mirrored(scan: Scan) -> Scan {
     Scan { angle_min_rad: -scan.angle_min_rad, angle_increment_rad: -scan.angle_increment_rad, ..scan }
 }
 

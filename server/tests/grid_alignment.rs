@@ -11,10 +11,10 @@ use fleetmap_agent::grid_core::{GridCore, GridCoreConfig};
 use fleetmap_proto as proto;
 use fleetmap_server::alignment::{AlignmentConfig, StartPoseMode};
 use fleetmap_server::core::{CoreConfig, ServerCore};
+use fleetmap_server::eval_grid::mirrored;
 use fleetmap_slam::OdometryMotionModel;
 use fleetmap_slam::alignment::CandidateKind;
 use fleetmap_slam::geometry::{Pose2, wrap_angle};
-use fleetmap_slam::grid::Scan;
 use fleetmap_slam::gridslam::GridSlamConfig;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -30,12 +30,6 @@ fn log() -> CarmenLog {
         &Path::new(env!("CARGO_MANIFEST_DIR")).join("../agent/tests/data/carmen/intel-excerpt.log"),
     )
     .unwrap()
-}
-
-/// A scan seen in a mirror (beam angles negated): the map of a building that is the mirror
-/// image of this one.
-fn mirrored(scan: Scan) -> Scan {
-    Scan { angle_min_rad: -scan.angle_min_rad, angle_increment_rad: -scan.angle_increment_rad, ..scan }
 }
 
 /// Robot `id` replaying scans `range` of the log from its own start pose (its map frame),
