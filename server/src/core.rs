@@ -1177,8 +1177,10 @@ impl ServerCore {
         if self.sightings.is_dirty() {
             self.feed_sightings();
         }
-        let ids: Vec<String> = self.robots.iter().map(|r| r.id.clone()).collect();
-        self.grid_aligner.poll(now_s, &ids, &self.grid, &mut self.aligner);
+        if self.grid.resolution_mm().is_some() {
+            let ids: Vec<&str> = self.robots.iter().map(|r| r.id.as_str()).collect();
+            self.grid_aligner.poll(now_s, &ids, &self.grid, &mut self.aligner);
+        }
         let changed = self.aligner.poll(now_s, &self.landmark_sets);
         // Aligned robots' grids join the merged grid in the world frame.
         for robot in 0..self.robots.len() as u32 {

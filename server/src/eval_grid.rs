@@ -352,6 +352,9 @@ pub fn evaluate(args: &FleetEvalArgs) -> anyhow::Result<GridFleetReport> {
             grid_alignment: server.grid_alignment_counts(&run.id).unwrap_or_default(),
         });
     }
+    if let Some(dir) = &args.report {
+        write_images(dir, &mut server, &runs)?;
+    }
     Ok(GridFleetReport {
         dataset: "carmen",
         name: log.name(),
@@ -366,12 +369,6 @@ pub fn evaluate(args: &FleetEvalArgs) -> anyhow::Result<GridFleetReport> {
         aligned: results.iter().filter(|r| r.aligned).count(),
         wrong_alignments: results.iter().filter(|r| r.wrong).count(),
         robots: results,
-    })
-    .and_then(|report| {
-        if let Some(dir) = &args.report {
-            write_images(dir, &mut server, &runs)?;
-        }
-        Ok(report)
     })
 }
 

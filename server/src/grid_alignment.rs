@@ -209,14 +209,14 @@ impl GridAligner {
     pub fn poll(
         &mut self,
         now_s: f64,
-        robot_ids: &[String],
+        robot_ids: &[&str],
         grids: &GridStore,
         aligner: &mut Aligner,
     ) -> usize {
         let Some(resolution_mm) = grids.resolution_mm() else { return 0 };
         self.robots.resize_with(robot_ids.len().max(self.robots.len()), RobotGridAlignment::default);
         let mut order: Vec<u32> = (0..robot_ids.len() as u32).collect();
-        order.sort_by(|&a, &b| robot_ids[a as usize].cmp(&robot_ids[b as usize]));
+        order.sort_by(|&a, &b| robot_ids[a as usize].cmp(robot_ids[b as usize]));
         let mut added = 0;
         for &b in &order {
             let due =
@@ -226,7 +226,7 @@ impl GridAligner {
             }
             let Some(key) = self.wants_attempt(b, now_s, grids, aligner) else { continue };
             let mut refs: Vec<u32> = key.refs.iter().map(|&(r, _, _)| r).collect();
-            refs.sort_by(|&x, &y| robot_ids[x as usize].cmp(&robot_ids[y as usize]));
+            refs.sort_by(|&x, &y| robot_ids[x as usize].cmp(robot_ids[y as usize]));
             let grid_b = self.grid_of(b, grids, resolution_mm);
             for r in refs {
                 let grid_r = self.grid_of(r, grids, resolution_mm);
