@@ -24,129 +24,10 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use std::f64::consts::PI;
 
-// ---------------------------------------------------------------- simulation helpers
-
-fn gauss2(rng: &mut ChaCha8Rng, cov: &Matrix2<f64>) -> Vector2<f64> {
-    let l = cov.cholesky().expect("sampling covariance is PD").l();
-    l * Vector2::new(rng.sample(StandardNormal), rng.sample(StandardNormal))
-}
-
-/// An anisotropic covariance with principal σ's in `[lo, hi]` and a random orientation.
-fn random_cov(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> Matrix2<f64> {
-    let s1: f64 = rng.random_range(lo..hi);
-    let s2: f64 = rng.random_range(lo..=s1);
-    let phi: f64 = rng.random_range(0.0..PI);
-    let (s, c) = phi.sin_cos();
-    let r = Matrix2::new(c, -s, s, c);
-    r * Matrix2::new(s1 * s1, 0.0, 0.0, s2 * s2) * r.transpose()
-}
-
-fn random_pose(rng: &mut ChaCha8Rng, half_extent_m: f64) -> Pose2 {
-    Pose2::new(
-        rng.random_range(-half_extent_m..half_extent_m),
-        rng.random_range(-half_extent_m..half_extent_m),
-        rng.random_range(-PI..PI),
-    )
-}
-
-fn uniform_field(rng: &mut ChaCha8Rng, n: usize, half_side_m: f64) -> Vec<Vector2<f64>> {
-    (0..n)
-        .map(|_| {
-            Vector2::new(
-                rng.random_range(-half_side_m..half_side_m),
-                rng.random_range(-half_side_m..half_side_m),
-            )
-        })
-        .collect()
-}
-
-/// One robot's published map: the visible world landmarks in its own frame, noisy, with
-/// random ids, shuffled. Returns the estimates and the world index of each.
-fn robot_map(
-    rng: &mut ChaCha8Rng,
-    world: &[Vector2<f64>],
-    visible: &[usize],
-    world_from_robot: &Pose2,
-) -> (Vec<LandmarkEstimate>, Vec<usize>) {
-    let mut order = visible.to_vec();
-    order.shuffle(rng);
-    let mut ids: Vec<u32> = (0..order.len() as u32).map(|k| k * 7919 + rng.random_range(0..7919)).collect();
-    ids.shuffle(rng);
-    let estimates = order
-        .iter()
-        .zip(&ids)
-        .map(|(&w, &id)| {
-            let cov = random_cov(rng, 0.05, 0.3);
-            let mean = world_from_robot.inverse_transform_point(&world[w]) + gauss2(rng, &cov);
-            LandmarkEstimate { id, mean, cov }
-        })
-        .collect();
-    (estimates, order)
-}
-
-/// Splits the landmarks along a random direction: the first robot sees the lowest `fraction`,
-/// the second the highest `fraction` (overlap `2·fraction − 1` of all landmarks).
-fn overlapping_views(
-    rng: &mut ChaCha8Rng,
-    world: &[Vector2<f64>],
-    fraction: f64,
-) -> (Vec<usize>, Vec<usize>) {
-    let phi: f64 = rng.random_range(-PI..PI);
-    let u = Vector2::new(phi.cos(), phi.sin());
-    let mut by_s: Vec<usize> = (0..world.len()).collect();
-    by_s.sort_by(|&i, &j| u.dot(&world[i]).total_cmp(&u.dot(&world[j])));
-    let k = (fraction * world.len() as f64).round() as usize;
-    (by_s[..k].to_vec(), by_s[world.len() - k..].to_vec())
-}
-
-/// Errors of an estimated `a_from_b`: rotation [rad] and the largest displacement of B's
-/// landmarks (true positions) between the estimated and the true transform [m] — the error
-/// where the maps are, independent of how far B's origin is from its landmarks.
-fn alignment_error(est: &Pose2, truth: &Pose2, b_points: &[Vector2<f64>]) -> (f64, f64) {
-    let rot = wrap_angle(est.theta - truth.theta).abs();
-    let disp = b_points
-        .iter()
-        .map(|p| (est.transform_point(p) - truth.transform_point(p)).norm())
-        .fold(0.0, f64::max);
-    (rot, disp)
-}
-
-#[derive(Default, Debug)]
-struct Tally {
-    runs: usize,
-    correct: usize,
-    wrong: usize,
-    loose: usize,
-    refused: usize,
-}
-
-impl Tally {
-    fn classify(
-        &mut self,
-        outcome: &AlignmentOutcome,
-        truth: &Pose2,
-        b_points: &[Vector2<f64>],
-    ) -> Option<(f64, f64)> {
-        self.runs += 1;
-        match outcome.aligned() {
-            None => {
-                self.refused += 1;
-                None
-            }
-            Some(al) => {
-                let (rot, disp) = alignment_error(&al.a_from_b, truth, b_points);
-                if disp > 1.0 || rot > 10f64.to_radians() {
-                    self.wrong += 1;
-                } else if disp < 0.3 && rot < 3f64.to_radians() {
-                    self.correct += 1;
-                } else {
-                    self.loose += 1;
-                }
-                Some((rot, disp))
-            }
-        }
-    }
-}
+mod alignment_support;
+use alignment_support::{
+    NullScenes, OverlapScene, Tally, gauss2, random_cov, random_pose, robot_map, uniform_field,
+};
 
 // ---------------------------------------------------------------- landmark alignment
 
@@ -158,19 +39,18 @@ fn overlapping_robots_align_and_never_wrongly() {
     let (mut origin_ok, mut true_inliers, mut all_inliers, mut shared_total) = (0, 0, 0, 0);
     let mut max_disp: f64 = 0.0;
     for seed in 0..50 {
-        let mut rng = ChaCha8Rng::seed_from_u64(1000 + seed);
-        let n = rng.random_range(40..=60);
-        let world = uniform_field(&mut rng, n, 15.0);
-        let fraction = rng.random_range(0.6..0.7);
-        let (seen_a, seen_b) = overlapping_views(&mut rng, &world, fraction);
-        let world_from_a = random_pose(&mut rng, 20.0);
-        let world_from_b = random_pose(&mut rng, 20.0);
-        let (map_a, truth_a) = robot_map(&mut rng, &world, &seen_a, &world_from_a);
-        let (map_b, truth_b) = robot_map(&mut rng, &world, &seen_b, &world_from_b);
-        let a_from_b = world_from_a.inverse().compose(&world_from_b);
-        let b_points: Vec<_> =
-            truth_b.iter().map(|&w| world_from_b.inverse_transform_point(&world[w])).collect();
-        shared_total += seen_a.iter().filter(|w| seen_b.contains(w)).count();
+        let OverlapScene {
+            map_a,
+            map_b,
+            truth_a,
+            truth_b,
+            a_from_b,
+            b_points,
+            shared,
+            landmarks: n,
+            mut rng,
+        } = OverlapScene::generate(1000 + seed);
+        shared_total += shared;
 
         let outcome = align_landmarks(&map_a, &map_b, &config, &mut rng).unwrap();
         let s = outcome.statistics();
@@ -192,7 +72,7 @@ fn overlapping_robots_align_and_never_wrongly() {
                     AlignmentOutcome::Refused(r) => r.reason,
                     AlignmentOutcome::Aligned(_) => unreachable!(),
                 },
-                seen_a.iter().filter(|w| seen_b.contains(w)).count(),
+                shared,
                 s.best_inliers,
                 s.best_log10_nfa,
                 s.rival_inliers,
@@ -216,11 +96,10 @@ fn overlapping_robots_align_and_never_wrongly() {
         nees_sum / nees_n.max(1) as f64,
     );
     assert_eq!(tally.wrong, 0, "{tally:?}");
-    // The brief's target was ≥ 95 %; it is NOT met (92 % on these seeds, 87 % on seeds 90000+
-    // used to choose the thresholds): with σ up to 0.3 m, overlaps of 8–12 shared landmarks
-    // are refused as not significant or ambiguous, which is the price of zero wrong merges.
-    // This floor guards the measured rate against regressions; see docs/BENCHMARKS.md, "Inter-robot alignment".
-    assert!(rate >= 0.9, "only {:.0} % aligned: {tally:?}", 100.0 * rate);
+    // The target. The thresholds were chosen on other seeds (the validation set of
+    // `examples/landmark_alignment_rates.rs`), not on these; see docs/BENCHMARKS.md,
+    // "Inter-robot alignment".
+    assert!(rate >= 0.95, "only {:.0} % aligned: {tally:?}", 100.0 * rate);
     // Mean of 50 χ²₃ draws: 3 ± 0.35; 4.5 is beyond 4σ, so this fails only if the covariance
     // is really too small.
     assert!(nees_sum / (nees_n as f64) < 4.5, "mean NEES {}", nees_sum / nees_n as f64);
@@ -234,28 +113,15 @@ fn disjoint_maps_are_never_merged() {
     let mut worst_log10_nfa = f64::INFINITY;
     for seed in 0..50 {
         let mut rng = ChaCha8Rng::seed_from_u64(2000 + seed);
-        // Two halves of one field, a 2 m band between them seen by nobody.
-        let n = rng.random_range(40..=60);
-        let world = uniform_field(&mut rng, n, 15.0);
-        let (low, high) = overlapping_views(&mut rng, &world, 0.5);
-        let world_from_a = random_pose(&mut rng, 20.0);
-        let world_from_b = random_pose(&mut rng, 20.0);
-        let (map_a, _) = robot_map(&mut rng, &world, &low, &world_from_a);
-        let (map_b, _) = robot_map(&mut rng, &world, &high, &world_from_b);
-        let a_from_b = world_from_a.inverse().compose(&world_from_b);
-        let outcome = align_landmarks(&map_a, &map_b, &config, &mut rng).unwrap();
-        split.classify(&outcome, &a_from_b, &[]);
+        let scenes = NullScenes::halves(&mut rng);
+        let (map_a, map_b) = &scenes.halves;
+        let outcome = align_landmarks(map_a, map_b, &config, &mut rng).unwrap();
+        split.classify(&outcome, &Pose2::identity(), &[]);
         worst_log10_nfa = worst_log10_nfa.min(outcome.statistics().best_log10_nfa);
 
-        // Two unrelated fields of the same density, fully seen.
-        let n_other = rng.random_range(40..=60);
-        let other = uniform_field(&mut rng, n_other, 15.0);
-        let all_a: Vec<usize> = (0..world.len()).collect();
-        let all_b: Vec<usize> = (0..other.len()).collect();
-        let (map_a, _) = robot_map(&mut rng, &world, &all_a, &world_from_a);
-        let (map_b, _) = robot_map(&mut rng, &other, &all_b, &world_from_b);
+        let (map_a, map_b) = scenes.unrelated(&mut rng);
         let outcome = align_landmarks(&map_a, &map_b, &config, &mut rng).unwrap();
-        unrelated.classify(&outcome, &a_from_b, &[]);
+        unrelated.classify(&outcome, &Pose2::identity(), &[]);
         worst_log10_nfa = worst_log10_nfa.min(outcome.statistics().best_log10_nfa);
     }
     println!(
@@ -282,17 +148,9 @@ fn repetitive_layouts_are_correct_or_refused() {
                     + gauss2(&mut rng, &Matrix2::identity().scale(0.05 * 0.05))
             })
             .collect();
-        let fraction = rng.random_range(0.6..0.7);
-        let (seen_a, seen_b) = overlapping_views(&mut rng, &world, fraction);
-        let world_from_a = random_pose(&mut rng, 20.0);
-        let world_from_b = random_pose(&mut rng, 20.0);
-        let (map_a, _) = robot_map(&mut rng, &world, &seen_a, &world_from_a);
-        let (map_b, truth_b) = robot_map(&mut rng, &world, &seen_b, &world_from_b);
-        let a_from_b = world_from_a.inverse().compose(&world_from_b);
-        let b_points: Vec<_> =
-            truth_b.iter().map(|&w| world_from_b.inverse_transform_point(&world[w])).collect();
-        let outcome = align_landmarks(&map_a, &map_b, &config, &mut rng).unwrap();
-        grid.classify(&outcome, &a_from_b, &b_points);
+        let mut scene = OverlapScene::partial_views(rng, &world);
+        let outcome = align_landmarks(&scene.map_a, &scene.map_b, &config, &mut scene.rng).unwrap();
+        grid.classify(&outcome, &scene.a_from_b, &scene.b_points);
     }
     // Rings of 8, 8 and 12 landmarks: 45° (and 90°, ...) rotational symmetry.
     let mut rings = Tally::default();

@@ -25,34 +25,41 @@
 //!    `rᵀ S⁻¹ r ≤` [`gate_chi2`] (χ²₂), `S = Σ_a + R Σ_b Rᵀ + J Σ_T Jᵀ` (both landmarks and
 //!    the transform's own uncertainty, `J = ∂(T b)/∂T`), then refit the transform on the
 //!    inliers by weighted least squares ([`super::procrustes::fit_rigid`]), until the inlier
-//!    set is stable. The score is the number of inliers.
+//!    set is stable.
 //! 5. **Decision.** Refined hypotheses sharing at least [`duplicate_overlap`] of their
-//!    correspondences are one hypothesis (the better one is kept). The best is accepted
-//!    only if all of these hold:
+//!    correspondences are one hypothesis (the one with more inliers is kept). The distinct
+//!    hypotheses are ranked by their number of false alarms (below), most meaningful first:
+//!    a tight fit of eight landmarks is stronger evidence than a loose fit of nine that owes
+//!    its ninth to chance. The best is accepted only if all of these hold:
 //!    - *enough inliers*: at least [`min_inliers`] (default 4). Two correspondences determine
 //!      a transform exactly; with three, one wrong correspondence is detectable (the residual
 //!      has 3 dof) but not identifiable; with four, leaving out any one still leaves an
 //!      over-determined fit, so a single wrong correspondence can be found. Four is the
 //!      least that can check itself; the significance test below usually demands more.
-//!    - *significance against chance agreement*: the number of false alarms
-//!      `NFA = N_tests · P(X ≥ n_inliers − 2)` must be at most `10^`[`max_log10_nfa`]. `X`
-//!      counts chance inliers if B were unrelated to A: a B landmark that the transform puts
-//!      inside A's convex hull falls, at A's landmark density `ρ = n_A / area(hull A)`, within
-//!      the gate of some A landmark with probability `pⱼ ≤ ρ · π g √det(Σ̄_a + Mⱼ)` (the
-//!      area of the gate ellipse, `Σ̄_a` the mean A covariance, `Mⱼ` B's rotated plus the
-//!      transform's), so `X` is Poisson-binomial over those landmarks, computed exactly. The
-//!      two seed correspondences are subtracted because every hypothesis has them by
+//!    - *significance against chance agreement*: the number of false alarms must be at
+//!      most `10^`[`max_log10_nfa`]. If B were unrelated to A, a B landmark that the
+//!      transform puts inside A's convex hull would fall, at A's landmark density
+//!      `ρ = n_A / area(hull A)`, within Mahalanobis distance `√t` of some A landmark with
+//!      probability `pⱼ(t) ≤ ρ · π t √det(Σ̄_a + Mⱼ)` (the area of that ellipse, `Σ̄_a` the
+//!      mean A covariance, `Mⱼ` B's rotated plus the transform's). The number `X(t)` of such
+//!      chance inliers is Poisson-binomial over those landmarks, computed exactly. With the
+//!      inliers' distances sorted, `t₁ ≤ … ≤ tₙ`, the `k` closest are at most `tₖ` away, and
+//!      `NFA = N_tests · n · minₖ P(X(tₖ) ≥ k − 2)`, `k = 3 … n`: the threshold is the one
+//!      the data make most meaningful, and the factor `n` pays for having chosen it. The two
+//!      seed correspondences are subtracted because every hypothesis has them by
 //!      construction, and `N_tests` is the number of hypotheses generated (a Bonferroni bound
-//!      over all of them). This is the *a contrario* criterion of Moisan & Stival, "A
-//!      probabilistic criterion to detect rigid point matches between two images and
-//!      estimate the fundamental matrix", IJCV 2004. The bound is an upper bound on the
-//!      expected number of false alarms per call on unrelated maps of uniform density; it is
-//!      conservative (union bound over the A landmarks, Bonferroni over strongly correlated
-//!      hypotheses): on 200 runs of unrelated 40–60-landmark maps the smallest `log₁₀ NFA` of
-//!      the best hypothesis was +0.65. The default `10⁻¹` keeps 1.6 orders of magnitude below
-//!      that; `10⁻³` costs about a fifth of the true overlaps with 10–12 shared landmarks
+//!      over all of them). This is the *a contrario* criterion with an adaptive threshold of
+//!      Moisan & Stival, "A probabilistic criterion to detect rigid point matches between two
+//!      images and estimate the fundamental matrix", IJCV 2004 (ORSA). Counting inliers at
+//!      the fixed gate instead throws away how close they are: a true overlap's inliers sit
+//!      near `t ≈ 2`, chance ones anywhere up to the gate. The bound is an upper bound on the
+//!      expected number of false alarms per call on unrelated maps of uniform density, and a
+//!      conservative one (union bound over the A landmarks, Bonferroni over strongly
+//!      correlated hypotheses): on 1000 runs of unrelated 40–60-landmark maps the smallest
+//!      `log₁₀ NFA` of the best hypothesis was −0.34. The default `10^−1.5` is the strictest
+//!      threshold that still aligns 95 % of the validation overlaps
 //!      (`docs/BENCHMARKS.md, "Inter-robot alignment"`).
-//!    - *no competitor*: the second-best distinct hypothesis (the *rival*) must have at
+//!    - *no competitor*: the next most meaningful distinct hypothesis (the *rival*) must have at
 //!      least [`min_inlier_margin`] fewer inliers, and must not be meaningful itself
 //!      (`log₁₀ NFA >` [`rival_max_log10_nfa`]). In a repetitive layout (a grid of landmarks, a symmetric pattern) a
 //!      shifted or rotated copy fits as well as the truth, and often better — the shift
@@ -110,7 +117,7 @@ pub struct LandmarkAlignmentConfig {
     /// Least number of inliers to accept. Default 4 (see the module doc); must be ≥ 3.
     pub min_inliers: usize,
     /// Largest accepted `log₁₀ NFA` (number of false alarms) of the best hypothesis.
-    /// Default −1 (see the module doc for why).
+    /// Default −1.5 (see the module doc for why).
     pub max_log10_nfa: f64,
     /// A rival with `log₁₀ NFA` at or below this is itself meaningful — not explained by
     /// chance — and makes the decision ambiguous. Default 0 (`NFA ≤ 1`, the "ε-meaningful"
@@ -135,7 +142,7 @@ impl Default for LandmarkAlignmentConfig {
             max_refined_hypotheses: 64,
             max_refine_iterations: 8,
             min_inliers: 4,
-            max_log10_nfa: -1.0,
+            max_log10_nfa: -1.5,
             rival_max_log10_nfa: 0.0,
             min_inlier_margin: 2,
             duplicate_overlap: 0.5,
@@ -210,11 +217,12 @@ pub struct AlignmentStatistics {
     pub best_inliers: usize,
     /// `log₁₀ NFA` of the best hypothesis.
     pub best_log10_nfa: f64,
-    /// Inliers of the second-best distinct hypothesis, if any.
+    /// Inliers of the rival: the next most meaningful distinct hypothesis, if any.
     pub rival_inliers: Option<usize>,
     /// Its `log₁₀ NFA`.
     pub rival_log10_nfa: Option<f64>,
-    /// Mean chance-inlier probability `pⱼ` of the best hypothesis' eligible B landmarks.
+    /// Mean chance-inlier probability `pⱼ` at the full gate of the best hypothesis' eligible
+    /// B landmarks.
     pub chance_inlier_probability: f64,
 }
 
@@ -223,7 +231,8 @@ pub struct AlignmentStatistics {
 pub struct LandmarkAlignment {
     /// The transform mapping B's map frame into A's.
     pub a_from_b: Pose2,
-    /// Its covariance over `[x, y, θ]`, from the inliers' information.
+    /// Its covariance over `[x, y, θ]`: the inverse of the inliers' information, scaled by
+    /// the fit's a posteriori variance factor `χ² / (2n − 3)` when that is above 1.
     pub covariance: Matrix3<f64>,
     /// The inlier correspondences, by increasing `index_b`.
     pub inliers: Vec<Correspondence>,
@@ -334,7 +343,8 @@ pub fn align_landmarks<R: Rng + ?Sized>(
     let matcher = Matcher::new(a, b, config);
     let bins = matcher.vote(rng, &mut stats);
     let mut hypotheses: Vec<Hypothesis> = bins.iter().filter_map(|seed| matcher.refine(seed)).collect();
-    // Best first: more inliers, then a tighter fit; the sort is stable, so ties keep vote order.
+    // Duplicates are merged keeping the larger inlier set, then a tighter fit; the sort is
+    // stable, so ties keep vote order.
     hypotheses.sort_by(|x, y| y.inliers.len().cmp(&x.inliers.len()).then(x.fit.cost.total_cmp(&y.fit.cost)));
     let mut distinct: Vec<Hypothesis> = Vec::new();
     for h in hypotheses {
@@ -343,14 +353,18 @@ pub fn align_landmarks<R: Rng + ?Sized>(
         }
     }
     stats.distinct = distinct.len();
-    let Some(best) = distinct.first() else {
+    // Most meaningful first (step 5); stable, so equal NFAs keep the inlier order.
+    let mut ranked: Vec<(Significance, Hypothesis)> =
+        distinct.into_iter().map(|h| (matcher.significance(&h, stats.hypotheses), h)).collect();
+    ranked.sort_by(|x, y| x.0.log10_nfa.total_cmp(&y.0.log10_nfa));
+    let Some((best_significance, best)) = ranked.first() else {
         return refuse(RefusalReason::NoHypothesis, None, stats);
     };
-    let (best_log10_nfa, chance) = matcher.log10_nfa(best, stats.hypotheses);
+    let best_log10_nfa = best_significance.log10_nfa;
     stats.best_inliers = best.inliers.len();
     stats.best_log10_nfa = best_log10_nfa;
-    stats.chance_inlier_probability = chance;
-    let rival = distinct.get(1).map(|r| (r.inliers.len(), matcher.log10_nfa(r, stats.hypotheses).0));
+    stats.chance_inlier_probability = best_significance.mean_gate_probability;
+    let rival = ranked.get(1).map(|(sig, r)| (r.inliers.len(), sig.log10_nfa));
     stats.rival_inliers = rival.map(|r| r.0);
     stats.rival_log10_nfa = rival.map(|r| r.1);
     let best_pose = Some(best.fit.a_from_b);
@@ -370,10 +384,15 @@ pub fn align_landmarks<R: Rng + ?Sized>(
             RefusalReason::Ambiguous { best_inliers: best.inliers.len(), rival_inliers, rival_log10_nfa };
         return refuse(reason, best_pose, stats);
     }
-    let best = distinct.swap_remove(0);
+    let (_, best) = ranked.swap_remove(0);
+    // A posteriori variance factor: the fit's χ² over its `2n − 3` degrees of freedom. Above 1
+    // the inputs' covariances were too small for the residuals they left (filters' marginals
+    // often are), and the transform's covariance is scaled up to match; below 1 it is kept.
+    let dof = (2 * best.inliers.len()).saturating_sub(3).max(1) as f64;
+    let variance_factor = (best.fit.cost / dof).max(1.0);
     Ok(AlignmentOutcome::Aligned(LandmarkAlignment {
         a_from_b: best.fit.a_from_b,
-        covariance: best.fit.covariance,
+        covariance: best.fit.covariance * variance_factor,
         score: best.inliers.len(),
         fit_cost: best.fit.cost,
         inliers: best.inliers,
@@ -430,6 +449,14 @@ type BinKey = (i64, i64, i64);
 struct Hypothesis {
     fit: RigidFit,
     inliers: Vec<Correspondence>,
+}
+
+/// How far a hypothesis is from chance agreement (step 5).
+#[derive(Debug, Clone, Copy)]
+struct Significance {
+    log10_nfa: f64,
+    /// Mean probability that an unrelated B landmark lands in some A landmark's full gate.
+    mean_gate_probability: f64,
 }
 
 /// True when `x` and `y` share at least `overlap` of the smaller one's correspondences.
@@ -642,16 +669,17 @@ impl<'a> Matcher<'a> {
         Some(Hypothesis { fit, inliers })
     }
 
-    /// `log₁₀ NFA` of a hypothesis and the mean chance-inlier probability (step 5).
-    fn log10_nfa(&self, h: &Hypothesis, tests: usize) -> (f64, f64) {
+    /// `log₁₀ NFA` of a hypothesis with the adaptive threshold, and the mean chance-inlier
+    /// probability at the full gate (step 5).
+    fn significance(&self, h: &Hypothesis, tests: usize) -> Significance {
         let log10_tests = (tests.max(1) as f64).log10();
         if self.hull_area_a <= 0.0 {
             // Collinear or coincident A: no area to spread chance matches over, no evidence.
-            return (log10_tests, 1.0);
+            return Significance { log10_nfa: log10_tests, mean_gate_probability: 1.0 };
         }
         let density = self.a.len() as f64 / self.hull_area_a;
-        let gate = self.config.gate_chi2;
-        let mut probabilities = Vec::new();
+        // `pⱼ(t) = min(1, aⱼ t)`: the chance-inlier probability per unit of `t`.
+        let mut per_unit_t = Vec::new();
         for index_b in 0..self.b.len() {
             let p = h.fit.a_from_b.transform_point(&self.b[index_b].mean);
             let is_inlier = h.inliers.iter().any(|c| c.index_b == index_b);
@@ -659,15 +687,31 @@ impl<'a> Matcher<'a> {
                 continue;
             }
             let s = self.mean_cov_a + self.transformed_covariance(&h.fit, index_b);
-            probabilities.push((density * PI * gate * s.determinant().max(0.0).sqrt()).min(1.0));
+            per_unit_t.push(density * PI * s.determinant().max(0.0).sqrt());
         }
-        let mean = if probabilities.is_empty() {
+        let gate = self.config.gate_chi2;
+        let mean_gate_probability = if per_unit_t.is_empty() {
             0.0
         } else {
-            probabilities.iter().sum::<f64>() / probabilities.len() as f64
+            per_unit_t.iter().map(|a| (a * gate).min(1.0)).sum::<f64>() / per_unit_t.len() as f64
         };
-        let tail = poisson_binomial_tail(&probabilities, h.inliers.len().saturating_sub(2));
-        (log10_tests + tail.max(f64::MIN_POSITIVE).log10(), mean)
+        let mut distances: Vec<f64> = h.inliers.iter().map(|c| c.mahalanobis_sq).collect();
+        distances.sort_by(f64::total_cmp);
+        let mut probabilities = vec![0.0; per_unit_t.len()];
+        // With fewer than three inliers only the seed agrees: P = 1.
+        let mut log10_tail: f64 = 0.0;
+        for k in 3..=distances.len() {
+            // A residual of exactly zero would claim an area of zero; 10⁻³ (0.03 σ) is far
+            // below any the refit leaves on real estimates.
+            let t = distances[k - 1].max(1e-3);
+            for (p, a) in probabilities.iter_mut().zip(&per_unit_t) {
+                *p = (a * t).min(1.0);
+            }
+            let tail = poisson_binomial_tail(&probabilities, k - 2);
+            log10_tail = log10_tail.min(tail.max(f64::MIN_POSITIVE).log10());
+        }
+        let log10_thresholds = (distances.len().max(1) as f64).log10();
+        Significance { log10_nfa: log10_tests + log10_thresholds + log10_tail, mean_gate_probability }
     }
 }
 
