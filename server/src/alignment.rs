@@ -23,7 +23,11 @@
 //! A robot's landmark set is its live entries with a well-defined mean: mean `Λ⁻¹η`,
 //! covariance `Λ⁻¹`, ordered by key (global ids, then local ids). Every accepted alignment is
 //! kept as a [`StoredCandidate`] `r_from_b` with its inlier correspondences (at most
-//! [`AlignmentConfig::max_candidates_per_robot`], the oldest dropped first). Candidates of
+//! [`AlignmentConfig::max_candidates_per_robot`], the oldest dropped first). One that links
+//! exactly the same landmarks to the same reference as a stored one replaces it: it is the
+//! same evidence again, and counted twice it would make one alignment look like agreeing
+//! sources to PCM (on MR.CLAM dataset 6, three copies of one alignment tied with a real
+//! clique and unaligned the robot). Candidates of
 //! other kinds (grid alignments, [`crate::grid_alignment`]) are added with
 //! [`Aligner::add_candidate`]; invalid ones are refused with an error and counted.
 //!
@@ -583,6 +587,18 @@ impl Aligner {
         self.undecided = true;
         let max = self.config.max_candidates_per_robot.max(1);
         let list = &mut self.robots[robot as usize].candidates;
+        // A landmark alignment that links exactly the same landmarks to the same reference as
+        // a stored one is the same evidence again (the pair is re-tried whenever either map or
+        // the reference's transform changes, and the result often does not): it replaces the
+        // old one instead of joining it, or PCM would count one alignment as agreeing sources.
+        if candidate.kind == CandidateKind::Landmarks && !candidate.inliers.is_empty() {
+            candidate.inliers.sort_unstable();
+            list.retain(|c| {
+                !(c.kind == CandidateKind::Landmarks
+                    && c.reference == candidate.reference
+                    && c.inliers == candidate.inliers)
+            });
+        }
         list.push(candidate);
         if list.len() > max {
             let excess = list.len() - max;
@@ -1045,6 +1061,40 @@ mod tests {
         assert_eq!(linked.len(), 1);
         assert!((linked[0].estimate.mean_m[0] - 1.0).abs() < 1e-12);
         assert_eq!(fuse_world(&[a, b], &aligned, &[], false).len(), 2);
+    }
+
+    #[test]
+    fn the_same_alignment_found_again_replaces_the_stored_one() {
+        // Twelve landmarks in no symmetric pattern; b sees them from 2 m along x, turned 0.4 rad.
+        let points: Vec<(u32, f64, f64)> = (0..12u32)
+            .map(|k| {
+                let k_f = f64::from(k);
+                (k + 1, 3.0 * (1.7 * k_f).sin() + 0.9 * k_f, 4.0 * (0.6 * k_f).cos() + 0.3 * k_f * k_f)
+            })
+            .collect();
+        let a_from_b = Pose2::new(2.0, 0.0, 0.4);
+        let in_b: Vec<(u32, f64, f64)> = points
+            .iter()
+            .map(|&(k, x, y)| {
+                let p = a_from_b.inverse_transform_point(&nalgebra::Vector2::new(x, y));
+                (100 + k, p.x, p.y)
+            })
+            .collect();
+        let mut aligner = Aligner::new(AlignmentConfig::default());
+        aligner.add_robot(0, true, 0.0);
+        aligner.add_robot(1, false, 0.0);
+        let a = landmarks("a", &points, 1);
+        aligner.poll(0.0, &[a.clone(), landmarks("b", &in_b, 1)]);
+        assert_eq!(aligner.candidates(1).len(), 1);
+        let first = aligner.candidates(1)[0].serial;
+        // b's map changed (a new generation) but holds the same landmarks: the pair is tried
+        // again, finds the same correspondences, and the result replaces the first.
+        aligner.poll(2.0, &[a, landmarks("b", &in_b, 2)]);
+        assert_eq!(aligner.status(1).unwrap().attempts, 2);
+        let stored = aligner.candidates(1);
+        assert_eq!(stored.len(), 1, "{stored:?}");
+        assert!(stored[0].serial > first);
+        assert_eq!(stored[0].inliers.len(), 12);
     }
 
     #[test]
