@@ -14,6 +14,7 @@ use fleetmap_slam::alignment::se2::{
 use fleetmap_slam::alignment::{
     AlignmentError, AlignmentOutcome, CandidateKind, LandmarkAlignmentConfig, LandmarkSet, PcmConfig,
     PcmDecision, RefusalReason, RelativePoseCandidate, align_landmarks, pcm, select_consistent,
+    select_consistent_keeping,
 };
 use fleetmap_slam::numdiff::{assert_jacobian_close, numerical_jacobian};
 use fleetmap_slam::{LandmarkEstimate, Pose2, wrap_angle};
@@ -401,6 +402,39 @@ fn pcm_refuses_ties_and_small_sets_and_counts_kinds() {
     assert_eq!(out.decision, PcmDecision::Refused(pcm::PcmRefusal::TooSmall { size: 2, required: 3 }));
     let out = select_consistent(&[], &config).unwrap();
     assert_eq!(out.decision, PcmDecision::Refused(pcm::PcmRefusal::NoCandidates));
+}
+
+#[test]
+fn an_incumbent_breaks_a_tie_but_not_a_larger_clique() {
+    let config = PcmConfig::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let truth = Pose2::new(5.0, -3.0, 1.0);
+    let decoy = Pose2::new(-8.0, 2.0, -2.0);
+    let mut candidates: Vec<_> =
+        (0..4).map(|k| noisy_candidate(&mut rng, &truth, kind_of(k), k as u64)).collect();
+    candidates.extend((0..4).map(|k| noisy_candidate(&mut rng, &decoy, CandidateKind::Grid, 10 + k)));
+    let ambiguous = PcmDecision::Refused(pcm::PcmRefusal::Ambiguous { size: 4 });
+    assert_eq!(select_consistent_keeping(&candidates, &config, None).unwrap().decision, ambiguous);
+    // Either side of the tie is kept when it holds the incumbent.
+    for (incumbent, clique) in [(2, vec![0, 1, 2, 3]), (5, vec![4, 5, 6, 7])] {
+        let out = select_consistent_keeping(&candidates, &config, Some(incumbent)).unwrap();
+        assert_eq!(out.clique, clique, "incumbent {incumbent}");
+        assert!(out.accepted().is_some(), "incumbent {incumbent}: {:?}", out.decision);
+    }
+    // A larger clique without the incumbent wins.
+    candidates.push(noisy_candidate(&mut rng, &truth, CandidateKind::Sighting, 99));
+    let out = select_consistent_keeping(&candidates, &config, Some(5)).unwrap();
+    assert_eq!(out.clique, vec![0, 1, 2, 3, 8]);
+    assert!(out.accepted().is_some());
+    // An incumbent outside every maximum clique changes nothing, and a bad index is named.
+    let mut with_outlier = candidates[..8].to_vec();
+    with_outlier.push(noisy_candidate(&mut rng, &Pose2::new(30.0, 30.0, 0.0), CandidateKind::Grid, 50));
+    let out = select_consistent_keeping(&with_outlier, &config, Some(8)).unwrap();
+    assert_eq!(out.decision, ambiguous);
+    assert!(matches!(
+        select_consistent_keeping(&candidates, &config, Some(9)),
+        Err(AlignmentError::InvalidParameter { name: "incumbent", .. })
+    ));
 }
 
 #[test]

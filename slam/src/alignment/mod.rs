@@ -55,7 +55,10 @@ pub use landmarks::{
     AlignmentOutcome, AlignmentStatistics, Correspondence, LandmarkAlignment, LandmarkAlignmentConfig,
     Refusal, RefusalReason, align_landmarks,
 };
-pub use pcm::{FusedRelativePose, KindTally, PcmConfig, PcmDecision, PcmOutcome, select_consistent};
+pub use pcm::{
+    FusedRelativePose, KindTally, PcmConfig, PcmDecision, PcmOutcome, select_consistent,
+    select_consistent_keeping,
+};
 
 /// Which of the two landmark sets of an alignment an input came from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

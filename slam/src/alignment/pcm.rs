@@ -18,7 +18,12 @@
 //!    members and no *different* clique of the same size exists (one sharing fewer than half
 //!    of its members): a tie between two explanations of the evidence is not resolved by
 //!    picking one. Among tied cliques that overlap this much, the one whose fused estimate
-//!    fits its members best (least χ²) is taken.
+//!    fits its members best (least χ²) is taken. [`select_consistent_keeping`] breaks a tie
+//!    in favour of an *incumbent*: the candidate a previous decision accepted. Only the tied
+//!    cliques that hold it compete; a larger clique without it still wins, and a tie among
+//!    different cliques that all hold it is still refused. Without this, candidates that
+//!    drift apart slowly (made from maps that moved between them) split into tied cliques
+//!    and unalign a robot that nothing contradicts.
 //! 4. **Fusion** of the clique: the maximum-likelihood `x` given `zₖ ~ N(x, Σₖ)`, by
 //!    Gauss–Newton on SE(2): the residual of member `k` is the relative pose `eₖ = x ⊖ zₖ`
 //!    (zero at the answer), weighted by `(J_z Σₖ J_zᵀ)⁻¹`; the step is
@@ -183,7 +188,25 @@ pub fn select_consistent(
     candidates: &[RelativePoseCandidate],
     config: &PcmConfig,
 ) -> Result<PcmOutcome, AlignmentError> {
+    select_consistent_keeping(candidates, config, None)
+}
+
+/// [`select_consistent`], with a tie between maximum cliques broken in favour of the ones that
+/// hold candidate `incumbent` (an index into `candidates`), if given (step 3 of the module doc).
+pub fn select_consistent_keeping(
+    candidates: &[RelativePoseCandidate],
+    config: &PcmConfig,
+    incumbent: Option<usize>,
+) -> Result<PcmOutcome, AlignmentError> {
     config.validate()?;
+    if let Some(k) = incumbent
+        && k >= candidates.len()
+    {
+        return Err(AlignmentError::InvalidParameter {
+            name: "incumbent",
+            reason: format!("index {k} is not one of the {} candidates", candidates.len()),
+        });
+    }
     if candidates.len() > config.max_candidates {
         return Err(AlignmentError::InvalidParameter {
             name: "max_candidates",
@@ -233,6 +256,11 @@ pub fn select_consistent(
         let chi = |f: &Option<FusedRelativePose>| f.map_or(f64::INFINITY, |f| f.chi2);
         chi(&x.1).total_cmp(&chi(&y.1)).then(x.0.cmp(&y.0))
     });
+    if let Some(k) = incumbent
+        && fused.iter().any(|(clique, _)| clique.binary_search(&k).is_ok())
+    {
+        fused.retain(|(clique, _)| clique.binary_search(&k).is_ok());
+    }
     let (clique, best) = fused[0].clone();
     if clique.len() < config.min_clique_size {
         let reason = PcmRefusal::TooSmall { size: clique.len(), required: config.min_clique_size };
