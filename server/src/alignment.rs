@@ -41,9 +41,13 @@
 //! After every poll each non-anchor robot is decided again, in robot-id order: each candidate
 //! whose reference is currently aligned (and not aligned through `b`) is composed into
 //! `world_from_b = world_from_r ⊕ r_from_b` (first-order covariance, the two independent), and
-//! the set goes through [`fleetmap_slam::alignment::select_consistent`] (PCM). Only an accepted
-//! maximum clique aligns the robot; a refusal (too few consistent candidates, or two
-//! different cliques of the same size) leaves it — or makes it — unaligned. There is no
+//! the set goes through [`fleetmap_slam::alignment::select_consistent_keeping`] (PCM). Only an
+//! accepted maximum clique aligns the robot; a refusal (too few consistent candidates, or two
+//! different cliques of the same size) leaves it — or makes it — unaligned. The candidate the
+//! current decision accepted, if still usable, is the *incumbent*: a tie between maximum
+//! cliques goes to the ones that hold it, so a robot stays aligned while its candidates drift
+//! apart slowly (they are made at different times from maps that moved in between), and loses
+//! its alignment to a larger clique, or to a tie it is not part of. There is no
 //! forced merge: a robot whose map never overlaps another's stays unaligned.
 //!
 //! The accepted `world_from_b` is the *newest member* of the clique (its composed estimate
@@ -100,7 +104,7 @@ use std::collections::BTreeMap;
 use fleetmap_slam::alignment::se2::compose_with_covariance;
 use fleetmap_slam::alignment::{
     AlignmentOutcome, CandidateKind, KindTally, LandmarkAlignmentConfig, PcmConfig, RefusalReason,
-    RelativePoseCandidate, align_landmarks, select_consistent,
+    RelativePoseCandidate, align_landmarks, select_consistent_keeping,
 };
 use fleetmap_slam::estimator::LandmarkEstimate;
 use fleetmap_slam::geometry::Pose2;
@@ -586,19 +590,27 @@ impl Aligner {
         self.next_serial += 1;
         self.undecided = true;
         let max = self.config.max_candidates_per_robot.max(1);
-        let list = &mut self.robots[robot as usize].candidates;
+        let state = &mut self.robots[robot as usize];
         // A landmark alignment that links exactly the same landmarks to the same reference as
         // a stored one is the same evidence again (the pair is re-tried whenever either map or
         // the reference's transform changes, and the result often does not): it replaces the
         // old one instead of joining it, or PCM would count one alignment as agreeing sources.
+        // If the old one was the accepted candidate, the new one is (it is the same evidence).
         if candidate.kind == CandidateKind::Landmarks && !candidate.inliers.is_empty() {
             candidate.inliers.sort_unstable();
-            list.retain(|c| {
-                !(c.kind == CandidateKind::Landmarks
+            let same = |c: &StoredCandidate| {
+                c.kind == CandidateKind::Landmarks
                     && c.reference == candidate.reference
-                    && c.inliers == candidate.inliers)
-            });
+                    && c.inliers == candidate.inliers
+            };
+            if let Some(accepted) = state.status.accepted_serial
+                && state.candidates.iter().any(|c| c.serial == accepted && same(c))
+            {
+                state.status.accepted_serial = Some(candidate.serial);
+            }
+            state.candidates.retain(|c| !same(c));
         }
+        let list = &mut state.candidates;
         list.push(candidate);
         if list.len() > max {
             let excess = list.len() - max;
@@ -783,9 +795,17 @@ impl Aligner {
             });
             usable.push((c, from_list));
         }
+        // The stored candidate the current decision accepted, if it is still usable: it wins
+        // ties between maximum cliques (see `select_consistent_keeping`).
+        let incumbent = state
+            .status
+            .aligned
+            .then_some(state.status.accepted_serial)
+            .flatten()
+            .and_then(|serial| usable.iter().position(|(c, from_list)| *from_list && c.serial == serial));
         let mut next = AlignmentStatus::unaligned();
         if !composed.is_empty() {
-            match select_consistent(&composed, &self.config.pcm) {
+            match select_consistent_keeping(&composed, &self.config.pcm, incumbent) {
                 Ok(outcome) => {
                     next.tally = outcome.tally;
                     if outcome.accepted().is_some() {
