@@ -95,7 +95,7 @@ use crate::durable::{
     DurableBatch, LandmarkRecord, PendingChanges, RobotRecord, RobotSnapshot, StoredState, TileRecord,
 };
 use crate::grid::{GridStore, TileOutcome};
-use crate::grid_alignment::{GridAligner, GridAlignmentCounts};
+use crate::grid_alignment::{GridAligner, GridAlignmentCounts, GridAlignmentJob, GridAlignmentResult};
 use crate::map::{
     AlignmentView, LandmarkView, LayerView, MapVersion, MapView, RobotAlignmentView, RobotStatus, RobotView,
 };
@@ -530,6 +530,9 @@ pub struct ServerCore {
     aligner: Aligner,
     /// When robots' grids are aligned, feeding `aligner` (`Estimate` mode).
     grid_aligner: GridAligner,
+    /// Grid-alignment searches issued for the shell to run elsewhere
+    /// ([`Self::run_grid_alignments_elsewhere`]); `None` runs them in line.
+    grid_jobs: Option<Vec<GridAlignmentJob>>,
     /// Each robot's landmark set as the aligner sees it, rebuilt when its generation moved.
     landmark_sets: Vec<RobotLandmarks>,
     /// The aligner has an attempt waiting for its rate limit.
@@ -557,6 +560,7 @@ impl ServerCore {
             changed: false,
             aligner: Aligner::new(config.alignment.clone()),
             grid_aligner: GridAligner::new(config.alignment.grid.clone()),
+            grid_jobs: None,
             landmark_sets: Vec::new(),
             alignment_pending: false,
             change_log: ChangeLog::default(),
@@ -1179,7 +1183,14 @@ impl ServerCore {
         }
         if self.grid.resolution_mm().is_some() {
             let ids: Vec<&str> = self.robots.iter().map(|r| r.id.as_str()).collect();
-            self.grid_aligner.poll(now_s, &ids, &self.grid, &mut self.aligner);
+            match &mut self.grid_jobs {
+                None => {
+                    self.grid_aligner.poll(now_s, &ids, &self.grid, &mut self.aligner);
+                }
+                Some(queue) => {
+                    queue.extend(self.grid_aligner.poll_jobs(now_s, &ids, &self.grid, &self.aligner))
+                }
+            }
         }
         let changed = self.aligner.poll(now_s, &self.landmark_sets);
         // Aligned robots' grids join the merged grid in the world frame.
@@ -1192,6 +1203,37 @@ impl ServerCore {
         self.alignment_pending = self.aligner.pending(&self.landmark_sets)
             || self.grid_aligner.pending(self.robots.len(), &self.grid, &self.aligner);
         changed
+    }
+
+    /// From now on, the grid-alignment searches that [`Self::poll_alignment`] finds due are
+    /// queued for [`Self::take_grid_alignment_jobs`] instead of run in line: a search takes up
+    /// to seconds, which the shell runs on another thread. Their results come back through
+    /// [`Self::finish_grid_alignment`]. Replays and tests keep the default (in line, so a run
+    /// is a function of its inputs).
+    pub fn run_grid_alignments_elsewhere(&mut self) {
+        self.grid_jobs.get_or_insert_with(Vec::new);
+    }
+
+    /// The queued grid-alignment searches (see [`Self::run_grid_alignments_elsewhere`]), each
+    /// to be run ([`GridAlignmentJob::run`]) and its result handed to
+    /// [`Self::finish_grid_alignment`] (or, if it could not run, its robot to
+    /// [`Self::grid_alignment_failed`]); a robot is not searched again until then.
+    pub fn take_grid_alignment_jobs(&mut self) -> Vec<GridAlignmentJob> {
+        self.grid_jobs.as_mut().map(std::mem::take).unwrap_or_default()
+    }
+
+    /// A grid-alignment search's result: an accepted alignment becomes a candidate, decided at
+    /// the next [`Self::poll_alignment`] (which [`Self::has_changes`] now asks for).
+    pub fn finish_grid_alignment(&mut self, now_s: f64, result: GridAlignmentResult) {
+        self.grid_aligner.complete(now_s, result, &mut self.aligner);
+        self.alignment_pending = true;
+    }
+
+    /// A grid-alignment search of robot index `robot` never returned (its thread failed):
+    /// counted as an error, and the robot is searched again when due.
+    pub fn grid_alignment_failed(&mut self, robot: u32) {
+        self.grid_aligner.abandon(robot);
+        self.alignment_pending = true;
     }
 
     /// Grid-alignment counters of robot `robot_id` (`None` if unknown).

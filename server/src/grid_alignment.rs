@@ -10,9 +10,19 @@
 //! - since that attempt the set of references or a reference's transform changed, or `b`'s or
 //!   a reference's grid grew by [`GridAlignmentSettings::min_growth`] of its tiles, or any
 //!   tile changed and [`GridAlignmentSettings::refresh_s`] passed. A global search over a
-//!   40 m map pair takes about a second (`docs/BENCHMARKS.md`), in the fusion task, so it is
-//!   repeated when the maps have something new to say, not on every change;
-//! - both hold at least [`GridAlignmentSettings::min_tiles`] tiles.
+//!   40 m map pair takes about a second (`docs/BENCHMARKS.md`), so it is repeated when the
+//!   maps have something new to say, not on every change;
+//! - both hold at least [`GridAlignmentSettings::min_tiles`] tiles;
+//! - no earlier attempt of `b` is still running.
+//!
+//! # Where the search runs
+//! An attempt is a list of [`GridAlignmentJob`]s (one per reference), each holding snapshots
+//! of the two grids, issued by [`GridAligner::poll_jobs`]. [`GridAlignmentJob::run`] is the
+//! search, a pure function of the job; [`GridAligner::complete`] takes its result back and
+//! hands an accepted alignment to the aligner. [`GridAligner::poll`] does all three in line
+//! (replays and tests: deterministic). The server's shell runs the jobs on a worker thread
+//! instead, so seconds of search never hold back the messages the fusion task applies. A
+//! result for a robot that restarted since (a new map frame) is dropped and counted as stale.
 //!
 //! The grids are the server's copies of the robots' maps (quantized log-odds, the same
 //! tiles the robots' own layers serve), in each robot's own frame. An accepted alignment
@@ -82,6 +92,10 @@ pub struct GridAlignmentCounts {
     pub refused_no_shared_space: u64,
     /// A distinct rival fits nearly as well.
     pub refused_ambiguous: u64,
+    /// Results dropped because the robot or the reference restarted while the search ran.
+    pub stale: u64,
+    /// Searches issued and not yet completed.
+    pub running: u64,
     /// Errors (invalid input that got through; counted, never fatal).
     pub errors: u64,
 }
@@ -142,6 +156,43 @@ struct RobotGridAlignment {
     counts: GridAlignmentCounts,
     /// The robot's tiles as a grid, and the tile generation it was built from.
     grid: Option<(u64, Arc<OccupancyGrid>)>,
+    /// Counts the robot's restarts: a result issued before one is stale.
+    epoch: u64,
+}
+
+/// One grid alignment to run: robot `robot`'s grid against reference `reference`'s, on
+/// snapshots of both taken when it was issued.
+#[derive(Debug, Clone)]
+pub struct GridAlignmentJob {
+    robot: u32,
+    reference: u32,
+    epochs: (u64, u64),
+    grid_reference: Arc<OccupancyGrid>,
+    grid_robot: Arc<OccupancyGrid>,
+    config: GridAlignmentConfig,
+}
+
+impl GridAlignmentJob {
+    /// The robot index this job aligns.
+    pub fn robot(&self) -> u32 {
+        self.robot
+    }
+
+    /// Runs the search ([`align_grids`]): pure, deterministic, and seconds long on large
+    /// maps, so the caller chooses the thread.
+    pub fn run(self) -> GridAlignmentResult {
+        let outcome = align_grids(&self.grid_reference, &self.grid_robot, &self.config);
+        GridAlignmentResult { robot: self.robot, reference: self.reference, epochs: self.epochs, outcome }
+    }
+}
+
+/// What a [`GridAlignmentJob`] found, for [`GridAligner::complete`].
+#[derive(Debug, Clone)]
+pub struct GridAlignmentResult {
+    robot: u32,
+    reference: u32,
+    epochs: (u64, u64),
+    outcome: Result<GridAlignmentOutcome, fleetmap_slam::alignment::GridAlignmentError>,
 }
 
 /// Grid-alignment state of the fleet. See the [module docs](self).
@@ -169,13 +220,16 @@ impl GridAligner {
             state.attempted = None;
             state.last_attempt_s = None;
             state.grid = None;
+            state.epoch += 1;
         }
     }
 
     /// The attempt key if robot `b` should be attempted at `now_s` once its rate limit
     /// allows (see [`AttemptKey::due_after`]).
     fn wants_attempt(&self, b: u32, now_s: f64, grids: &GridStore, aligner: &Aligner) -> Option<AttemptKey> {
-        if grids.robot_tile_count(b) < self.settings.min_tiles {
+        if grids.robot_tile_count(b) < self.settings.min_tiles
+            || self.robots.get(b as usize).is_some_and(|r| r.counts.running > 0)
+        {
             return None;
         }
         let seen =
@@ -203,8 +257,8 @@ impl GridAligner {
         (0..robots as u32).any(|b| self.wants_attempt(b, f64::INFINITY, grids, aligner).is_some())
     }
 
-    /// Runs the grid alignments that are due (see the module docs) and hands the accepted
-    /// ones to `aligner`. `robot_ids` are the robots' ids by index. Returns how many
+    /// Runs the grid alignments that are due (see the module docs) in line and hands the
+    /// accepted ones to `aligner`. `robot_ids` are the robots' ids by index. Returns how many
     /// candidates were added.
     pub fn poll(
         &mut self,
@@ -213,11 +267,26 @@ impl GridAligner {
         grids: &GridStore,
         aligner: &mut Aligner,
     ) -> usize {
-        let Some(resolution_mm) = grids.resolution_mm() else { return 0 };
+        let jobs = self.poll_jobs(now_s, robot_ids, grids, aligner);
+        jobs.into_iter().map(|job| usize::from(self.complete(now_s, job.run(), aligner))).sum()
+    }
+
+    /// The grid alignments that are due (see the module docs), robots in id order and each
+    /// robot's references in id order; each robot's attempt is recorded as made. Every job
+    /// must come back through [`Self::complete`] (or the robot is reset): until then its robot
+    /// is not attempted again.
+    pub fn poll_jobs(
+        &mut self,
+        now_s: f64,
+        robot_ids: &[&str],
+        grids: &GridStore,
+        aligner: &Aligner,
+    ) -> Vec<GridAlignmentJob> {
+        let Some(resolution_mm) = grids.resolution_mm() else { return Vec::new() };
         self.robots.resize_with(robot_ids.len().max(self.robots.len()), RobotGridAlignment::default);
         let mut order: Vec<u32> = (0..robot_ids.len() as u32).collect();
         order.sort_by(|&a, &b| robot_ids[a as usize].cmp(robot_ids[b as usize]));
-        let mut added = 0;
+        let mut jobs = Vec::new();
         for &b in &order {
             let due =
                 self.robots[b as usize].last_attempt_s.is_none_or(|t| now_s - t >= self.settings.interval_s);
@@ -230,30 +299,72 @@ impl GridAligner {
             let grid_b = self.grid_of(b, grids, resolution_mm);
             for r in refs {
                 let grid_r = self.grid_of(r, grids, resolution_mm);
-                let (Some(grid_r), Some(grid_b)) = (grid_r, grid_b.clone()) else {
+                let (Some(grid_reference), Some(grid_robot)) = (grid_r, grid_b.clone()) else {
                     self.robots[b as usize].counts.errors += 1;
                     continue;
                 };
-                let counts = &mut self.robots[b as usize].counts;
-                counts.attempts += 1;
-                match align_grids(&grid_r, &grid_b, &self.settings.config) {
-                    Ok(GridAlignmentOutcome::Aligned(found)) => {
-                        if aligner.add_candidate(now_s, b, r, &found.candidate(0)).is_ok() {
-                            counts.accepted += 1;
-                            added += 1;
-                        } else {
-                            counts.errors += 1;
-                        }
-                    }
-                    Ok(GridAlignmentOutcome::Refused(refusal)) => counts.refused(refusal.reason),
-                    Err(_) => counts.errors += 1,
-                }
+                self.robots[b as usize].counts.running += 1;
+                jobs.push(GridAlignmentJob {
+                    robot: b,
+                    reference: r,
+                    epochs: (self.robots[b as usize].epoch, self.robots[r as usize].epoch),
+                    grid_reference,
+                    grid_robot,
+                    config: self.settings.config,
+                });
             }
             let state = &mut self.robots[b as usize];
             state.attempted = Some(key);
             state.last_attempt_s = Some(now_s);
         }
-        added
+        jobs
+    }
+
+    /// A job of robot `robot` that will never complete (the thread running it failed): counted
+    /// as an error, and the robot can be attempted again.
+    pub fn abandon(&mut self, robot: u32) {
+        if let Some(state) = self.robots.get_mut(robot as usize) {
+            state.counts.running = state.counts.running.saturating_sub(1);
+            state.counts.errors += 1;
+        }
+    }
+
+    /// Takes a job's result back: counts it, and hands an accepted alignment to `aligner`
+    /// unless the robot or the reference restarted since the job was issued. Returns whether
+    /// a candidate was added.
+    pub fn complete(&mut self, now_s: f64, result: GridAlignmentResult, aligner: &mut Aligner) -> bool {
+        let (b, r) = (result.robot as usize, result.reference as usize);
+        let (Some(epoch_b), Some(epoch_r)) =
+            (self.robots.get(b).map(|s| s.epoch), self.robots.get(r).map(|s| s.epoch))
+        else {
+            return false;
+        };
+        let counts = &mut self.robots[b].counts;
+        counts.running = counts.running.saturating_sub(1);
+        if result.epochs != (epoch_b, epoch_r) {
+            counts.stale += 1;
+            return false;
+        }
+        counts.attempts += 1;
+        match result.outcome {
+            Ok(GridAlignmentOutcome::Aligned(found)) => {
+                if aligner.add_candidate(now_s, result.robot, result.reference, &found.candidate(0)).is_ok() {
+                    counts.accepted += 1;
+                    true
+                } else {
+                    counts.errors += 1;
+                    false
+                }
+            }
+            Ok(GridAlignmentOutcome::Refused(refusal)) => {
+                counts.refused(refusal.reason);
+                false
+            }
+            Err(_) => {
+                counts.errors += 1;
+                false
+            }
+        }
     }
 
     /// Robot `robot`'s tiles as an [`OccupancyGrid`], rebuilt only when its tiles changed;

@@ -18,6 +18,11 @@
 //! Operator commands ([`AdminCommand`], from the HTTP admin endpoints) reach the core through
 //! a second small channel into the same task, so the core keeps one writer; the task applies
 //! a command between two batches and publishes its effect at once, before it replies.
+//!
+//! Grid-alignment searches (up to seconds each, [`crate::grid_alignment`]) do not run in the
+//! fusion task: the core queues them ([`ServerCore::run_grid_alignments_elsewhere`]), the task
+//! hands them to one worker, which runs them one at a time on tokio's blocking pool (at most
+//! one core, whatever the fleet), and their results come back to the task like samples.
 
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -30,6 +35,7 @@ use zenoh::sample::Sample;
 
 use crate::acks::AckTable;
 use crate::core::{Forgotten, ServerCore};
+use crate::grid_alignment::{GridAlignmentJob, GridAlignmentResult};
 use crate::http::{AppState, IngestCounters};
 use crate::store::Store;
 
@@ -118,8 +124,15 @@ impl Ingest {
             .await
             .map_err(|e| IngestError::Subscribe { key: key_expr.to_owned(), message: e.to_string() })?;
         let (admin, admin_rx) = mpsc::channel(ADMIN_QUEUE_CAPACITY);
-        let fusion = Fusion { core, state: state.clone(), counters, durability, commit_failures: 0 };
-        let task = tokio::spawn(fusion_loop(rx, admin_rx, fusion, config.clone()));
+        let mut core = core;
+        core.run_grid_alignments_elsewhere();
+        // Unbounded: the core has at most one search in flight per robot and reference.
+        let (grid_jobs, job_rx) = mpsc::unbounded_channel();
+        let (result_tx, grid_results) = mpsc::unbounded_channel();
+        tokio::spawn(grid_alignment_worker(job_rx, result_tx));
+        let fusion =
+            Fusion { core, state: state.clone(), counters, durability, commit_failures: 0, grid_jobs };
+        let task = tokio::spawn(fusion_loop(rx, admin_rx, grid_results, fusion, config.clone()));
         Ok(Self { subscriber, task, admin })
     }
 
@@ -146,12 +159,36 @@ struct Fusion {
     durability: Option<(Store, Arc<AckTable>)>,
     /// Consecutive failed commits (logged on the first and then every 100th).
     commit_failures: u64,
+    /// To the grid-alignment worker.
+    grid_jobs: mpsc::UnboundedSender<GridAlignmentJob>,
+}
+
+/// A grid-alignment search's result, or the robot index of one whose thread failed.
+type GridOutcome = Result<GridAlignmentResult, u32>;
+
+/// Runs grid-alignment searches one at a time on the blocking pool and sends back what each
+/// found; ends when the fusion task drops its sender.
+async fn grid_alignment_worker(
+    mut jobs: mpsc::UnboundedReceiver<GridAlignmentJob>,
+    results: mpsc::UnboundedSender<GridOutcome>,
+) {
+    while let Some(job) = jobs.recv().await {
+        let robot = job.robot();
+        let outcome = tokio::task::spawn_blocking(move || job.run()).await.map_err(|e| {
+            tracing::error!(robot, "a grid-alignment search failed: {e}");
+            robot
+        });
+        if results.send(outcome).is_err() {
+            break; // the fusion task is gone
+        }
+    }
 }
 
 /// Owns the core: applies samples in batches, publishes versions.
 async fn fusion_loop(
     mut rx: mpsc::Receiver<(Instant, Sample)>,
     mut admin_rx: mpsc::Receiver<AdminCommand>,
+    mut grid_results: mpsc::UnboundedReceiver<GridOutcome>,
     mut fusion: Fusion,
     config: IngestConfig,
 ) -> ServerCore {
@@ -167,6 +204,14 @@ async fn fusion_loop(
         let deadline = pending.then(|| last_publish + config.publish_interval);
         let received = tokio::select! {
             received = rx.recv_many(&mut batch, config.batch) => received,
+            Some(outcome) = grid_results.recv() => {
+                let now_s = fusion.state.clock.now_s();
+                match outcome {
+                    Ok(result) => fusion.core.finish_grid_alignment(now_s, result),
+                    Err(robot) => fusion.core.grid_alignment_failed(robot),
+                }
+                continue;
+            }
             Some(command) = admin_rx.recv() => {
                 let reply = apply_admin(&mut fusion.core, fusion.state.clock.now_s(), command);
                 // The version served when the operator hears back reflects the command.
@@ -238,6 +283,14 @@ impl Fusion {
             self.state.map.store(Arc::new(version));
             self.state.events.published(number);
             self.counters.published.fetch_add(1, Ordering::Relaxed);
+        }
+        // The snapshot polled the alignment, which may have queued grid searches.
+        for job in self.core.take_grid_alignment_jobs() {
+            let robot = job.robot();
+            if self.grid_jobs.send(job).is_err() {
+                // The worker ended (its task panicked): the search cannot run.
+                self.core.grid_alignment_failed(robot);
+            }
         }
         observe_latencies(&self.state, unpublished);
     }

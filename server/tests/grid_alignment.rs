@@ -71,8 +71,17 @@ fn robot_messages(id: &str, range: std::ops::Range<usize>, mirror: bool, seed: u
 }
 
 /// Both robots' messages into one server in time order, polling after each; then polls for
-/// another minute.
+/// another minute. The grid searches run in line.
 fn serve(robots: &[(&str, Messages)]) -> ServerCore {
+    serve_with(robots, |_| {}, |core, t| core.snapshot(t).map(drop).unwrap_or_default())
+}
+
+/// [`serve`], with `setup` applied to the new core and `poll` instead of `snapshot`.
+fn serve_with(
+    robots: &[(&str, Messages)],
+    setup: impl FnOnce(&mut ServerCore),
+    mut poll: impl FnMut(&mut ServerCore, f64),
+) -> ServerCore {
     let config = CoreConfig {
         start_pose: StartPoseMode::Estimate,
         anchor_robot: Some(robots[0].0.into()),
@@ -80,6 +89,7 @@ fn serve(robots: &[(&str, Messages)]) -> ServerCore {
         ..CoreConfig::default()
     };
     let mut core = ServerCore::new(config);
+    setup(&mut core);
     let mut all: Vec<(f64, usize, &[u8])> = robots
         .iter()
         .enumerate()
@@ -88,13 +98,70 @@ fn serve(robots: &[(&str, Messages)]) -> ServerCore {
     all.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
     for (t, i, bytes) in &all {
         core.handle_message(*t, robots[*i].0, bytes).unwrap();
-        core.snapshot(*t);
+        poll(&mut core, *t);
     }
     let end = all.last().map_or(0.0, |m| m.0);
     for k in 1..=60 {
-        core.snapshot(end + f64::from(k));
+        poll(&mut core, end + f64::from(k));
     }
     core
+}
+
+#[test]
+fn searches_run_on_other_threads_align_as_in_line_and_stale_results_are_dropped() {
+    let robots =
+        [("ra", robot_messages("ra", 0..110, false, 1)), ("rb", robot_messages("rb", 70..180, false, 2))];
+    let in_line = serve(&robots);
+    // The shell's way: searches queued by the core, run on threads, their results handed back
+    // a poll or more later (here: one poll later), as messages keep arriving.
+    let mut running: Vec<std::thread::JoinHandle<_>> = Vec::new();
+    let mut issued = 0;
+    let mut elsewhere = serve_with(&robots, ServerCore::run_grid_alignments_elsewhere, |core, t| {
+        for done in running.drain(..) {
+            core.finish_grid_alignment(t, done.join().unwrap());
+        }
+        core.snapshot(t);
+        for job in core.take_grid_alignment_jobs() {
+            issued += 1;
+            running.push(std::thread::spawn(move || job.run()));
+        }
+    });
+    assert!(issued > 0);
+    let end = 1000.0;
+    for done in running.drain(..) {
+        elsewhere.finish_grid_alignment(end, done.join().unwrap());
+    }
+    elsewhere.snapshot(end);
+    let (a, b) = (in_line.alignment_status("rb").unwrap(), elsewhere.alignment_status("rb").unwrap());
+    assert!(a.aligned && b.aligned, "in line {a:?}, elsewhere {b:?}");
+    let moved = (a.world_from_robot.translation() - b.world_from_robot.translation()).norm();
+    assert!(moved < 0.1, "in line {:?}, elsewhere {:?}", a.world_from_robot, b.world_from_robot);
+    let counts = elsewhere.grid_alignment_counts("rb").unwrap();
+    assert_eq!((counts.running, counts.stale, counts.errors), (0, 0, 0), "{counts:?}");
+    assert_eq!(counts.attempts, issued, "{counts:?}");
+    assert!(counts.accepted >= 3, "{counts:?}");
+
+    // A robot that restarts while its searches run: their results are for a map frame that
+    // is gone, and are dropped.
+    let mut restarted = serve_with(&robots[..1], ServerCore::run_grid_alignments_elsewhere, |core, t| {
+        core.snapshot(t);
+    });
+    let t0 = 100.0;
+    for (t, bytes) in &robots[1].1 {
+        restarted.handle_message(t0 + t, "rb", bytes).unwrap();
+    }
+    restarted.snapshot(t0 + 200.0);
+    let jobs = restarted.take_grid_alignment_jobs();
+    assert!(!jobs.is_empty(), "rb's grid is due for a search");
+    assert!(restarted.forget_robot(t0 + 201.0, "rb").is_some());
+    let n = jobs.len() as u64;
+    for job in jobs {
+        restarted.finish_grid_alignment(t0 + 202.0, job.run());
+    }
+    restarted.snapshot(t0 + 203.0);
+    let counts = restarted.grid_alignment_counts("rb").unwrap();
+    assert_eq!((counts.stale, counts.attempts, counts.accepted, counts.running), (n, 0, 0, 0), "{counts:?}");
+    assert!(!restarted.alignment_status("rb").unwrap().aligned);
 }
 
 #[test]
