@@ -114,7 +114,9 @@ use rand::SeedableRng;
 use crate::core::FusedEstimate;
 
 /// How robots' map frames relate to the world frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum StartPoseMode {
     /// Every robot starts at a known pose: its map frame is the world frame.

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use fleetmap_server::alignment::StartPoseMode;
 use fleetmap_server::{Server, ServerConfig};
 
 #[derive(Parser)]
@@ -108,6 +109,14 @@ struct RunArgs {
     /// only under its own keys.
     #[arg(long, value_name = "DIR")]
     tls: Option<PathBuf>,
+    /// `estimate` when robots start at unknown poses: each robot's frame is aligned to the
+    /// anchor's from the maps and sightings, and merged once aligned (`start_poses`).
+    #[arg(long, value_enum)]
+    start_poses: Option<StartPoseMode>,
+    /// With `--start-poses estimate`: the robot whose frame is the world frame (else the first
+    /// to send; `anchor_robot`).
+    #[arg(long, value_name = "ROBOT_ID")]
+    anchor: Option<String>,
 }
 
 /// The store `run` uses when neither `--store` nor the config file names one.
@@ -153,6 +162,12 @@ impl RunArgs {
         }
         if let Some(dir) = &self.tls {
             config.tls = Some(dir.clone());
+        }
+        if let Some(mode) = self.start_poses {
+            config.start_poses = mode;
+        }
+        if let Some(anchor) = &self.anchor {
+            config.anchor_robot = Some(anchor.clone());
         }
         config.validate()?;
         Ok(config)

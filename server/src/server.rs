@@ -21,6 +21,7 @@ use serde::Deserialize;
 use tokio::task::JoinHandle;
 
 use crate::acks::AckTable;
+use crate::alignment::StartPoseMode;
 use crate::core::{CoreConfig, RestoreError, ServerCore};
 use crate::http::{AppState, app};
 use crate::http_security::{HttpSecurity, HttpSecurityConfig};
@@ -40,6 +41,8 @@ use crate::store::{Store, StoreError};
 /// queue_capacity = 65536
 /// grid_resolution_mm = 50   # optional: else the first grid message fixes it
 /// store = "fleetmap-server.redb"   # optional: the durable store (see `run --store`)
+/// start_poses = "estimate"  # robots start anywhere: their frames are aligned (default "known")
+/// anchor_robot = "r1"       # optional, with "estimate": fixes the world frame (else the first)
 ///
 /// [ros2]                    # optional: the merged grid as nav_msgs/OccupancyGrid
 /// enabled = true            # (see crate::ros2::Ros2Config for every field)
@@ -75,6 +78,13 @@ pub struct ServerConfig {
     /// `tls/...`) and each robot's certificate may publish only under its own keys
     /// ([`crate::access`]). `None`: plain TCP, no access control (tests, trusted networks).
     pub tls: Option<PathBuf>,
+    /// `known`: every robot's map frame is the world frame (robots start at known poses).
+    /// `estimate`: robots start anywhere; each robot's `world_from_robot` is estimated from
+    /// the maps and sightings ([`crate::alignment`]), and a robot is merged once aligned.
+    pub start_poses: StartPoseMode,
+    /// With `estimate`: the robot whose frame is the world frame. `None`: the first robot to
+    /// send a valid message.
+    pub anchor_robot: Option<String>,
 }
 
 impl Default for ServerConfig {
@@ -90,6 +100,8 @@ impl Default for ServerConfig {
             store: None,
             http_security: HttpSecurityConfig::default(),
             tls: None,
+            start_poses: StartPoseMode::Known,
+            anchor_robot: None,
         }
     }
 }
@@ -119,6 +131,16 @@ impl ServerConfig {
                 proto::GRID_MIN_RESOLUTION_MM,
                 proto::GRID_MAX_RESOLUTION_MM
             )));
+        }
+        if let Some(anchor) = &self.anchor_robot {
+            if !proto::keys::valid_robot_id(anchor) {
+                return Err(ServerError::Config(format!("anchor_robot {anchor:?} is not a valid robot id")));
+            }
+            if self.start_poses != StartPoseMode::Estimate {
+                return Err(ServerError::Config(format!(
+                    "anchor_robot {anchor:?} needs start_poses = \"estimate\" (with known start poses every frame is the world frame)"
+                )));
+            }
         }
         fleetmap_agent::tls::check_endpoints(&self.zenoh, self.tls.is_some())
             .map_err(|e| ServerError::Config(format!("zenoh: {e}")))?;
@@ -302,6 +324,8 @@ impl Server {
             fleet: config.fleet.clone(),
             instance_id,
             grid_resolution_mm: config.grid_resolution_mm,
+            start_pose: config.start_poses,
+            anchor_robot: config.anchor_robot.clone(),
             ..CoreConfig::default()
         });
         let acks = Arc::new(AckTable::default());
@@ -522,6 +546,19 @@ mod tests {
         let weak = ServerConfig::from_toml_str("[http_security]\nadmin_token = \"secret\"").unwrap();
         assert!(weak.validate().unwrap_err().to_string().contains("admin_token"));
         assert!(ServerConfig::from_toml_str("[http_security]\ntoken = \"x\"").is_err());
+        let estimate =
+            ServerConfig::from_toml_str("start_poses = \"estimate\"\nanchor_robot = \"r2\"").unwrap();
+        assert_eq!(
+            (estimate.start_poses, estimate.anchor_robot.as_deref()),
+            (StartPoseMode::Estimate, Some("r2"))
+        );
+        estimate.validate().unwrap();
+        let err = ServerConfig::from_toml_str("start_poses = \"guess\"").unwrap_err().to_string();
+        assert!(err.contains("guess") && err.contains("estimate"), "{err}");
+        let known_with_anchor = ServerConfig { anchor_robot: Some("r2".into()), ..ServerConfig::default() };
+        assert!(known_with_anchor.validate().unwrap_err().to_string().contains("start_poses"));
+        let bad_anchor = ServerConfig { anchor_robot: Some("r/2".into()), ..estimate };
+        assert!(bad_anchor.validate().unwrap_err().to_string().contains("anchor_robot \"r/2\""));
     }
 
     #[test]

@@ -1,13 +1,15 @@
-//! Live grid test: a real server and two `grid-rbpf` agents on the simulated `office` floor,
+//! Live grid tests: a real server and two `grid-rbpf` agents on the simulated `office` floor,
 //! each its own zenoh client session over loopback TCP, publishing `GridTiles` on their `grid`
 //! keys; the merged occupancy grid is then read back over real HTTP (`/api/v1/grid/meta`,
-//! `/api/v1/grid.png`).
+//! `/api/v1/grid.png`). With `start_poses = estimate` the server searches the grids for the
+//! robots' relative poses on its worker, off the fusion task (`/api/v1/alignment`).
 
 use std::time::{Duration, Instant};
 
 use fleetmap_agent::FilterKind;
 use fleetmap_agent::shell::{self, DriveOptions, Link, RobotAgent};
 use fleetmap_proto as proto;
+use fleetmap_server::alignment::StartPoseMode;
 use fleetmap_server::http_client::HttpClient;
 use fleetmap_server::{Server, ServerConfig};
 
@@ -28,16 +30,18 @@ const DURATION_S: f64 = 15.0;
 const OCCUPIED_PX: u8 = 0;
 const FREE_PX: u8 = 254;
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn two_grid_agents_build_one_occupancy_grid_over_zenoh_and_http() {
-    let zenoh_port = free_port();
-    let config = ServerConfig {
+/// A server on loopback: its router on `zenoh_port`, HTTP on a free port.
+fn loopback_config(zenoh_port: u16) -> ServerConfig {
+    ServerConfig {
         zenoh: vec![format!("tcp/127.0.0.1:{zenoh_port}")],
         http: "127.0.0.1:0".into(),
         ..ServerConfig::default()
-    };
-    let server = Server::start(&config).await.unwrap();
-    let addr = server.http_addr();
+    }
+}
+
+/// Two grid agents, `r1` and `r2`, driven through the office over zenoh client sessions to
+/// the router on `zenoh_port`; returns their reports and open links once both are done.
+async fn drive_two_grid_agents(zenoh_port: u16) -> (Vec<shell::DriveReport>, Vec<Link>) {
     let mut scenario = fleetmap_sim::scenarios::load("office").unwrap();
     scenario.duration_s = DURATION_S;
     scenario.validate().unwrap();
@@ -79,6 +83,15 @@ async fn two_grid_agents_build_one_occupancy_grid_over_zenoh_and_http() {
         reports.push(report);
         links.push(link);
     }
+    (reports, links)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_grid_agents_build_one_occupancy_grid_over_zenoh_and_http() {
+    let zenoh_port = free_port();
+    let server = Server::start(&loopback_config(zenoh_port)).await.unwrap();
+    let addr = server.http_addr();
+    let (reports, links) = drive_two_grid_agents(zenoh_port).await;
 
     // The final flush sends every tile once more: the server ends up with all of each robot's.
     let mut http = HttpClient::connect(addr).await.unwrap();
@@ -121,6 +134,47 @@ async fn two_grid_agents_build_one_occupancy_grid_over_zenoh_and_http() {
     let free = pixels.iter().filter(|&&p| p == FREE_PX).count();
     assert!(occupied > 100, "{occupied} occupied pixels");
     assert!(free > occupied, "{free} free pixels, {occupied} occupied");
+
+    for link in links {
+        link.finish(Duration::from_secs(2)).await.unwrap();
+    }
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn with_unknown_start_poses_the_grids_are_searched_off_the_fusion_task() {
+    let zenoh_port = free_port();
+    let config = ServerConfig {
+        start_poses: StartPoseMode::Estimate,
+        anchor_robot: Some("r1".into()),
+        ..loopback_config(zenoh_port)
+    };
+    let server = Server::start(&config).await.unwrap();
+    let addr = server.http_addr();
+    let (_reports, links) = drive_two_grid_agents(zenoh_port).await;
+
+    // r2's grid is compared with the anchor's on the server's worker; a search counts as an
+    // attempt only when its result is back in the fusion task. HTTP answers meanwhile.
+    let mut http = HttpClient::connect(addr).await.unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let (r1, r2) = loop {
+        let response = http.get("/api/v1/alignment", &[]).await.unwrap();
+        assert_eq!(response.status, 200);
+        let view = response.json().unwrap();
+        let robot = |id: &str| view["robots"].as_array().unwrap().iter().find(|r| r["id"] == id).cloned();
+        if let (Some(r1), Some(r2)) = (robot("r1"), robot("r2")) {
+            let counts = &r2["grid_alignment"];
+            if counts["attempts"].as_u64().unwrap() > 0 && counts["running"].as_u64() == Some(0) {
+                break (r1, r2);
+            }
+        }
+        assert!(Instant::now() < deadline, "no grid search of r2 came back: {view}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(r1["anchor"], true, "{r1}");
+    let counts = &r2["grid_alignment"];
+    assert_eq!(counts["errors"].as_u64(), Some(0), "{r2}");
+    assert_eq!(counts["stale"].as_u64(), Some(0), "{r2}");
 
     for link in links {
         link.finish(Duration::from_secs(2)).await.unwrap();
