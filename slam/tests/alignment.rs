@@ -373,15 +373,25 @@ fn pcm_keeps_the_true_candidates_among_spurious_ones() {
     assert!(worst_nees < 21.1, "largest fused NEES {worst_nees}");
 }
 
+/// The truth of [`tied_cliques`].
+const TIE_TRUTH: Pose2 = Pose2 { x: 5.0, y: -3.0, theta: 1.0 };
+
+/// Four candidates around [`TIE_TRUTH`] (indices 0–3, mixed kinds) and four grid candidates
+/// around a decoy (4–7): two maximum cliques of four.
+fn tied_cliques(rng: &mut ChaCha8Rng) -> Vec<RelativePoseCandidate> {
+    let decoy = Pose2::new(-8.0, 2.0, -2.0);
+    let mut candidates: Vec<_> =
+        (0..4).map(|k| noisy_candidate(rng, &TIE_TRUTH, kind_of(k), k as u64)).collect();
+    candidates.extend((0..4).map(|k| noisy_candidate(rng, &decoy, CandidateKind::Grid, 10 + k)));
+    candidates
+}
+
 #[test]
 fn pcm_refuses_ties_and_small_sets_and_counts_kinds() {
     let config = PcmConfig::default();
     let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let truth = Pose2::new(5.0, -3.0, 1.0);
-    let decoy = Pose2::new(-8.0, 2.0, -2.0);
-    let mut candidates: Vec<_> =
-        (0..4).map(|k| noisy_candidate(&mut rng, &truth, kind_of(k), k as u64)).collect();
-    candidates.extend((0..4).map(|k| noisy_candidate(&mut rng, &decoy, CandidateKind::Grid, 10 + k)));
+    let truth = TIE_TRUTH;
+    let mut candidates = tied_cliques(&mut rng);
     let out = select_consistent(&candidates, &config).unwrap();
     assert_eq!(out.decision, PcmDecision::Refused(pcm::PcmRefusal::Ambiguous { size: 4 }));
     assert_eq!(out.tally.rejected.iter().sum::<usize>(), 8);
@@ -408,11 +418,7 @@ fn pcm_refuses_ties_and_small_sets_and_counts_kinds() {
 fn an_incumbent_breaks_a_tie_but_not_a_larger_clique() {
     let config = PcmConfig::default();
     let mut rng = ChaCha8Rng::seed_from_u64(8);
-    let truth = Pose2::new(5.0, -3.0, 1.0);
-    let decoy = Pose2::new(-8.0, 2.0, -2.0);
-    let mut candidates: Vec<_> =
-        (0..4).map(|k| noisy_candidate(&mut rng, &truth, kind_of(k), k as u64)).collect();
-    candidates.extend((0..4).map(|k| noisy_candidate(&mut rng, &decoy, CandidateKind::Grid, 10 + k)));
+    let mut candidates = tied_cliques(&mut rng);
     let ambiguous = PcmDecision::Refused(pcm::PcmRefusal::Ambiguous { size: 4 });
     assert_eq!(select_consistent_keeping(&candidates, &config, None).unwrap().decision, ambiguous);
     // Either side of the tie is kept when it holds the incumbent.
@@ -422,7 +428,7 @@ fn an_incumbent_breaks_a_tie_but_not_a_larger_clique() {
         assert!(out.accepted().is_some(), "incumbent {incumbent}: {:?}", out.decision);
     }
     // A larger clique without the incumbent wins.
-    candidates.push(noisy_candidate(&mut rng, &truth, CandidateKind::Sighting, 99));
+    candidates.push(noisy_candidate(&mut rng, &TIE_TRUTH, CandidateKind::Sighting, 99));
     let out = select_consistent_keeping(&candidates, &config, Some(5)).unwrap();
     assert_eq!(out.clique, vec![0, 1, 2, 3, 8]);
     assert!(out.accepted().is_some());
