@@ -73,7 +73,7 @@ fn robot_messages(id: &str, range: std::ops::Range<usize>, mirror: bool, seed: u
 /// Both robots' messages into one server in time order, polling after each; then polls for
 /// another minute. The grid searches run in line.
 fn serve(robots: &[(&str, Messages)]) -> ServerCore {
-    serve_with(robots, |_| {}, |core, t| core.snapshot(t).map(drop).unwrap_or_default())
+    serve_with(robots, |_| {}, |core, t| drop(core.snapshot(t)))
 }
 
 /// [`serve`], with `setup` applied to the new core and `poll` instead of `snapshot`.
