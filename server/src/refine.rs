@@ -68,6 +68,9 @@ pub struct RefineArgs {
     /// Let the local search also split a track off into a landmark of its own.
     #[arg(long)]
     pub splits: bool,
+    /// Do not let the local search merge two landmarks that no robot holds both of.
+    #[arg(long)]
+    pub no_merges: bool,
 }
 
 /// Pose grid spacing [s] (the batch reference's).
@@ -166,8 +169,11 @@ pub fn run(args: &RefineArgs) -> anyhow::Result<()> {
     let config = EmConfig {
         max_iterations: args.iterations,
         association: (!args.no_reassociate).then(|| AssociationConfig {
-            local_search: (!args.no_local_search)
-                .then_some(LocalSearchConfig { splits: args.splits, ..LocalSearchConfig::default() }),
+            local_search: (!args.no_local_search).then_some(LocalSearchConfig {
+                splits: args.splits,
+                merges: !args.no_merges,
+                ..LocalSearchConfig::default()
+            }),
             ..AssociationConfig::default()
         }),
         ..EmConfig::default()

@@ -75,13 +75,24 @@ pub struct LocalSearchConfig {
     /// each robot's small systematic errors make a landmark per robot fit better than the
     /// penalty charges (docs/BENCHMARKS.md), so splits multiply landmarks a user wants once.
     pub splits: bool,
+    /// Also try merging two nearby landmarks that no robot holds both of. Default on: a landmark
+    /// held twice, each half by several robots, is what single moves cannot undo (moving one
+    /// robot's track leaves the other half in place, so the penalty does not fall).
+    pub merges: bool,
 }
 
 impl Default for LocalSearchConfig {
     fn default() -> Self {
         // 0.6 m spans MR.CLAM's tightest groups (2–3 landmarks 0.15–0.3 m apart) with room for
         // a robot's residual error; further apart, the gated step above already decides.
-        Self { radius_m: 0.6, max_moves: 100, pose_iterations: 5, min_improvement: 1.0, splits: false }
+        Self {
+            radius_m: 0.6,
+            max_moves: 100,
+            pose_iterations: 5,
+            min_improvement: 1.0,
+            splits: false,
+            merges: true,
+        }
     }
 }
 
@@ -238,7 +249,8 @@ pub(crate) fn reassociate(
 /// to a nearby landmark (swapping with the robot's own track there, if it has one), or, with
 /// [`LocalSearchConfig::splits`], out to a landmark of its own, is tried by re-estimating the
 /// landmarks and re-localizing the robot (the E- and M-steps restricted to what the move
-/// touches), and kept if it lowers
+/// touches); with [`LocalSearchConfig::merges`], so is joining two nearby landmarks that no
+/// robot holds both of, re-localizing every robot holding either. A move is kept if it lowers
 ///
 /// ```text
 /// J = cost + λ · (number of landmarks),   λ = 2 ln n   (n observations)
@@ -250,18 +262,12 @@ pub(crate) fn reassociate(
 /// one robot's tracks are consistently wrong within a tight group, its E-step bends its poses
 /// to fit them and every single track then agrees with its wrong landmark; only trying the
 /// move *with* the poses re-optimized shows the better explanation. Best improvement per
-/// robot, robots in turn, until no move helps; returns the moves kept.
+/// robot, robots in turn, then the best merge, until no move helps; returns the moves kept.
 pub(crate) fn local_search(problem: &mut EmProblem, search: &LocalSearchConfig, config: &EmConfig) -> usize {
     let observations: usize = problem.robots.iter().map(|r| r.observations.len()).sum();
     let penalty = 2.0 * (observations.max(1) as f64).ln();
     let settle_config = EmConfig { pose_iterations: search.pose_iterations, ..*config };
-    // Only the landmarks a move touches and the robot's poses are re-estimated; the rest
-    // stays at the EM optimum the search started from.
-    let settle = |p: &mut EmProblem, r: usize, touched: &[usize]| {
-        super::map_some_landmarks(p, &settle_config, touched);
-        super::localize(p, r, &settle_config);
-        super::map_some_landmarks(p, &settle_config, touched);
-    };
+    let settle = |p: &mut EmProblem, r: usize, touched: &[usize]| settle(p, &[r], touched, &settle_config);
     let objective =
         |p: &EmProblem| super::cost(p, config.huber_k).total() + penalty * super::used_landmarks(p) as f64;
     let mut moves = 0;
@@ -325,9 +331,68 @@ pub(crate) fn local_search(problem: &mut EmProblem, search: &LocalSearchConfig, 
                 improved = true;
             }
         }
+        if moves < search.max_moves
+            && search.merges
+            && let Some(better) = best_merge(problem, search, &settle_config, &objective)
+        {
+            *problem = better;
+            moves += 1;
+            improved = true;
+        }
         if !improved {
             break;
         }
     }
     moves
+}
+
+/// The E- and M-steps restricted to what a move touches: the landmarks `touched` and the poses
+/// of `robots`; the rest stays at the EM optimum the search started from.
+fn settle(p: &mut EmProblem, robots: &[usize], touched: &[usize], config: &EmConfig) {
+    super::map_some_landmarks(p, config, touched);
+    for &r in robots {
+        super::localize(p, r, config);
+    }
+    super::map_some_landmarks(p, config, touched);
+}
+
+/// The best merge of two nearby landmarks that no robot holds both of (see [`local_search`]):
+/// every track of one joins the other, and every robot holding either is re-localized.
+fn best_merge(
+    problem: &EmProblem,
+    search: &LocalSearchConfig,
+    settle_config: &EmConfig,
+    objective: &impl Fn(&EmProblem) -> f64,
+) -> Option<EmProblem> {
+    let mut holders: BTreeMap<usize, BTreeSet<usize>> = BTreeMap::new();
+    for (key, &l) in &problem.assignment {
+        holders.entry(l).or_default().insert(key.robot);
+    }
+    let mut best: Option<(f64, EmProblem)> = None;
+    let landmarks: Vec<usize> = holders.keys().copied().collect();
+    for (i, &a) in landmarks.iter().enumerate() {
+        for &b in &landmarks[i + 1..] {
+            let (ha, hb) = (&holders[&a], &holders[&b]);
+            if (problem.landmarks[a] - problem.landmarks[b]).norm() > search.radius_m || !ha.is_disjoint(hb) {
+                continue;
+            }
+            let robots: Vec<usize> = ha.union(hb).copied().collect();
+            // The base is settled the same way, so the comparison charges the merge alone.
+            let mut base = problem.clone();
+            settle(&mut base, &robots, &[a, b], settle_config);
+            let base_objective = objective(&base);
+            let mut trial = base.clone();
+            for l in trial.assignment.values_mut() {
+                if *l == b {
+                    *l = a;
+                }
+            }
+            settle(&mut trial, &robots, &[a], settle_config);
+            let change = objective(&trial) - base_objective;
+            if change < -search.min_improvement && best.as_ref().is_none_or(|(c, _)| change < *c) {
+                best = Some((change, trial));
+            }
+        }
+    }
+    best.map(|(_, p)| p)
 }

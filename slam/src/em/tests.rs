@@ -450,3 +450,53 @@ fn with_splits_the_local_search_separates_two_distinct_landmarks() {
     // Split off, it settled where robot 0's landmark 4 is, and joined it.
     assert!(same_landmark(p, TrackKey { robot: 1, track: 4 }, TrackKey { robot: 0, track: 4 }));
 }
+
+const FOUR_CIRCLES: [([f64; 2], f64); 4] =
+    [([0.5, 1.0], 2.5), ([2.5, 2.0], 3.0), ([1.0, 2.5], 2.0), ([2.0, 0.5], 2.8)];
+
+#[test]
+fn the_local_search_joins_a_landmark_held_twice_by_different_robots() {
+    let mut scene = scene(12, &SIX, &FOUR_CIRCLES, 60);
+    let p = &mut scene.problem;
+    // An online alignment that linked robots 0–1 and 2–3 but never the two pairs: landmark 2
+    // is held twice, each half by two robots.
+    let duplicate = p.landmarks.len();
+    p.landmarks.push(p.landmarks[2] + Vector2::new(0.2, 0.0));
+    for robot in [2, 3] {
+        p.assignment.insert(TrackKey { robot, track: 2 }, duplicate);
+    }
+    let config = EmConfig { association: None, ..EmConfig::default() };
+    refine(p, &config).unwrap();
+    let key = |robot| TrackKey { robot, track: 2 };
+    assert!(!same_landmark(p, key(0), key(2)));
+    // Moving one robot's track leaves the other half in place: no single move pays.
+    let mut single = p.clone();
+    let search = LocalSearchConfig { merges: false, ..LocalSearchConfig::default() };
+    assoc::local_search(&mut single, &search, &config);
+    assert!(!same_landmark(&single, key(0), key(2)) || !same_landmark(&single, key(0), key(3)));
+    assert!(assoc::local_search(p, &LocalSearchConfig::default(), &config) >= 1);
+    for robot in 1..4 {
+        assert!(same_landmark(p, key(0), key(robot)), "robot {robot}");
+    }
+    assert_eq!(used_landmarks(p), 6);
+}
+
+#[test]
+fn the_local_search_keeps_apart_two_close_landmarks_no_robot_saw_both_of() {
+    // Landmark 6 stands 0.2 m from landmark 3 (MR.CLAM's tightest groups); robots 0–1 see
+    // only landmark 3, robots 2–3 only landmark 6.
+    let mut landmarks = SIX.to_vec();
+    landmarks.push([-3.2, 3.0]);
+    let mut scene = scene(13, &landmarks, &FOUR_CIRCLES, 60);
+    let p = &mut scene.problem;
+    for robot in 0..4 {
+        let unseen = if robot < 2 { 6 } else { 3 };
+        p.robots[robot].observations.retain(|o| o.track != unseen);
+        p.assignment.remove(&TrackKey { robot, track: unseen });
+    }
+    let config = EmConfig { association: None, ..EmConfig::default() };
+    refine(p, &config).unwrap();
+    assert_eq!(assoc::local_search(p, &LocalSearchConfig::default(), &config), 0);
+    assert!(!same_landmark(p, TrackKey { robot: 0, track: 3 }, TrackKey { robot: 2, track: 6 }));
+    assert_eq!(used_landmarks(p), 7);
+}
