@@ -138,6 +138,16 @@ pub fn scan_times(log: &CarmenLog) -> Vec<f64> {
     }
 }
 
+/// [`DEFAULT_ODOMETRY_ALPHA`] with its standard deviations scaled by `scale`
+/// (`--odometry-noise-scale`; 0: exact increments).
+pub fn scaled_odometry_noise(scale: f64) -> anyhow::Result<OdometryNoise> {
+    if !(scale.is_finite() && scale >= 0.0) {
+        anyhow::bail!("--odometry-noise-scale {scale} must be finite and >= 0");
+    }
+    // α are variances per unit: the std scales by `scale`, α by its square.
+    Ok(OdometryNoise { alpha: DEFAULT_ODOMETRY_ALPHA.map(|a| a * scale * scale) })
+}
+
 /// Runs the CARMEN evaluation of `args` (a `--filter grid-rbpf` run).
 pub fn evaluate_carmen(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalReport> {
     if !args.filter.is_grid() {
@@ -153,12 +163,7 @@ pub fn evaluate_carmen(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalRepo
     let log = CarmenLog::load(&args.path)
         .with_context(|| format!("loading the CARMEN log {}", args.path.display()))?;
     let first = log.scans.first().with_context(|| format!("{}: no laser scans", args.path.display()))?;
-    let scale = args.odometry_noise_scale;
-    if !(scale.is_finite() && scale >= 0.0) {
-        anyhow::bail!("--odometry-noise-scale {scale} must be finite and >= 0");
-    }
-    // α are variances per unit: the std scales by `scale`, α by its square.
-    let noise = OdometryNoise { alpha: DEFAULT_ODOMETRY_ALPHA.map(|a| a * scale * scale) };
+    let noise = scaled_odometry_noise(args.odometry_noise_scale)?;
     let increments = noisy_odometry(&log.scans, &noise, args.seed)?;
     let load_s = load_started.elapsed().as_secs_f64();
 

@@ -55,7 +55,7 @@ use crate::core::{AckOutcome, AgentConfig, AgentCore};
 use crate::filters::{FilterKind, build_estimator, params_for_scenario};
 use crate::grid_core::{GridAckOutcome, GridCore, GridCoreConfig};
 use crate::outbox::{Outbox, OutboxStats};
-use crate::source::{RobotSample, SimRobotSource, grid_scan, load_scenario};
+use crate::source::{CarmenSource, RobotSample, SimRobotSource, load_scenario};
 use crate::state::AgentState;
 use crate::status::StatusFile;
 use fleetmap_slam::gridslam::GridSlamConfig;
@@ -67,14 +67,24 @@ pub struct RunArgs {
     /// Zenoh endpoint of the server's router (repeatable; comma-separated in the environment).
     #[arg(long, env = "FLEETMAP_CONNECT", value_delimiter = ',', default_value = "tcp/127.0.0.1:7447")]
     pub connect: Vec<String>,
-    /// This robot's id; must be a robot of the scenario (`r1`, `r2`, ...). `auto`: `r<n>` from
-    /// this machine's name ending in `_<n>` or `-<n>`, as replicas of a container service are
-    /// named (see `identity.rs`).
+    /// This robot's id; must be a robot of the scenario (`r1`, `r2`, ...); any fleet robot id
+    /// with `--carmen`. `auto`: `r<n>` from this machine's name ending in `_<n>` or `-<n>`, as
+    /// replicas of a container service are named (see `identity.rs`).
     #[arg(long, env = "FLEETMAP_ROBOT_ID")]
     pub robot_id: String,
     /// Scenario: a TOML file, or the name of a shipped scenario (e.g. `fleet_4_200`).
-    #[arg(long, env = "FLEETMAP_SCENARIO")]
-    pub scenario: String,
+    #[arg(long, env = "FLEETMAP_SCENARIO", required_unless_present = "carmen", conflicts_with = "carmen")]
+    pub scenario: Option<String>,
+    /// Replay this CARMEN laser log (e.g. `intel-corrected.log`) as one lidar robot instead of
+    /// a scenario: its scans at the log's times (paced by `--speed`), with seeded noisy odometry
+    /// between its corrected poses, as `fleetmap-agent eval --dataset carmen` feeds its filter.
+    /// Needs `--filter grid-rbpf`.
+    #[arg(long, value_name = "LOG", conflicts_with_all = ["robots", "duration_s"])]
+    pub carmen: Option<PathBuf>,
+    /// With `--carmen`: scale of the odometry noise's standard deviation (default 1; 0: exact
+    /// increments).
+    #[arg(long, value_name = "K")]
+    pub odometry_noise_scale: Option<f64>,
     /// Regenerate the scenario for this many robots (its paths are laid out for the count), so
     /// a fleet can be scaled without a scenario file per size. Every agent of a fleet must use
     /// the same.
@@ -134,20 +144,6 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
     if !(args.speed.is_finite() && args.speed >= 0.0) {
         anyhow::bail!("--speed must be a finite number >= 0, not {}", args.speed);
     }
-    let mut scenario = load_scenario(&args.scenario)?;
-    if let Some(robots) = args.robots {
-        scenario.robots.count = Some(robots);
-    }
-    if let Some(duration_s) = args.duration_s {
-        scenario.duration_s = duration_s;
-    }
-    scenario.validate().with_context(|| {
-        format!(
-            "scenario {:?} with --robots {:?} --duration-s {:?}",
-            args.scenario, args.robots, args.duration_s
-        )
-    })?;
-    let seed = args.seed.unwrap_or(scenario.seed);
     let mut args = args;
     if args.robot_id == "auto" {
         let found = crate::identity::discover_robot_id(&args.connect)?;
@@ -157,14 +153,10 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
     if let Some(root) = &args.state_root {
         args.state_dir = Some(root.join(&args.robot_id));
     }
-    let mut agent = match &args.state_dir {
-        None => {
-            let epoch = args.epoch.unwrap_or_else(default_epoch);
-            RobotAgent::with_particles(&scenario, seed, &args.robot_id, args.filter, epoch, args.particles)?
-        }
-        Some(dir) => {
-            RobotAgent::with_state_dir(&scenario, seed, &args.robot_id, args.filter, args.particles, dir)?
-        }
+    let mut agent = match (&args.carmen, &args.scenario) {
+        (Some(log), _) => carmen_agent(&args, log)?,
+        (None, Some(name)) => scenario_agent(&args, name)?,
+        (None, None) => anyhow::bail!("give --scenario or --carmen"),
     };
     let epoch = agent.epoch();
     let config = match &args.tls {
@@ -197,6 +189,53 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
     agent.save_outbox()?;
     tracing::info!(?summary, outbox = ?agent.outbox().map(|o| (o.len(), o.stats())), "agent stopped");
     Ok(())
+}
+
+/// The robot of `run --scenario`.
+fn scenario_agent(args: &RunArgs, name: &str) -> anyhow::Result<RobotAgent> {
+    if args.odometry_noise_scale.is_some() {
+        anyhow::bail!("--odometry-noise-scale applies to --carmen only (a scenario sets its own noise)");
+    }
+    let mut scenario = load_scenario(name)?;
+    if let Some(robots) = args.robots {
+        scenario.robots.count = Some(robots);
+    }
+    if let Some(duration_s) = args.duration_s {
+        scenario.duration_s = duration_s;
+    }
+    scenario.validate().with_context(|| {
+        format!("scenario {name:?} with --robots {:?} --duration-s {:?}", args.robots, args.duration_s)
+    })?;
+    let seed = args.seed.unwrap_or(scenario.seed);
+    match &args.state_dir {
+        None => {
+            let epoch = args.epoch.unwrap_or_else(default_epoch);
+            RobotAgent::with_particles(&scenario, seed, &args.robot_id, args.filter, epoch, args.particles)
+        }
+        Some(dir) => {
+            RobotAgent::with_state_dir(&scenario, seed, &args.robot_id, args.filter, args.particles, dir)
+        }
+    }
+}
+
+/// The robot of `run --carmen LOG`; its seed defaults to 1, as `eval`'s.
+fn carmen_agent(args: &RunArgs, log: &std::path::Path) -> anyhow::Result<RobotAgent> {
+    if !args.filter.is_grid() {
+        anyhow::bail!(
+            "--filter {}: a CARMEN log holds laser scans, not landmarks; use --filter grid-rbpf",
+            args.filter.as_str()
+        );
+    }
+    let noise = crate::eval_carmen::scaled_odometry_noise(args.odometry_noise_scale.unwrap_or(1.0))?;
+    let seed = args.seed.unwrap_or(1);
+    let source = CarmenSource::load(log, &noise, seed)?;
+    match &args.state_dir {
+        None => {
+            let epoch = args.epoch.unwrap_or_else(default_epoch);
+            RobotAgent::carmen(source, seed, &args.robot_id, epoch, args.particles)
+        }
+        Some(dir) => RobotAgent::carmen_with_state_dir(source, seed, &args.robot_id, args.particles, dir),
+    }
 }
 
 /// Resolves on Ctrl-C (SIGINT) or SIGTERM, what `docker stop` and systemd send: a process
@@ -335,11 +374,35 @@ enum Mapper {
     Grid(Box<GridCore>),
 }
 
-/// One simulated robot: its agent core (landmark or grid), its data source and, with
-/// `--state-dir`, its persisted state and (if its epoch continues) its outbox.
+/// Where a robot's data comes from.
+enum Source {
+    Sim(Box<SimRobotSource>),
+    Carmen(Box<CarmenSource>),
+}
+
+impl Source {
+    fn next_sample(&mut self) -> Option<RobotSample> {
+        match self {
+            Source::Sim(sim) => sim.next_sample(),
+            Source::Carmen(log) => log.next_sample(),
+        }
+    }
+
+    /// The source's time now: the end of the data once it is done [s].
+    fn t_s(&self) -> f64 {
+        match self {
+            Source::Sim(sim) => sim.simulation().t_s(),
+            Source::Carmen(log) => log.end_t_s(),
+        }
+    }
+}
+
+/// One robot: its agent core (landmark or grid), its data source (a simulated robot or a
+/// replayed log) and, with `--state-dir`, its persisted state and (if its epoch continues) its
+/// outbox.
 pub struct RobotAgent {
     mapper: Mapper,
-    source: SimRobotSource,
+    source: Source,
     state: Option<AgentState>,
     outbox: Option<Outbox>,
     /// Whether the last outbox write failed (logged once until one succeeds).
@@ -408,7 +471,30 @@ impl RobotAgent {
 
     /// A robot without a state directory.
     fn wrap(mapper: Mapper, source: SimRobotSource) -> Self {
+        Self::wrap_source(mapper, Source::Sim(Box::new(source)))
+    }
+
+    fn wrap_source(mapper: Mapper, source: Source) -> Self {
         Self { mapper, source, state: None, outbox: None, outbox_failing: false, status: None }
+    }
+
+    /// Robot `robot_id` replaying the CARMEN log `source` with the grid RBPF
+    /// ([`crate::eval_carmen::carmen_slam_config`], `particles` or [`DEFAULT_GRID_PARTICLES`],
+    /// seeded with `seed`), starting at the log's first corrected pose, publishing as
+    /// incarnation `epoch`.
+    pub fn carmen(
+        source: CarmenSource,
+        seed: u64,
+        robot_id: &str,
+        epoch: u64,
+        particles: Option<usize>,
+    ) -> anyhow::Result<Self> {
+        let config = GridCoreConfig { robot_id: robot_id.to_owned(), epoch, ..GridCoreConfig::default() };
+        let slam = crate::eval_carmen::carmen_slam_config(particles.unwrap_or(DEFAULT_GRID_PARTICLES));
+        let rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        // The laser poses are the robot's: the log's scans are in the laser frame.
+        let core = GridCore::new(config, slam, source.start_pose(), fleetmap_slam::Pose2::identity(), rng)?;
+        Ok(Self::wrap_source(Mapper::Grid(Box::new(core)), Source::Carmen(Box::new(source))))
     }
 
     /// Wraps an existing core and source.
@@ -435,12 +521,39 @@ impl RobotAgent {
         particles: Option<usize>,
         dir: &std::path::Path,
     ) -> anyhow::Result<Self> {
-        let context = || format!("state directory {}", dir.display());
         let continue_epoch = Self::may_continue_epoch(scenario, filter);
+        Self::open_state_dir(dir, robot_id, continue_epoch, |epoch| {
+            Self::with_particles(scenario, seed, robot_id, filter, epoch, particles)
+        })
+    }
+
+    /// [`RobotAgent::carmen`] with its state in `dir`, as [`RobotAgent::with_state_dir`]; a
+    /// grid robot takes a new epoch on every start.
+    pub fn carmen_with_state_dir(
+        source: CarmenSource,
+        seed: u64,
+        robot_id: &str,
+        particles: Option<usize>,
+        dir: &std::path::Path,
+    ) -> anyhow::Result<Self> {
+        Self::open_state_dir(dir, robot_id, false, |epoch| {
+            Self::carmen(source, seed, robot_id, epoch, particles)
+        })
+    }
+
+    /// Opens the state in `dir`, builds the robot with the epoch it gives, and attaches the
+    /// state, the status file and (if the epoch continues) the outbox.
+    fn open_state_dir(
+        dir: &std::path::Path,
+        robot_id: &str,
+        continue_epoch: bool,
+        build: impl FnOnce(u64) -> anyhow::Result<Self>,
+    ) -> anyhow::Result<Self> {
+        let context = || format!("state directory {}", dir.display());
         let (state, start) =
             AgentState::open(dir, robot_id, continue_epoch, default_epoch()).with_context(context)?;
         tracing::info!(path = %state.path().display(), ?start, "agent state loaded");
-        let mut agent = Self::with_particles(scenario, seed, robot_id, filter, start.epoch, particles)?;
+        let mut agent = build(start.epoch)?;
         agent.persist_state(state, start.first_seq);
         agent.status =
             Some(StatusFile::create(dir, robot_id, start.epoch, unix_ms_now()).with_context(context)?);
@@ -631,9 +744,12 @@ impl RobotAgent {
         }
     }
 
-    /// The data source (simulator truth).
-    pub fn source(&self) -> &SimRobotSource {
-        &self.source
+    /// The simulated robot it runs (`None` when it replays a log).
+    pub fn sim_source(&self) -> Option<&SimRobotSource> {
+        match &self.source {
+            Source::Sim(sim) => Some(sim),
+            Source::Carmen(_) => None,
+        }
     }
 
     /// The robot id.
@@ -682,8 +798,7 @@ impl RobotAgent {
             Mapper::Grid(core) => {
                 match &sample.lidar {
                     Some(scan) => {
-                        let scan = grid_scan(scan, self.source.lidar_range_margin_m());
-                        core.handle_scan(sample.t_s, &sample.odometry_delta, &scan)?;
+                        core.handle_scan(sample.t_s, &sample.odometry_delta, scan)?;
                     }
                     None => core.handle_odometry(sample.t_s, &sample.odometry_delta)?,
                 }
@@ -841,7 +956,7 @@ pub async fn drive(
 pub async fn heartbeat(agent: &mut RobotAgent, link: &Link) -> anyhow::Result<()> {
     let period = Duration::from_secs_f64(agent.publish_period_s().max(0.05));
     let mut report = DriveReport::default();
-    let mut t_s = agent.source.simulation().t_s();
+    let mut t_s = agent.source.t_s();
     let mut ticker = tokio::time::interval(period);
     loop {
         ticker.tick().await;
@@ -1178,6 +1293,68 @@ impl Link {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use clap::Parser;
+
+    /// `fleetmap-agent run`'s arguments alone.
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        run: RunArgs,
+    }
+
+    fn parse(args: &[&str]) -> Result<RunArgs, clap::Error> {
+        Cli::try_parse_from(std::iter::once("run").chain(args.iter().copied())).map(|c| c.run)
+    }
+
+    const EXCERPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/carmen/intel-excerpt.log");
+
+    #[test]
+    fn run_takes_a_scenario_or_a_carmen_log_and_refuses_a_landmark_filter_on_a_log() {
+        assert!(parse(&["--robot-id", "r1"]).is_err(), "neither --scenario nor --carmen");
+        assert!(parse(&["--robot-id", "r1", "--scenario", "office", "--carmen", EXCERPT]).is_err());
+        let args =
+            parse(&["--robot-id", "r1", "--scenario", "office", "--odometry-noise-scale", "2"]).unwrap();
+        let error = scenario_agent(&args, "office").err().unwrap().to_string();
+        assert!(error.contains("--odometry-noise-scale applies to --carmen only"), "{error}");
+        let args = parse(&["--robot-id", "r1", "--carmen", EXCERPT]).unwrap();
+        let error = carmen_agent(&args, args.carmen.as_deref().unwrap()).err().unwrap().to_string();
+        assert!(error.contains("--filter seif") && error.contains("grid-rbpf"), "{error}");
+        let args = parse(&["--robot-id", "r1", "--carmen", "/no/such.log", "--filter", "grid-rbpf"]).unwrap();
+        let error = format!("{:#}", carmen_agent(&args, args.carmen.as_deref().unwrap()).err().unwrap());
+        assert!(error.contains("/no/such.log"), "{error}");
+        let args = parse(&[
+            "--robot-id",
+            "r1",
+            "--carmen",
+            EXCERPT,
+            "--filter",
+            "grid-rbpf",
+            "--odometry-noise-scale=-1",
+        ])
+        .unwrap();
+        let error = carmen_agent(&args, args.carmen.as_deref().unwrap()).err().unwrap().to_string();
+        assert!(error.contains("--odometry-noise-scale -1"), "{error}");
+    }
+
+    #[test]
+    fn a_carmen_robot_maps_every_scan_of_its_log_and_publishes_tiles() {
+        let args =
+            parse(&["--robot-id", "r7", "--carmen", EXCERPT, "--filter", "grid-rbpf", "--particles", "2"])
+                .unwrap();
+        let mut agent = carmen_agent(&args, args.carmen.as_deref().unwrap()).unwrap();
+        assert_eq!(agent.robot_id(), "r7");
+        assert!(agent.sim_source().is_none());
+        let (mut scans, mut messages, mut last_t_s) = (0, 0, f64::NEG_INFINITY);
+        while let Some(sample) = agent.next_sample() {
+            assert!(sample.t_s >= last_t_s && sample.lidar.is_some());
+            last_t_s = sample.t_s;
+            scans += 1;
+            messages += usize::from(agent.step(&sample).unwrap().is_some());
+        }
+        assert_eq!(scans, 180, "every FLASER line of the excerpt");
+        assert!(messages > 0 && agent.tile_count() > 0);
+        assert_eq!(agent.source.t_s(), last_t_s);
+    }
 
     #[test]
     fn client_config_is_accepted_by_zenoh() {

@@ -1,17 +1,21 @@
 //! Robot data sources: where an agent's controls and observations come from.
 //!
-//! For now the only source is the simulator ([`SimRobotSource`]): one robot of a scenario,
-//! with its ground truth. Dataset replay and live sensors come later behind the same shape.
+//! Two sources so far: the simulator ([`SimRobotSource`]: one robot of a scenario, with its
+//! ground truth) and a CARMEN laser log replayed as one lidar robot ([`CarmenSource`]). Live
+//! sensors come later behind the same shape.
 //!
 //! Besides the controls and landmark detections, a sample carries the step's lidar scan (if
 //! the scenario has a lidar and it fired) and the odometry increment of the step for the grid
 //! filter: the measured control held for `dt_s`, integrated exactly along its arc
 //! ([`VelocityMotionModel::predict`] from the identity).
 
+use crate::datasets::carmen::{CarmenLog, OdometryNoise, noisy_odometry};
 use anyhow::Context;
 use fleetmap_sim::{DetectionTruth, LidarScan, Scenario, Simulation};
 use fleetmap_slam::grid::Scan;
-use fleetmap_slam::{Observation, Pose2, VelocityControl, VelocityMotionModel};
+use fleetmap_slam::{
+    Observation, OdometryControl, OdometryMotionModel, Pose2, VelocityControl, VelocityMotionModel,
+};
 use std::path::Path;
 
 /// Loads a scenario from a TOML file, or a shipped scenario by name (`fleet_4_200`).
@@ -52,8 +56,8 @@ pub struct RobotSample {
     pub true_pose: Pose2,
     /// Odometry increment of the step, `previous_from_current` (from the measured control).
     pub odometry_delta: Pose2,
-    /// The lidar scan at the end of the step, if the lidar fired.
-    pub lidar: Option<LidarScan>,
+    /// The lidar scan at the end of the step, if the lidar fired, as the grid filter takes it.
+    pub lidar: Option<Scan>,
 }
 
 /// A simulated lidar scan as the grid filter's [`Scan`]: the simulator marks "no return" as
@@ -128,7 +132,68 @@ impl SimRobotSource {
                 &robot.measured_control,
                 robot.dt_s,
             ),
-            lidar: robot.lidar,
+            lidar: robot.lidar.map(|scan| grid_scan(&scan, self.lidar_range_margin_m())),
+        })
+    }
+}
+
+/// One robot replaying a CARMEN laser log (`fleetmap-agent run --dataset carmen`): every scan
+/// is a step, at the log's time ([`crate::eval_carmen::scan_times`]), with the seeded noisy
+/// odometry between consecutive corrected poses that `fleetmap-agent eval --dataset carmen`
+/// feeds its filter ([`noisy_odometry`]); the corrected pose is the step's `true_pose`. The
+/// robot's frame is the log's (its first corrected pose is its start).
+pub struct CarmenSource {
+    log: CarmenLog,
+    times_s: Vec<f64>,
+    increments: Vec<OdometryControl>,
+    next: usize,
+}
+
+impl CarmenSource {
+    /// The log at `path` with odometry noise `noise` drawn from `seed`. Errors name the file
+    /// (and the line, for a malformed one).
+    pub fn load(path: &Path, noise: &OdometryNoise, seed: u64) -> anyhow::Result<Self> {
+        let log =
+            CarmenLog::load(path).with_context(|| format!("loading the CARMEN log {}", path.display()))?;
+        if log.scans.is_empty() {
+            anyhow::bail!("{}: no laser scans", path.display());
+        }
+        let increments = noisy_odometry(&log.scans, noise, seed)?;
+        let times_s = crate::eval_carmen::scan_times(&log);
+        Ok(Self { log, times_s, increments, next: 0 })
+    }
+
+    /// The first corrected pose: where the robot starts in its own frame.
+    pub fn start_pose(&self) -> Pose2 {
+        self.log.scans[0].world_from_laser
+    }
+
+    /// The log's time of its last scan [s].
+    pub fn end_t_s(&self) -> f64 {
+        self.times_s.last().copied().unwrap_or(0.0)
+    }
+
+    /// The next scan as a step, or `None` after the last one.
+    pub fn next_sample(&mut self) -> Option<RobotSample> {
+        let index = self.next;
+        let scan = self.log.scans.get(index)?;
+        self.next += 1;
+        let t_s = self.times_s[index];
+        let previous_t_s = index.checked_sub(1).map_or(t_s, |k| self.times_s[k]);
+        let odometry_delta = match index.checked_sub(1) {
+            // `predict` does not use the model's noise parameters.
+            Some(k) => OdometryMotionModel::default().predict(&Pose2::identity(), &self.increments[k]),
+            None => Pose2::identity(),
+        };
+        Some(RobotSample {
+            t_s,
+            dt_s: t_s - previous_t_s,
+            control: VelocityControl::default(),
+            observations: Vec::new(),
+            truth: Vec::new(),
+            true_pose: scan.world_from_laser,
+            odometry_delta,
+            lidar: Some(crate::eval_carmen::carmen_scan(scan)),
         })
     }
 }

@@ -39,6 +39,20 @@ fn loopback_config(zenoh_port: u16) -> ServerConfig {
     }
 }
 
+/// A link of robot `id` to the router on `zenoh_port`, once connected (so that no message is
+/// dropped for want of a session).
+async fn connected_link(zenoh_port: u16, id: &str) -> Link {
+    let client = shell::client_config(&[format!("tcp/127.0.0.1:{zenoh_port}")]).unwrap();
+    let link =
+        Link::spawn(shell::open_client(client), proto::keys::DEFAULT_FLEET, id, Link::DEFAULT_CAPACITY);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !link.is_connected() {
+        assert!(Instant::now() < deadline, "{id} never connected");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    link
+}
+
 /// Two grid agents, `r1` and `r2`, driven through the office over zenoh client sessions to
 /// the router on `zenoh_port`; returns their reports and open links once both are done.
 async fn drive_two_grid_agents(zenoh_port: u16) -> (Vec<shell::DriveReport>, Vec<Link>) {
@@ -58,16 +72,8 @@ async fn drive_two_grid_agents(zenoh_port: u16) -> (Vec<shell::DriveReport>, Vec
             Some(PARTICLES),
         )
         .unwrap();
-        let client = shell::client_config(&[format!("tcp/127.0.0.1:{zenoh_port}")]).unwrap();
-        let link =
-            Link::spawn(shell::open_client(client), proto::keys::DEFAULT_FLEET, id, Link::DEFAULT_CAPACITY);
         tasks.push(tokio::spawn(async move {
-            // Connect first, so that no message is dropped for want of a session.
-            let deadline = Instant::now() + Duration::from_secs(10);
-            while !link.is_connected() {
-                assert!(Instant::now() < deadline, "{id} never connected");
-                tokio::time::sleep(Duration::from_millis(10)).await;
-            }
+            let link = connected_link(zenoh_port, id).await;
             let options = DriveOptions { speed: 0.0, ..DriveOptions::default() };
             let report = shell::drive(&mut agent, &link, &options).await.unwrap();
             (report, link)
@@ -180,4 +186,37 @@ async fn with_unknown_start_poses_the_grids_are_searched_off_the_fusion_task() {
         link.finish(Duration::from_secs(2)).await.unwrap();
     }
     server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_robot_replaying_a_carmen_log_builds_its_grid_on_the_server() {
+    let zenoh_port = free_port();
+    let server = Server::start(&loopback_config(zenoh_port)).await.unwrap();
+    let excerpt = concat!(env!("CARGO_MANIFEST_DIR"), "/../agent/tests/data/carmen/intel-excerpt.log");
+    let noise = fleetmap_agent::eval_carmen::scaled_odometry_noise(1.0).unwrap();
+    let source =
+        fleetmap_agent::source::CarmenSource::load(std::path::Path::new(excerpt), &noise, 1).unwrap();
+    let mut agent = RobotAgent::carmen(source, 1, "r1", 1, Some(PARTICLES)).unwrap();
+    let link = connected_link(zenoh_port, "r1").await;
+    let options = DriveOptions { speed: 0.0, ..DriveOptions::default() };
+    let report = shell::drive(&mut agent, &link, &options).await.unwrap();
+    assert_eq!((report.steps, report.dropped), (180, 0), "{report:?}");
+    assert!(report.tiles > 0, "{report:?}");
+
+    let mut http = HttpClient::connect(server.http_addr()).await.unwrap();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let meta = http.get("/api/v1/grid/meta", &[]).await.unwrap().json().unwrap();
+        let held = meta["robots"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|r| r["id"] == "r1" && r["tiles"].as_u64() == Some(report.tiles as u64));
+        if held {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the server never held r1's tiles: {meta}; {report:?}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    drop(link);
 }

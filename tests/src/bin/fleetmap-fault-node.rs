@@ -37,7 +37,7 @@ enum Command {
         store: PathBuf,
     },
     /// `fleetmap-agent run`.
-    Agent(fleetmap_agent::shell::RunArgs),
+    Agent(Box<fleetmap_agent::shell::RunArgs>),
     /// A pass-through TCP relay ([`fleetmap_tests::chaos::ChaosProxy`]); prints `listening <addr>`.
     Relay {
         /// Listen address.
@@ -70,7 +70,7 @@ fn main() -> anyhow::Result<()> {
                 std::future::pending::<()>().await;
                 Ok(())
             }
-            Command::Agent(args) => fleetmap_agent::shell::run(args).await,
+            Command::Agent(args) => fleetmap_agent::shell::run(*args).await,
             Command::Relay { listen, upstream } => {
                 let proxy = fleetmap_tests::chaos::ChaosProxy::start(listen, upstream, 0)
                     .await
