@@ -148,6 +148,19 @@ pub fn scaled_odometry_noise(scale: f64) -> anyhow::Result<OdometryNoise> {
     Ok(OdometryNoise { alpha: DEFAULT_ODOMETRY_ALPHA.map(|a| a * scale * scale) })
 }
 
+/// The pieces of `n` scans for `robots` robots overlapping by `overlap` of a piece.
+pub fn pieces(n: usize, robots: usize, overlap: f64) -> Vec<std::ops::Range<usize>> {
+    let piece = n as f64 / robots as f64;
+    let extra = overlap * piece / 2.0;
+    (0..robots)
+        .map(|k| {
+            let start = (k as f64 * piece - extra).max(0.0).round() as usize;
+            let end = (((k + 1) as f64 * piece + extra).round() as usize).min(n);
+            start..end
+        })
+        .collect()
+}
+
 /// Runs the CARMEN evaluation of `args` (a `--filter grid-rbpf` run).
 pub fn evaluate_carmen(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalReport> {
     if !args.filter.is_grid() {

@@ -85,6 +85,18 @@ pub struct RunArgs {
     /// increments).
     #[arg(long, value_name = "K")]
     pub odometry_noise_scale: Option<f64>,
+    /// With `--carmen`: replay only piece `K` of the log cut into `N` consecutive pieces, as
+    /// robot `rK` of `fleetmap-server eval --dataset carmen --robots N` does (1-based).
+    #[arg(long, value_name = "K/N", requires = "carmen")]
+    pub piece: Option<String>,
+    /// With `--piece`: how much consecutive pieces overlap, as a fraction of a piece.
+    #[arg(long, value_name = "F", default_value_t = 0.2)]
+    pub overlap: f64,
+    /// With `--carmen`: start at the origin of the robot's own frame instead of the log's
+    /// corrected pose, so that nothing of the log's frame reaches the fleet (a server with
+    /// `--start-poses estimate` must find where it is).
+    #[arg(long, requires = "carmen")]
+    pub own_frame: bool,
     /// Regenerate the scenario for this many robots (its paths are laid out for the count), so
     /// a fleet can be scaled without a scenario file per size. Every agent of a fleet must use
     /// the same.
@@ -193,8 +205,10 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
 
 /// The robot of `run --scenario`.
 fn scenario_agent(args: &RunArgs, name: &str) -> anyhow::Result<RobotAgent> {
-    if args.odometry_noise_scale.is_some() {
-        anyhow::bail!("--odometry-noise-scale applies to --carmen only (a scenario sets its own noise)");
+    if args.odometry_noise_scale.is_some() || args.piece.is_some() || args.own_frame {
+        anyhow::bail!(
+            "--odometry-noise-scale, --piece and --own-frame apply to --carmen only (a scenario sets its own noise and start poses)"
+        );
     }
     let mut scenario = load_scenario(name)?;
     if let Some(robots) = args.robots {
@@ -218,6 +232,23 @@ fn scenario_agent(args: &RunArgs, name: &str) -> anyhow::Result<RobotAgent> {
     }
 }
 
+/// `--piece K/N` of a log of `scans` scans, overlapping by `overlap`: the scans' indices.
+fn parse_piece(text: &str, overlap: f64, scans: usize) -> anyhow::Result<std::ops::Range<usize>> {
+    let bad = || anyhow::anyhow!("--piece {text:?}: expected K/N with 1 <= K <= N, e.g. 2/3");
+    let (k, n) = text.split_once('/').ok_or_else(bad)?;
+    let (k, n): (usize, usize) = (k.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+    if k == 0 || k > n {
+        return Err(bad());
+    }
+    if !(0.0..1.0).contains(&overlap) {
+        anyhow::bail!("--overlap {overlap} must be in [0, 1)");
+    }
+    if scans < 2 * n {
+        anyhow::bail!("{scans} scans are too few for {n} pieces");
+    }
+    Ok(crate::eval_carmen::pieces(scans, n, overlap)[k - 1].clone())
+}
+
 /// The robot of `run --carmen LOG`; its seed defaults to 1, as `eval`'s.
 fn carmen_agent(args: &RunArgs, log: &std::path::Path) -> anyhow::Result<RobotAgent> {
     if !args.filter.is_grid() {
@@ -228,7 +259,14 @@ fn carmen_agent(args: &RunArgs, log: &std::path::Path) -> anyhow::Result<RobotAg
     }
     let noise = crate::eval_carmen::scaled_odometry_noise(args.odometry_noise_scale.unwrap_or(1.0))?;
     let seed = args.seed.unwrap_or(1);
-    let source = CarmenSource::load(log, &noise, seed)?;
+    let mut source = CarmenSource::load(log, &noise, seed)?;
+    let piece = match &args.piece {
+        None => None,
+        Some(text) => Some(parse_piece(text, args.overlap, source.scans())?),
+    };
+    if piece.is_some() || args.own_frame {
+        source.restrict(piece.unwrap_or(0..source.scans()), args.own_frame)?;
+    }
     match &args.state_dir {
         None => {
             let epoch = args.epoch.unwrap_or_else(default_epoch);
@@ -1315,7 +1353,7 @@ mod tests {
         let args =
             parse(&["--robot-id", "r1", "--scenario", "office", "--odometry-noise-scale", "2"]).unwrap();
         let error = scenario_agent(&args, "office").err().unwrap().to_string();
-        assert!(error.contains("--odometry-noise-scale applies to --carmen only"), "{error}");
+        assert!(error.contains("apply to --carmen only"), "{error}");
         let args = parse(&["--robot-id", "r1", "--carmen", EXCERPT]).unwrap();
         let error = carmen_agent(&args, args.carmen.as_deref().unwrap()).err().unwrap().to_string();
         assert!(error.contains("--filter seif") && error.contains("grid-rbpf"), "{error}");
@@ -1354,6 +1392,34 @@ mod tests {
         assert_eq!(scans, 180, "every FLASER line of the excerpt");
         assert!(messages > 0 && agent.tile_count() > 0);
         assert_eq!(agent.source.t_s(), last_t_s);
+    }
+
+    #[test]
+    fn a_piece_of_a_carmen_log_replays_its_scans_from_time_zero_in_its_own_frame() {
+        let grid = ["--robot-id", "r2", "--carmen", EXCERPT, "--filter", "grid-rbpf", "--particles", "2"];
+        let with = |extra: &[&str]| parse(&[&grid[..], extra].concat()).unwrap();
+        let args = with(&["--piece", "2/2", "--own-frame"]);
+        let mut agent = carmen_agent(&args, args.carmen.as_deref().unwrap()).unwrap();
+        let Source::Carmen(source) = &agent.source else { panic!("a CARMEN robot") };
+        assert_eq!(source.start_pose(), fleetmap_slam::Pose2::identity());
+        let first = agent.next_sample().unwrap();
+        assert_eq!((first.t_s, first.odometry_delta), (0.0, fleetmap_slam::Pose2::identity()));
+        assert_ne!(first.true_pose, fleetmap_slam::Pose2::identity(), "the log's corrected pose");
+        let mut scans = 1;
+        while agent.next_sample().is_some() {
+            scans += 1;
+        }
+        // 180 scans in two pieces overlapping by a fifth of one: 81..180.
+        assert_eq!(scans, crate::eval_carmen::pieces(180, 2, 0.2)[1].len());
+        assert_eq!(scans, 99);
+        for bad in ["0/2", "3/2", "a/2", "2"] {
+            let args = with(&["--piece", bad]);
+            let error = carmen_agent(&args, args.carmen.as_deref().unwrap()).err().unwrap().to_string();
+            assert!(error.contains(&format!("--piece {bad:?}")), "{error}");
+        }
+        let args = with(&["--piece", "1/100"]);
+        let error = carmen_agent(&args, args.carmen.as_deref().unwrap()).err().unwrap().to_string();
+        assert!(error.contains("too few for 100 pieces"), "{error}");
     }
 
     #[test]

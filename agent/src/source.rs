@@ -137,21 +137,25 @@ impl SimRobotSource {
     }
 }
 
-/// One robot replaying a CARMEN laser log (`fleetmap-agent run --dataset carmen`): every scan
-/// is a step, at the log's time ([`crate::eval_carmen::scan_times`]), with the seeded noisy
-/// odometry between consecutive corrected poses that `fleetmap-agent eval --dataset carmen`
-/// feeds its filter ([`noisy_odometry`]); the corrected pose is the step's `true_pose`. The
-/// robot's frame is the log's (its first corrected pose is its start).
+/// One robot replaying a CARMEN laser log (`fleetmap-agent run --carmen`): every scan of its
+/// piece of the log is a step, at the log's time since the piece's first scan
+/// ([`crate::eval_carmen::scan_times`]), with the seeded noisy odometry between consecutive
+/// corrected poses that `fleetmap-agent eval --dataset carmen` feeds its filter
+/// ([`noisy_odometry`]); the corrected pose (in the log's frame) is the step's `true_pose`.
+/// The robot starts at its piece's first corrected pose, or, in its own frame
+/// ([`CarmenSource::restrict`]), at the identity: then nothing of the log's frame reaches it.
 pub struct CarmenSource {
     log: CarmenLog,
     times_s: Vec<f64>,
     increments: Vec<OdometryControl>,
+    piece: std::ops::Range<usize>,
+    own_frame: bool,
     next: usize,
 }
 
 impl CarmenSource {
-    /// The log at `path` with odometry noise `noise` drawn from `seed`. Errors name the file
-    /// (and the line, for a malformed one).
+    /// The whole log at `path` with odometry noise `noise` drawn from `seed`. Errors name the
+    /// file (and the line, for a malformed one).
     pub fn load(path: &Path, noise: &OdometryNoise, seed: u64) -> anyhow::Result<Self> {
         let log =
             CarmenLog::load(path).with_context(|| format!("loading the CARMEN log {}", path.display()))?;
@@ -160,34 +164,61 @@ impl CarmenSource {
         }
         let increments = noisy_odometry(&log.scans, noise, seed)?;
         let times_s = crate::eval_carmen::scan_times(&log);
-        Ok(Self { log, times_s, increments, next: 0 })
+        let piece = 0..log.scans.len();
+        Ok(Self { log, times_s, increments, piece, own_frame: false, next: 0 })
     }
 
-    /// The first corrected pose: where the robot starts in its own frame.
+    /// Replays only the scans `piece` (indices into the log's scans), starting at the
+    /// identity if `own_frame`. Must be called before the first sample.
+    pub fn restrict(&mut self, piece: std::ops::Range<usize>, own_frame: bool) -> anyhow::Result<()> {
+        if piece.is_empty() || piece.end > self.log.scans.len() {
+            anyhow::bail!("scans {piece:?} are not a piece of a log of {} scans", self.log.scans.len());
+        }
+        self.next = piece.start;
+        self.piece = piece;
+        self.own_frame = own_frame;
+        Ok(())
+    }
+
+    /// Scans in the whole log.
+    pub fn scans(&self) -> usize {
+        self.log.scans.len()
+    }
+
+    /// Where the robot starts in its own frame.
     pub fn start_pose(&self) -> Pose2 {
-        self.log.scans[0].world_from_laser
+        if self.own_frame { Pose2::identity() } else { self.log.scans[self.piece.start].world_from_laser }
     }
 
-    /// The log's time of its last scan [s].
+    /// The time of the piece's last scan [s].
     pub fn end_t_s(&self) -> f64 {
-        self.times_s.last().copied().unwrap_or(0.0)
+        self.t_s(self.piece.end - 1)
     }
 
-    /// The next scan as a step, or `None` after the last one.
+    fn t_s(&self, index: usize) -> f64 {
+        self.times_s[index] - self.times_s[self.piece.start]
+    }
+
+    /// The next scan as a step, or `None` after the piece's last one.
     pub fn next_sample(&mut self) -> Option<RobotSample> {
         let index = self.next;
-        let scan = self.log.scans.get(index)?;
+        if !self.piece.contains(&index) {
+            return None;
+        }
+        let scan = &self.log.scans[index];
         self.next += 1;
-        let t_s = self.times_s[index];
-        let previous_t_s = index.checked_sub(1).map_or(t_s, |k| self.times_s[k]);
-        let odometry_delta = match index.checked_sub(1) {
+        let t_s = self.t_s(index);
+        let (dt_s, odometry_delta) = if index == self.piece.start {
+            (0.0, Pose2::identity())
+        } else {
             // `predict` does not use the model's noise parameters.
-            Some(k) => OdometryMotionModel::default().predict(&Pose2::identity(), &self.increments[k]),
-            None => Pose2::identity(),
+            let delta =
+                OdometryMotionModel::default().predict(&Pose2::identity(), &self.increments[index - 1]);
+            (t_s - self.t_s(index - 1), delta)
         };
         Some(RobotSample {
             t_s,
-            dt_s: t_s - previous_t_s,
+            dt_s,
             control: VelocityControl::default(),
             observations: Vec::new(),
             truth: Vec::new(),

@@ -35,6 +35,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use fleetmap_agent::datasets::carmen::{CarmenLog, DEFAULT_ODOMETRY_ALPHA, OdometryNoise, noisy_odometry};
+pub use fleetmap_agent::eval_carmen::pieces;
 use fleetmap_agent::eval_carmen::{carmen_scan, carmen_slam_config, scan_times};
 use fleetmap_agent::grid_core::{GridCore, GridCoreConfig};
 use fleetmap_agent::progress::Progress;
@@ -147,19 +148,6 @@ struct Run {
 /// building that is this one's mirror image.
 pub fn mirrored(scan: Scan) -> Scan {
     Scan { angle_min_rad: -scan.angle_min_rad, angle_increment_rad: -scan.angle_increment_rad, ..scan }
-}
-
-/// The pieces of `n` scans for `robots` robots overlapping by `overlap` of a piece.
-pub fn pieces(n: usize, robots: usize, overlap: f64) -> Vec<std::ops::Range<usize>> {
-    let piece = n as f64 / robots as f64;
-    let extra = overlap * piece / 2.0;
-    (0..robots)
-        .map(|k| {
-            let start = (k as f64 * piece - extra).max(0.0).round() as usize;
-            let end = (((k + 1) as f64 * piece + extra).round() as usize).min(n);
-            start..end
-        })
-        .collect()
 }
 
 /// Runs the evaluation of `args` (`--dataset carmen`).
