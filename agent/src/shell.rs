@@ -106,7 +106,7 @@ pub struct RunArgs {
     /// keep looping their paths): a fleet left running, a test that must outlast its faults.
     #[arg(long, env = "FLEETMAP_DURATION_S", value_name = "S")]
     pub duration_s: Option<f64>,
-    /// Local filter (`grid-rbpf` needs a scenario with a `[lidar]`, e.g. `office`).
+    /// Local filter (`grid-rbpf` needs a scenario with a `[lidar]`, e.g. `office`, or `--carmen`).
     #[arg(long, env = "FLEETMAP_FILTER", value_enum, default_value = "seif")]
     pub filter: FilterKind,
     /// Particles, for particle filters (default: 100 for FastSLAM, 30 for grid-rbpf).

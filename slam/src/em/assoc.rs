@@ -267,7 +267,6 @@ pub(crate) fn local_search(problem: &mut EmProblem, search: &LocalSearchConfig, 
     let observations: usize = problem.robots.iter().map(|r| r.observations.len()).sum();
     let penalty = 2.0 * (observations.max(1) as f64).ln();
     let settle_config = EmConfig { pose_iterations: search.pose_iterations, ..*config };
-    let settle = |p: &mut EmProblem, r: usize, touched: &[usize]| settle(p, &[r], touched, &settle_config);
     let objective =
         |p: &EmProblem| super::cost(p, config.huber_k).total() + penalty * super::used_landmarks(p) as f64;
     let mut moves = 0;
@@ -279,7 +278,7 @@ pub(crate) fn local_search(problem: &mut EmProblem, search: &LocalSearchConfig, 
             }
             let mut base = problem.clone();
             let all: Vec<usize> = (0..base.landmarks.len()).collect();
-            settle(&mut base, r, &all);
+            settle(&mut base, &[r], &all, &settle_config);
             let base_objective = objective(&base);
             let mut best: Option<(f64, EmProblem)> = None;
             let tracks: Vec<(TrackKey, usize)> =
@@ -316,7 +315,7 @@ pub(crate) fn local_search(problem: &mut EmProblem, search: &LocalSearchConfig, 
                             [current, trial.landmarks.len() - 1]
                         }
                     };
-                    settle(&mut trial, r, &touched);
+                    settle(&mut trial, &[r], &touched, &settle_config);
                     let value = objective(&trial);
                     if value < base_objective - search.min_improvement
                         && best.as_ref().is_none_or(|(b, _)| value < *b)
