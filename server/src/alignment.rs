@@ -43,7 +43,13 @@
 //! `world_from_b = world_from_r ⊕ r_from_b` (first-order covariance, the two independent), and
 //! the set goes through [`fleetmap_slam::alignment::select_consistent_keeping`] (PCM). Only an
 //! accepted maximum clique aligns the robot; a refusal (too few consistent candidates, or two
-//! different cliques of the same size) leaves it — or makes it — unaligned. The candidate the
+//! different cliques of the same size) leaves it — or makes it — unaligned. A clique needs
+//! [`fleetmap_slam::alignment::PcmConfig::min_clique_size`] (3) members unless it holds a
+//! *conclusive* landmark alignment ([`StoredCandidate::conclusive`], from
+//! [`fleetmap_slam::alignment::LandmarkAlignmentConfig::conclusive_log10_nfa`]): the candidates
+//! of one pair are re-found as the maps grow, so three of them are persistence, not
+//! independent sources, and two robots whose maps stop growing after one strong alignment
+//! would otherwise never be merged (15 of 40 simulated pairs before this rule). The candidate the
 //! current decision accepted, if still usable, is the *incumbent*: a tie between maximum
 //! cliques goes to the ones that hold it, so a robot stays aligned while its candidates drift
 //! apart slowly (they are made at different times from maps that moved in between), and loses
@@ -241,6 +247,11 @@ pub struct StoredCandidate {
     pub created_s: f64,
     /// Inlier correspondences `(reference's landmark, robot's landmark)` (landmark candidates).
     pub inliers: Vec<(LandmarkKey, LandmarkKey)>,
+    /// `log₁₀ NFA` of a landmark alignment (how meaningful it is; lower is stronger).
+    pub log10_nfa: Option<f64>,
+    /// Whether PCM may accept it without agreeing candidates
+    /// ([`fleetmap_slam::alignment::RelativePoseCandidate::conclusive`]). Never for a sighting.
+    pub conclusive: bool,
 }
 
 /// The current alignment of one robot.
@@ -514,6 +525,8 @@ impl Aligner {
                 serial: 0,
                 created_s: now_s,
                 inliers: Vec::new(),
+                log10_nfa: None,
+                conclusive: candidate.conclusive,
             },
         );
         Ok(())
@@ -542,6 +555,9 @@ impl Aligner {
                 serial: next.len() as u64,
                 created_s: *stamp_s,
                 inliers: Vec::new(),
+                log10_nfa: None,
+                // One encounter is never enough on its own (MR.CLAM dataset 9, sightings.rs).
+                conclusive: false,
             });
         }
         let state = &mut self.robots[robot as usize];
@@ -753,6 +769,8 @@ impl Aligner {
                             serial: 0,
                             created_s: now_s,
                             inliers,
+                            log10_nfa: Some(a.statistics.best_log10_nfa),
+                            conclusive: a.conclusive,
                         },
                     );
                 }
@@ -794,6 +812,7 @@ impl Aligner {
                 covariance: cov,
                 kind: c.kind,
                 tag: usable.len() as u64,
+                conclusive: c.conclusive,
             });
             usable.push((c, from_list));
         }
@@ -1129,6 +1148,7 @@ mod tests {
             covariance: Matrix3::identity() * 0.01,
             kind: CandidateKind::Sighting,
             tag: 0,
+            conclusive: false,
         };
         let mut nan = good;
         nan.a_from_b.x = f64::NAN;

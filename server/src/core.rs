@@ -1291,6 +1291,16 @@ impl ServerCore {
         }
     }
 
+    /// The stored alignment candidates of robot `robot_id` (landmark, grid and added ones,
+    /// oldest first; sighting candidates are not in this list), empty if unknown or in `Known`
+    /// mode.
+    pub fn alignment_candidates(&self, robot_id: &str) -> &[crate::alignment::StoredCandidate] {
+        match (self.config.start_pose, self.robot_index.get(robot_id)) {
+            (StartPoseMode::Estimate, Some(&index)) => self.aligner.candidates(index),
+            _ => &[],
+        }
+    }
+
     /// Adds evidence `reference_from_robot` from another source than landmark alignment (a
     /// robot-robot sighting, grid matching) to robot `robot_id`'s candidates
     /// ([`crate::alignment::Aligner::add_candidate`]); it takes effect at the next poll. An

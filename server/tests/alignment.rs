@@ -216,27 +216,54 @@ fn overlapping_pair(seed: u64) -> Vec<Robot> {
     scene(seed, &["a", "b"])
 }
 
-/// Per seed: the alignment error `(m, rad)` if aligned, and the merged pairs `(true, false)`.
-type SeedResult = (u64, Option<(f64, f64)>, (usize, usize));
+/// One seed's outcome.
+struct SeedResult {
+    seed: u64,
+    /// The alignment error `(m, rad)`, if aligned.
+    error: Option<(f64, f64)>,
+    /// Merged pairs `(true, false)`.
+    merged: (usize, usize),
+    /// The stored candidates: `(log₁₀ NFA, error m, error rad)`.
+    candidates: Vec<(f64, f64, f64)>,
+}
 
-#[test]
-fn overlapping_robots_align_through_the_core_and_never_wrongly() {
-    const SEEDS: std::ops::Range<u64> = 2000..2040;
+fn is_wrong((d, a): (f64, f64)) -> bool {
+    d > 1.0 || a > 10f64.to_radians()
+}
+
+fn is_correct((d, a): (f64, f64)) -> bool {
+    d <= 0.5 && a < 3f64.to_radians()
+}
+
+/// Runs the overlapping pair of every seed through a core (on two threads), prints the tally
+/// and how meaningful the wrong and loose *candidates* were (PCM's inputs, accepted or not),
+/// and returns the tally.
+fn core_alignment_tally(seeds: std::ops::Range<u64>) -> Tally {
     let results: Vec<SeedResult> = std::thread::scope(|scope| {
         let handles: Vec<_> = [0u64, 1]
             .map(|half| {
+                let seeds = seeds.clone();
                 scope.spawn(move || {
-                    SEEDS
+                    seeds
                         .filter(|s| s % 2 == half)
                         .map(|seed| {
                             let robots = overlapping_pair(seed);
                             let mut core = estimate_core("a");
                             let version = run(&mut core, &rounds(&robots));
                             let status = core.alignment_status("b").unwrap();
+                            let candidates = core
+                                .alignment_candidates("b")
+                                .iter()
+                                .map(|c| {
+                                    let (d, a) =
+                                        alignment_error(&robots[0], &robots[1], &c.reference_from_robot);
+                                    (c.log10_nfa.expect("landmark candidates only"), d, a)
+                                })
+                                .collect();
                             let error = status
                                 .aligned
                                 .then(|| alignment_error(&robots[0], &robots[1], &status.world_from_robot));
-                            (seed, error, merged_pairs(&version, &robots))
+                            SeedResult { seed, error, merged: merged_pairs(&version, &robots), candidates }
                         })
                         .collect::<Vec<_>>()
                 })
@@ -246,22 +273,35 @@ fn overlapping_robots_align_through_the_core_and_never_wrongly() {
         handles.into_iter().flat_map(|h| h.join().unwrap()).collect()
     });
     let mut tally = Tally::default();
-    for (seed, error, (good, bad)) in &results {
-        match error {
+    let (mut candidates, mut wrong_candidates) = (0, 0);
+    let (mut strongest_wrong, mut strongest_loose) = (f64::INFINITY, f64::INFINITY);
+    for r in &results {
+        match r.error {
             None => tally.unaligned += 1,
-            Some((d, a)) if *d > 1.0 || *a > 10f64.to_radians() => {
+            Some(e) if is_wrong(e) => {
                 tally.wrong += 1;
-                eprintln!("seed {seed}: WRONG alignment {d:.2} m, {:.1}°", a.to_degrees());
+                eprintln!("seed {}: WRONG alignment {:.2} m, {:.1}°", r.seed, e.0, e.1.to_degrees());
             }
-            Some((d, a)) if *d <= 0.5 && *a < 3f64.to_radians() => tally.correct += 1,
+            Some(e) if is_correct(e) => tally.correct += 1,
             Some(_) => tally.loose += 1,
         }
-        tally.merged_true += good;
-        tally.merged_false += bad;
+        tally.merged_true += r.merged.0;
+        tally.merged_false += r.merged.1;
+        for &(nfa, d, a) in &r.candidates {
+            candidates += 1;
+            if is_wrong((d, a)) {
+                wrong_candidates += 1;
+                strongest_wrong = strongest_wrong.min(nfa);
+            } else if !is_correct((d, a)) {
+                strongest_loose = strongest_loose.min(nfa);
+            }
+        }
     }
     let n = results.len();
     eprintln!(
-        "{n} seeds: correct {} ({:.0} %), loose {}, wrong {}, unaligned {}; merged pairs true {} false {}",
+        "{n} seeds: correct {} ({:.0} %), loose {}, wrong {}, unaligned {}; merged pairs true {} false {}; \
+         {candidates} candidates, {wrong_candidates} wrong (most meaningful log10 NFA {strongest_wrong:.2}), \
+         most meaningful loose one {strongest_loose:.2}",
         tally.correct,
         100.0 * tally.correct as f64 / n as f64,
         tally.loose,
@@ -270,13 +310,36 @@ fn overlapping_robots_align_through_the_core_and_never_wrongly() {
         tally.merged_true,
         tally.merged_false
     );
+    tally
+}
+
+/// Asserts what every seed set must hold: no wrong alignment, at most 2 % false merged pairs.
+fn assert_never_wrong(tally: &Tally) {
     assert_eq!(tally.wrong, 0, "a wrong alignment was accepted: {tally:?}");
-    // "Most seeds": a majority. (The target set before measuring was 75 %; measured 58 % on
-    // these seeds, see the report — the PCM clique of 3 needs three accepted alignments of
-    // the growing maps, and early rounds overlap too little.)
-    assert!(tally.correct * 2 > n, "not most seeds aligned correctly: {tally:?}");
     let merged = tally.merged_true + tally.merged_false;
     assert!(merged > 0 && tally.merged_false * 50 <= merged, "over 2 % of merged pairs are false: {tally:?}");
+}
+
+#[test]
+fn overlapping_robots_align_through_the_core_and_never_wrongly() {
+    let tally = core_alignment_tally(2000..2040);
+    assert_never_wrong(&tally);
+    // Measured 37 of 40 (92 %) here, 97 % and 96 % on the validation seeds below; before
+    // conclusive alignments, 62 %: the clique of 3 needed three accepted alignments of the
+    // growing maps, and a pair whose maps stopped growing after one or two stayed unaligned.
+    let n = tally.correct + tally.loose + tally.wrong + tally.unaligned;
+    assert!(tally.correct * 100 >= 85 * n, "under 85 % aligned correctly: {tally:?}");
+}
+
+/// Other seeds than the test's, where `LandmarkAlignmentConfig::conclusive_log10_nfa` was
+/// chosen (92000–92199) and checked (95000–95499). Run with
+/// `cargo nextest run -p fleetmap-server --test alignment --run-ignored only --no-capture`.
+#[test]
+#[ignore = "validation: 700 seeds (~15 s); the test above measures on its own seeds"]
+fn validation_seeds_align_through_the_core_and_never_wrongly() {
+    for seeds in [92000..92200, 95000..95500] {
+        assert_never_wrong(&core_alignment_tally(seeds));
+    }
 }
 
 /// The map JSON without the per-robot message counters (duplicates count as messages).
@@ -374,6 +437,7 @@ fn spurious_candidates_do_not_move_an_accepted_transform() {
         covariance: Matrix3::from_diagonal(&nalgebra::Vector3::new(0.04, 0.04, 0.001)),
         kind,
         tag: 0,
+        conclusive: false,
     };
     // Random transforms, and a mutually consistent decoy one smaller than the true clique.
     let mut rng = ChaCha8Rng::seed_from_u64(99);

@@ -128,6 +128,7 @@ fn bench(c: &mut Criterion) {
             covariance,
             kind: CandidateKind::ALL[k as usize % 3],
             tag: k,
+            conclusive: false,
         });
     }
     let pcm_config = PcmConfig::default();

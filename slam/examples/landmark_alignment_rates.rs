@@ -10,7 +10,8 @@
 //! (< 0.3 m, < 3°), loosely, wrongly (> 1 m or > 10°) or refused, and for `2·COUNT` pairs that
 //! must not be merged (disjoint halves and unrelated fields, seeds from `FIRST_SEED + 10⁶`)
 //! how many were accepted and the smallest best `log₁₀ NFA` among them: the margin between
-//! chance agreement and the acceptance threshold.
+//! chance agreement and the acceptance threshold. Also how many accepted alignments were
+//! conclusive (PCM accepts them alone) and how many of those were not correct.
 
 #[path = "../tests/alignment_support/mod.rs"]
 mod alignment_support;
@@ -40,11 +41,19 @@ fn main() -> ExitCode {
     let config = LandmarkAlignmentConfig::default();
 
     let mut overlap = Tally::default();
+    // Conclusive alignments (accepted by PCM alone), and those of them not correct.
+    let (mut conclusive, mut conclusive_not_correct) = (0, 0);
     for seed in first..first + count {
         let mut scene = OverlapScene::generate(seed);
         let outcome = align_landmarks(&scene.map_a, &scene.map_b, &config, &mut scene.rng)
             .expect("generated maps are valid");
-        overlap.classify(&outcome, &scene.a_from_b, &scene.b_points);
+        let error = overlap.classify(&outcome, &scene.a_from_b, &scene.b_points);
+        if let (Some(al), Some((rot, disp))) = (outcome.aligned(), error)
+            && al.conclusive
+        {
+            conclusive += 1;
+            conclusive_not_correct += usize::from(disp >= 0.3 || rot >= 3f64.to_radians());
+        }
     }
 
     let (mut accepted, mut smallest_log10_nfa) = (0, f64::INFINITY);
@@ -68,6 +77,10 @@ fn main() -> ExitCode {
         overlap.loose,
         overlap.wrong,
         overlap.refused,
+    );
+    println!(
+        "conclusive (log10 NFA <= {}): {conclusive} of the accepted, {conclusive_not_correct} of them loose or wrong",
+        config.conclusive_log10_nfa
     );
     println!(
         "pairs that must not merge: {accepted} of {} accepted; smallest best log10 NFA {smallest_log10_nfa:.2} \

@@ -305,6 +305,7 @@ fn noisy_candidate(
         covariance,
         kind,
         tag,
+        conclusive: false,
     }
 }
 
@@ -332,6 +333,7 @@ fn pcm_keeps_the_true_candidates_among_spurious_ones() {
                 covariance,
                 kind: kind_of(k),
                 tag: 100 + k as u64,
+                conclusive: false,
             });
         }
         let decoy = truth.compose(&Pose2::new(rng.random_range(3.0..10.0), rng.random_range(-5.0..5.0), 0.3));
@@ -415,6 +417,42 @@ fn pcm_refuses_ties_and_small_sets_and_counts_kinds() {
 }
 
 #[test]
+fn a_conclusive_candidate_needs_no_clique_of_three_but_is_refused_when_contradicted() {
+    let config = PcmConfig::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let truth = TIE_TRUTH;
+    let conclusive = |rng: &mut ChaCha8Rng, tag| RelativePoseCandidate {
+        conclusive: true,
+        ..noisy_candidate(rng, &truth, CandidateKind::Landmarks, tag)
+    };
+    // Alone, or with one agreeing candidate, a conclusive candidate is accepted.
+    let alone = [conclusive(&mut rng, 0)];
+    let out = select_consistent(&alone, &config).unwrap();
+    assert_eq!(out.clique, vec![0]);
+    assert!(out.accepted().is_some(), "{:?}", out.decision);
+    let pair = [noisy_candidate(&mut rng, &truth, CandidateKind::Grid, 1), conclusive(&mut rng, 2)];
+    let out = select_consistent(&pair, &config).unwrap();
+    assert_eq!(out.clique, vec![0, 1]);
+    assert!(out.accepted().is_some(), "{:?}", out.decision);
+    // The same pair without the flag is too small.
+    let plain = [pair[0], RelativePoseCandidate { conclusive: false, ..pair[1] }];
+    let out = select_consistent(&plain, &config).unwrap();
+    assert_eq!(out.decision, PcmDecision::Refused(pcm::PcmRefusal::TooSmall { size: 2, required: 3 }));
+    // One candidate elsewhere contradicts it: a tie of two single cliques, refused.
+    let elsewhere = Pose2::new(truth.x + 8.0, truth.y - 5.0, truth.theta + 1.0);
+    let contradicted = [alone[0], noisy_candidate(&mut rng, &elsewhere, CandidateKind::Sighting, 3)];
+    let out = select_consistent(&contradicted, &config).unwrap();
+    assert_eq!(out.decision, PcmDecision::Refused(pcm::PcmRefusal::Ambiguous { size: 1 }));
+    // A larger consistent clique that does not hold it wins over it, flag or not.
+    let mut outvoted: Vec<_> =
+        (10..13).map(|k| noisy_candidate(&mut rng, &elsewhere, CandidateKind::Landmarks, k)).collect();
+    outvoted.push(alone[0]);
+    let out = select_consistent(&outvoted, &config).unwrap();
+    assert_eq!(out.clique, vec![0, 1, 2]);
+    assert!(out.accepted().is_some() && !out.is_accepted(3));
+}
+
+#[test]
 fn an_incumbent_breaks_a_tie_but_not_a_larger_clique() {
     let config = PcmConfig::default();
     let mut rng = ChaCha8Rng::seed_from_u64(8);
@@ -451,6 +489,7 @@ fn invalid_candidates_are_named() {
         covariance: Matrix3::identity() * 0.01,
         kind: CandidateKind::Grid,
         tag: 41,
+        conclusive: false,
     };
     let mut bad = good;
     bad.a_from_b.x = f64::NAN;
@@ -493,6 +532,7 @@ fn fused_covariance_matches_monte_carlo() {
                     covariance: *c,
                     kind: CandidateKind::Sighting,
                     tag: 0,
+                    conclusive: false,
                 }
             })
             .collect();

@@ -335,6 +335,7 @@ impl GridAlignment {
             covariance: self.covariance,
             kind: CandidateKind::Grid,
             tag,
+            conclusive: false,
         }
     }
 }

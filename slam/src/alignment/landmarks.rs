@@ -67,6 +67,16 @@
 //!      would merge confidently and wrongly. Such a rival is significant too, and the pair is
 //!      refused until the robots see something that breaks the symmetry.
 //!
+//! An accepted alignment is also marked *conclusive* when its `log₁₀ NFA` is at most
+//! [`conclusive_log10_nfa`] (default −6): strong enough that PCM
+//! ([`super::select_consistent`]) may accept it without other candidates agreeing. The bound
+//! only covers chance agreement of unrelated maps, not an imprecise fit of related ones: on
+//! the server-core scenario of `server/tests/alignment.rs` (740 pairs, 3,317 stored
+//! candidates) 7 candidates put B's farthest landmark over 1 m off, all with the right
+//! correspondences and a rotation 2.0–2.7° off (σ 0.66–0.84°) over a lever arm of tens of
+//! metres; the most meaningful of them had `log₁₀ NFA` −5.15. −6 was chosen on that
+//! scenario's validation seeds (docs/BENCHMARKS.md, "Through the server core").
+//!
 //! Deterministic for a given input and RNG state; with at most [`max_seed_pairs`] B pairs
 //! the RNG is not used at all.
 //!
@@ -78,6 +88,7 @@
 //! [`duplicate_overlap`]: LandmarkAlignmentConfig::duplicate_overlap
 //! [`min_inliers`]: LandmarkAlignmentConfig::min_inliers
 //! [`max_log10_nfa`]: LandmarkAlignmentConfig::max_log10_nfa
+//! [`conclusive_log10_nfa`]: LandmarkAlignmentConfig::conclusive_log10_nfa
 //! [`min_inlier_margin`]: LandmarkAlignmentConfig::min_inlier_margin
 //! [`rival_max_log10_nfa`]: LandmarkAlignmentConfig::rival_max_log10_nfa
 
@@ -125,6 +136,10 @@ pub struct LandmarkAlignmentConfig {
     pub rival_max_log10_nfa: f64,
     /// The best hypothesis needs at least this many more inliers than the rival. Default 2.
     pub min_inlier_margin: usize,
+    /// An accepted alignment with `log₁₀ NFA` at or below this is *conclusive*
+    /// ([`LandmarkAlignment::conclusive`]): PCM accepts it without the agreement of other
+    /// candidates ([`super::PcmConfig::min_clique_size`]). Default −6 (see the module doc).
+    pub conclusive_log10_nfa: f64,
     /// Two refined hypotheses are the same when they share at least this fraction of the
     /// smaller one's correspondences. Default 0.5.
     pub duplicate_overlap: f64,
@@ -145,6 +160,7 @@ impl Default for LandmarkAlignmentConfig {
             max_log10_nfa: -1.5,
             rival_max_log10_nfa: 0.0,
             min_inlier_margin: 2,
+            conclusive_log10_nfa: -6.0,
             duplicate_overlap: 0.5,
         }
     }
@@ -177,8 +193,11 @@ impl LandmarkAlignmentConfig {
         if self.min_inliers < 3 {
             return bad("min_inliers", format!("{} must be >= 3 (two points fit exactly)", self.min_inliers));
         }
-        if self.max_log10_nfa.is_nan() || self.rival_max_log10_nfa.is_nan() {
-            return bad("max_log10_nfa/rival_max_log10_nfa", "must not be NaN".into());
+        if self.max_log10_nfa.is_nan()
+            || self.rival_max_log10_nfa.is_nan()
+            || self.conclusive_log10_nfa.is_nan()
+        {
+            return bad("max_log10_nfa/rival_max_log10_nfa/conclusive_log10_nfa", "must not be NaN".into());
         }
         if !(self.duplicate_overlap > 0.0 && self.duplicate_overlap <= 1.0) {
             return bad("duplicate_overlap", format!("{} must be in (0, 1]", self.duplicate_overlap));
@@ -224,6 +243,10 @@ pub struct AlignmentStatistics {
     /// Mean chance-inlier probability `pⱼ` at the full gate of the best hypothesis' eligible
     /// B landmarks.
     pub chance_inlier_probability: f64,
+    /// The best hypothesis' eligible B landmarks: those it puts inside A's convex hull, or
+    /// matches. Its inliers are a share of them; the rest lie where A mapped and have no
+    /// counterpart in A's map.
+    pub best_eligible: usize,
 }
 
 /// An accepted alignment.
@@ -242,6 +265,9 @@ pub struct LandmarkAlignment {
     pub fit_cost: f64,
     /// The decision statistics.
     pub statistics: AlignmentStatistics,
+    /// Whether it is conclusive on its own: `log₁₀ NFA ≤`
+    /// [`LandmarkAlignmentConfig::conclusive_log10_nfa`] (see the module doc).
+    pub conclusive: bool,
 }
 
 impl LandmarkAlignment {
@@ -252,6 +278,7 @@ impl LandmarkAlignment {
             covariance: self.covariance,
             kind: CandidateKind::Landmarks,
             tag,
+            conclusive: self.conclusive,
         }
     }
 }
@@ -364,6 +391,7 @@ pub fn align_landmarks<R: Rng + ?Sized>(
     stats.best_inliers = best.inliers.len();
     stats.best_log10_nfa = best_log10_nfa;
     stats.chance_inlier_probability = best_significance.mean_gate_probability;
+    stats.best_eligible = best_significance.eligible;
     let rival = ranked.get(1).map(|(sig, r)| (r.inliers.len(), sig.log10_nfa));
     stats.rival_inliers = rival.map(|r| r.0);
     stats.rival_log10_nfa = rival.map(|r| r.1);
@@ -396,6 +424,7 @@ pub fn align_landmarks<R: Rng + ?Sized>(
         score: best.inliers.len(),
         fit_cost: best.fit.cost,
         inliers: best.inliers,
+        conclusive: stats.best_log10_nfa <= config.conclusive_log10_nfa,
         statistics: stats,
     }))
 }
@@ -457,6 +486,8 @@ struct Significance {
     log10_nfa: f64,
     /// Mean probability that an unrelated B landmark lands in some A landmark's full gate.
     mean_gate_probability: f64,
+    /// B landmarks the hypothesis puts inside A's convex hull, or matched.
+    eligible: usize,
 }
 
 /// True when `x` and `y` share at least `overlap` of the smaller one's correspondences.
@@ -675,7 +706,11 @@ impl<'a> Matcher<'a> {
         let log10_tests = (tests.max(1) as f64).log10();
         if self.hull_area_a <= 0.0 {
             // Collinear or coincident A: no area to spread chance matches over, no evidence.
-            return Significance { log10_nfa: log10_tests, mean_gate_probability: 1.0 };
+            return Significance {
+                log10_nfa: log10_tests,
+                mean_gate_probability: 1.0,
+                eligible: h.inliers.len(),
+            };
         }
         let density = self.a.len() as f64 / self.hull_area_a;
         // `pⱼ(t) = min(1, aⱼ t)`: the chance-inlier probability per unit of `t`.
@@ -711,7 +746,11 @@ impl<'a> Matcher<'a> {
             log10_tail = log10_tail.min(tail.max(f64::MIN_POSITIVE).log10());
         }
         let log10_thresholds = (distances.len().max(1) as f64).log10();
-        Significance { log10_nfa: log10_tests + log10_thresholds + log10_tail, mean_gate_probability }
+        Significance {
+            log10_nfa: log10_tests + log10_thresholds + log10_tail,
+            mean_gate_probability,
+            eligible: per_unit_t.len(),
+        }
     }
 }
 

@@ -115,6 +115,11 @@ pub struct RelativePoseCandidate {
     pub kind: CandidateKind,
     /// An opaque caller tag carried through unchanged (e.g. the message that produced it).
     pub tag: u64,
+    /// Whether the evidence is conclusive on its own: the test that produced it already
+    /// bounds its chance of being wrong far below what agreeing candidates would (a landmark
+    /// alignment with `log₁₀ NFA ≤` [`LandmarkAlignmentConfig::conclusive_log10_nfa`]). PCM
+    /// accepts a clique smaller than [`PcmConfig::min_clique_size`] that holds one.
+    pub conclusive: bool,
 }
 
 /// Everything that can go wrong in alignment: bad input, named by where it is.

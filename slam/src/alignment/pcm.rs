@@ -15,9 +15,11 @@
 //!    measurements; here the caller has already composed each candidate into the map frames.)
 //! 2. **Maximum clique** of the consistency graph, exactly ([`super::clique`]).
 //! 3. **Decision.** Accepted when the clique has at least [`PcmConfig::min_clique_size`]
-//!    members and no *different* clique of the same size exists (one sharing fewer than half
-//!    of its members): a tie between two explanations of the evidence is not resolved by
-//!    picking one. Among tied cliques that overlap this much, the one whose fused estimate
+//!    members, or holds a [`RelativePoseCandidate::conclusive`] one (evidence whose own test
+//!    already makes chance agreement negligible, such as a strongly meaningful landmark
+//!    alignment), and no *different* clique of the same size exists (one sharing fewer than
+//!    half of its members): a tie between two explanations of the evidence is not resolved by
+//!    picking one, so a conclusive candidate that another candidate contradicts is refused. Among tied cliques that overlap this much, the one whose fused estimate
 //!    fits its members best (least χ²) is taken. [`select_consistent_keeping`] breaks a tie
 //!    in favour of an *incumbent*: the candidate a previous decision accepted. Only the tied
 //!    cliques that hold it compete; a larger clique without it still wins, and a tie among
@@ -45,7 +47,8 @@ pub struct PcmConfig {
     /// Consistency gate on `dᵢⱼ²` (χ², 3 dof). Default 11.34 (99 %).
     pub consistency_chi2: f64,
     /// Least clique size to accept. Default 3: two candidates agreeing can be one shared
-    /// mistake seen twice; three independent sources agreeing is the least PCM trusts.
+    /// mistake seen twice; three independent sources agreeing is the least PCM trusts, unless
+    /// one of them is [`RelativePoseCandidate::conclusive`].
     pub min_clique_size: usize,
     /// Most candidates per call; the clique search is exponential in the worst case.
     /// Default 512.
@@ -261,16 +264,28 @@ pub fn select_consistent_keeping(
     {
         fused.retain(|(clique, _)| clique.binary_search(&k).is_ok());
     }
-    let (clique, best) = fused[0].clone();
-    if clique.len() < config.min_clique_size {
-        let reason = PcmRefusal::TooSmall { size: clique.len(), required: config.min_clique_size };
-        return Ok(refused(clique, reason));
-    }
+    // Below the least size, only a clique holding a conclusive candidate can be accepted; the
+    // other tied cliques still count against it below (a contradicted one is refused).
+    let pick = if fused[0].0.len() >= config.min_clique_size {
+        0
+    } else {
+        let holds_conclusive = |clique: &[usize]| clique.iter().any(|&k| candidates[k].conclusive);
+        match fused.iter().position(|(clique, _)| holds_conclusive(clique)) {
+            Some(pick) => pick,
+            None => {
+                let clique = fused[0].0.clone();
+                let reason = PcmRefusal::TooSmall { size: clique.len(), required: config.min_clique_size };
+                return Ok(refused(clique, reason));
+            }
+        }
+    };
+    let (clique, best) = fused[pick].clone();
     let different = |other: &[usize]| {
         let shared = other.iter().filter(|k| clique.binary_search(k).is_ok()).count();
         2 * shared < clique.len()
     };
-    if found.truncated || fused[1..].iter().any(|(other, _)| different(other)) {
+    let mut others = fused.iter().enumerate().filter(|&(k, _)| k != pick).map(|(_, f)| f);
+    if found.truncated || others.any(|(other, _)| different(other)) {
         let size = clique.len();
         return Ok(refused(clique, PcmRefusal::Ambiguous { size }));
     }

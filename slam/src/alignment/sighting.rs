@@ -125,7 +125,13 @@ pub fn mutual_sighting_candidate(
     if covariance3_problem(&covariance).is_some() {
         return None;
     }
-    Some(RelativePoseCandidate { a_from_b, covariance, kind: CandidateKind::Sighting, tag })
+    Some(RelativePoseCandidate {
+        a_from_b,
+        covariance,
+        kind: CandidateKind::Sighting,
+        tag,
+        conclusive: false,
+    })
 }
 
 #[cfg(test)]
