@@ -38,8 +38,8 @@ use fleetmap_agent::datasets::{ReplayEvent, TimedPose};
 use fleetmap_agent::eval_dataset::MAX_GROUND_TRUTH_GAP_S;
 use fleetmap_agent::report::{PlotData, PlotTrack, plot_trajectory};
 use fleetmap_slam::em::{
-    self, AssociationConfig, EmConfig, EmProblem, EmRobot, LocalSearchConfig, OdometryFactor, RobotSighting,
-    TrackKey, TrackObservation,
+    self, AssociationConfig, CalibrationPrior, EmConfig, EmProblem, EmRobot, LocalSearchConfig,
+    OdometryFactor, RobotSighting, SensorCalibration, TrackKey, TrackObservation,
 };
 use fleetmap_slam::{LandmarkId, Pose2, RangeBearingModel, VelocityControl, VelocityMotionModel};
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
@@ -71,6 +71,11 @@ pub struct RefineArgs {
     /// Do not let the local search merge two landmarks that no robot holds both of.
     #[arg(long)]
     pub no_merges: bool,
+    /// Also estimate each robot's sensor calibration (a range and a bearing offset) in EM's
+    /// M-step. Off by default: it improves MR.CLAM datasets 1 and 6 and worsens 3 and 4
+    /// (docs/BENCHMARKS.md).
+    #[arg(long)]
+    pub calibration: bool,
 }
 
 /// Pose grid spacing [s] (the batch reference's).
@@ -118,6 +123,10 @@ pub struct RefinedRobot {
     pub ate_online_m: Option<f64>,
     /// ATE of the refined trajectory [m].
     pub ate_refined_m: Option<f64>,
+    /// Its sensor's estimated range offset [m] (0 without `--calibration`).
+    pub range_offset_m: Option<f64>,
+    /// Its sensor's estimated bearing offset [rad].
+    pub bearing_offset_rad: Option<f64>,
 }
 
 /// The result of `fleetmap-server refine`.
@@ -176,6 +185,7 @@ pub fn run(args: &RefineArgs) -> anyhow::Result<()> {
             }),
             ..AssociationConfig::default()
         }),
+        calibration: args.calibration.then(CalibrationPrior::default),
         ..EmConfig::default()
     };
     let report = refine_fleet(&name, &robots, &truth, &online, &FactorNoise::MRCLAM, &config, batch_rmse_m)?;
@@ -356,7 +366,16 @@ fn robot_factors(
             }
         }
     }
-    Ok((EmRobot { poses, odometry, observations, sightings: Vec::new() }, times))
+    Ok((
+        EmRobot {
+            poses,
+            odometry,
+            observations,
+            sightings: Vec::new(),
+            calibration: SensorCalibration::default(),
+        },
+        times,
+    ))
 }
 
 /// EM from the end of an online replay, and both maps scored (see the module docs).
@@ -399,6 +418,8 @@ pub fn refine_fleet(
                 sightings: 0,
                 ate_online_m,
                 ate_refined_m: None,
+                range_offset_m: None,
+                bearing_offset_rad: None,
             });
             continue;
         };
@@ -425,6 +446,8 @@ pub fn refine_fleet(
             sightings: em_robot.sightings.len(),
             ate_online_m,
             ate_refined_m: rmse_through(&truth_from_world, &positions, &reference),
+            range_offset_m: Some(em_robot.calibration.range_offset_m),
+            bearing_offset_rad: Some(em_robot.calibration.bearing_offset_rad),
         });
     }
     let last = em_report.iterations.last().map_or(em_report.initial, |i| i.cost);
@@ -491,17 +514,21 @@ fn print_table(r: &RefineReport) {
     if let Some(b) = r.batch_rmse_m {
         println!("batch optimum landmark RMSE {b:.4} m");
     }
-    println!("| robot | refined | poses | observations | ATE online [m] | ATE refined [m] |");
-    println!("|---|---|---|---|---|---|");
+    println!(
+        "| robot | refined | poses | observations | ATE online [m] | ATE refined [m] | range offset [m] | bearing offset [rad] |"
+    );
+    println!("|---|---|---|---|---|---|---|---|");
     for robot in &r.robots {
         println!(
-            "| {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} |",
             robot.id,
             if robot.refined { "yes" } else { "no (not aligned)" },
             robot.poses,
             robot.observations,
             fmt_opt(robot.ate_online_m, 3),
-            fmt_opt(robot.ate_refined_m, 3)
+            fmt_opt(robot.ate_refined_m, 3),
+            fmt_opt(robot.range_offset_m, 4),
+            fmt_opt(robot.bearing_offset_rad, 4)
         );
     }
 }

@@ -118,7 +118,7 @@ fn summarize(
     let mut from_poses = Matrix2::zeros();
     for &i in observations {
         let o = &robot.observations[i];
-        let (g_x, _) = MODEL.inverse_jacobians(&robot.poses[o.pose], &o.z);
+        let (g_x, _) = MODEL.inverse_jacobians(&robot.poses[o.pose], &robot.corrected(o));
         from_poses += g_x * pose_covariances[o.pose] * g_x.transpose();
     }
     from_poses /= observations.len() as f64;
@@ -268,7 +268,7 @@ pub(crate) fn local_search(problem: &mut EmProblem, search: &LocalSearchConfig, 
     let penalty = 2.0 * (observations.max(1) as f64).ln();
     let settle_config = EmConfig { pose_iterations: search.pose_iterations, ..*config };
     let objective =
-        |p: &EmProblem| super::cost(p, config.huber_k).total() + penalty * super::used_landmarks(p) as f64;
+        |p: &EmProblem| super::cost(p, config).total() + penalty * super::used_landmarks(p) as f64;
     let mut moves = 0;
     while moves < search.max_moves {
         let mut improved = false;

@@ -33,6 +33,22 @@
 //! itself (plus a BIC charge per landmark) with the robot re-localized, which catches what
 //! the gated step cannot: a robot whose poses were bent to fit several wrong links.
 //!
+//! # Sensor calibration
+//! With [`EmConfig::calibration`], each robot's range-bearing sensor also gets a calibration
+//! ([`SensorCalibration`]: a range offset and a bearing offset), estimated in
+//! the M-step from all of the robot's landmark observations at the current poses and map, with
+//! a zero-mean Gaussian prior ([`CalibrationPrior`]). This is EM estimating a parameter of the
+//! measurement model as well as the map, and what it models is physical: a camera mounted ahead
+//! of the robot's centre (range offset) or turned on its mount (bearing offset). On MR.CLAM dataset 6, fitted against Vicon, robot 4's
+//! bearings are off by −0.014 rad (1.7 σ of the bearing noise, in every landmark's
+//! observations) and the range offsets are −0.02…+0.07 m; left unmodelled, each robot places a
+//! landmark a few centimetres off in its own direction, and the objective prefers one landmark
+//! per robot to the truth (docs/BENCHMARKS.md). The corrected measurement is
+//! `z̃ = (r − a, φ − c)`, linear in `(a, c)`, so the step is an exact weighted
+//! least-squares solve (IRLS weights for the Huber loss), and it lowers the objective like the
+//! other steps. Robot-robot sightings are left uncorrected: their target is another robot, not
+//! a landmark, at another height in the image.
+//!
 //! The gauge (a rigid motion of everything) is fixed by the initial map: each E-step holds the
 //! landmarks, each M-step the poses, so neither drifts.
 
@@ -85,6 +101,69 @@ pub struct EmRobot {
     pub observations: Vec<TrackObservation>,
     /// Its range-bearing sightings of other robots.
     pub sightings: Vec<RobotSighting>,
+    /// Its sensor's calibration, applied to every landmark observation
+    /// ([`SensorCalibration::correct`]): given, and estimated with [`EmConfig::calibration`].
+    pub calibration: SensorCalibration,
+}
+
+impl EmRobot {
+    /// Observation `o`'s measurement as the robot's calibration corrects it.
+    pub fn corrected(&self, o: &TrackObservation) -> RangeBearing {
+        self.calibration.correct(&o.z)
+    }
+}
+
+/// A range-bearing sensor's systematic error: the corrected measurement of a raw `(r, φ)` is
+/// `(r − range_offset_m, φ − bearing_offset_rad)`. The default is none.
+///
+/// There is no scale, of the ranges or of the odometry: together they set the map's scale,
+/// and one of them must be held. With the odometry held, a simulated fleet's range scales
+/// drifted 2.5 % high in EM's alternation; with the ranges held (the odometry's scale free),
+/// MR.CLAM's refined maps came out 1.8–2.6 % larger than the survey instead of 0.8–1.5 %
+/// (docs/BENCHMARKS.md). So the odometry keeps the scale.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SensorCalibration {
+    /// `a` \[m\]: what the sensor adds to every range.
+    pub range_offset_m: f64,
+    /// `c` \[rad\]: what it adds to every bearing.
+    pub bearing_offset_rad: f64,
+}
+
+impl SensorCalibration {
+    /// The corrected measurement of `z`.
+    pub fn correct(&self, z: &RangeBearing) -> RangeBearing {
+        RangeBearing {
+            range_m: z.range_m - self.range_offset_m,
+            bearing_rad: wrap_angle(z.bearing_rad - self.bearing_offset_rad),
+        }
+    }
+
+    fn as_vector(&self) -> Vector2<f64> {
+        Vector2::new(self.range_offset_m, self.bearing_offset_rad)
+    }
+}
+
+/// The zero-mean Gaussian prior on each robot's [`SensorCalibration`], as standard deviations.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CalibrationPrior {
+    /// Of the range offset \[m\]. Default 0.1 m.
+    pub range_offset_std_m: f64,
+    /// Of the bearing offset \[rad\]. Default 0.02 rad (1.1°).
+    pub bearing_offset_std_rad: f64,
+}
+
+impl Default for CalibrationPrior {
+    fn default() -> Self {
+        // Loose against what a mounted camera or laser is off by, so the data decide; they only
+        // keep the common part of all robots' errors, which odometry alone pins, from wandering.
+        Self { range_offset_std_m: 0.1, bearing_offset_std_rad: 0.02 }
+    }
+}
+
+impl CalibrationPrior {
+    fn information(&self) -> Matrix2<f64> {
+        Matrix2::new(self.range_offset_std_m.powi(-2), 0.0, 0.0, self.bearing_offset_std_rad.powi(-2))
+    }
 }
 
 /// One robot's range-bearing measurement of another robot's position: a factor between the
@@ -141,6 +220,9 @@ pub struct EmConfig {
     pub huber_k: Option<f64>,
     /// Re-estimate correspondences every iteration; `None`: keep the given assignment.
     pub association: Option<AssociationConfig>,
+    /// Estimate each robot's [`SensorCalibration`] in the M-step, with this prior (its cost is
+    /// [`Cost::calibration`]); `None`: keep the given calibrations.
+    pub calibration: Option<CalibrationPrior>,
 }
 
 impl Default for EmConfig {
@@ -153,6 +235,7 @@ impl Default for EmConfig {
             // The batch reference's robust loss (tools/gtsam_mrclam.py).
             huber_k: Some(1.345),
             association: Some(AssociationConfig::default()),
+            calibration: None,
         }
     }
 }
@@ -166,12 +249,15 @@ pub struct Cost {
     pub measurement: f64,
     /// `Σ ρ(eᵀ Ω e)` over robot-robot sightings.
     pub sighting: f64,
+    /// `Σ θᵀ P θ` over the robots' calibrations `θ` under the prior `P` (0 without
+    /// [`EmConfig::calibration`]).
+    pub calibration: f64,
 }
 
 impl Cost {
     /// The objective EM lowers.
     pub fn total(&self) -> f64 {
-        self.odometry + self.measurement + self.sighting
+        self.odometry + self.measurement + self.sighting + self.calibration
     }
 }
 
@@ -222,13 +308,18 @@ fn measurement_error(pose: &Pose2, landmark: &Vector2<f64>, z: &RangeBearing) ->
     -MODEL.innovation(z, &MODEL.predict(pose, landmark))
 }
 
-/// The cost of the problem as it stands.
-pub fn cost(problem: &EmProblem, huber_k: Option<f64>) -> Cost {
+/// The cost of the problem as it stands, under `config`'s loss and calibration prior.
+pub fn cost(problem: &EmProblem, config: &EmConfig) -> Cost {
+    let huber_k = config.huber_k;
     let mut total = Cost::default();
     for (r, robot) in problem.robots.iter().enumerate() {
         total.odometry += odometry_cost(robot);
         total.measurement += measurement_cost(problem, r, huber_k);
         total.sighting += robot.sightings.iter().map(|s| sighting_cost(problem, r, s, huber_k)).sum::<f64>();
+        if let Some(prior) = &config.calibration {
+            let theta = robot.calibration.as_vector();
+            total.calibration += (theta.transpose() * prior.information() * theta)[0];
+        }
     }
     total
 }
@@ -258,7 +349,7 @@ fn measurement_cost(problem: &EmProblem, r: usize, huber_k: Option<f64>) -> f64 
         .iter()
         .map(|o| {
             let landmark = &problem.landmarks[problem.assignment[&TrackKey { robot: r, track: o.track }]];
-            let e = measurement_error(&robot.poses[o.pose], landmark, &o.z);
+            let e = measurement_error(&robot.poses[o.pose], landmark, &robot.corrected(o));
             robust((e.transpose() * o.information * e)[0], huber_k).0
         })
         .sum()
@@ -359,7 +450,7 @@ pub fn validate(problem: &EmProblem) -> Result<(), SlamError> {
 /// assignment renumbered.
 pub fn refine(problem: &mut EmProblem, config: &EmConfig) -> Result<EmReport, SlamError> {
     validate(problem)?;
-    let initial = cost(problem, config.huber_k);
+    let initial = cost(problem, config);
     let mut report = EmReport {
         initial,
         iterations: Vec::new(),
@@ -383,7 +474,7 @@ pub fn refine(problem: &mut EmProblem, config: &EmConfig) -> Result<EmReport, Sl
             if moved == 0 {
                 break;
             }
-            previous = cost(problem, config.huber_k).total();
+            previous = cost(problem, config).total();
             report.converged = iterate(problem, &polish, &mut report, &mut previous);
         }
     }
@@ -408,7 +499,12 @@ fn iterate(problem: &mut EmProblem, config: &EmConfig, report: &mut EmReport, pr
             None => 0,
         };
         map_landmarks(problem, config);
-        let cost = cost(problem, config.huber_k);
+        if let Some(prior) = &config.calibration {
+            for r in 0..problem.robots.len() {
+                calibrate(problem, r, prior, config.huber_k);
+            }
+        }
+        let cost = cost(problem, config);
         report.iterations.push(EmIteration { cost, reassigned, landmarks: used_landmarks(problem) });
         let decrease = *previous - cost.total();
         *previous = cost.total();
@@ -473,7 +569,7 @@ fn linearize_robot(
         let landmark = &problem.landmarks[problem.assignment[&TrackKey { robot: r, track: o.track }]];
         let pose = &robot.poses[o.pose];
         let Some((h_x, _)) = MODEL.jacobians(pose, landmark) else { continue };
-        let e = measurement_error(pose, landmark, &o.z);
+        let e = measurement_error(pose, landmark, &robot.corrected(o));
         let (_, w) = robust((e.transpose() * o.information * e)[0], huber_k);
         let omega = o.information * w;
         h.diagonal[o.pose] += h_x.transpose() * omega * h_x;
@@ -561,6 +657,34 @@ fn localize(problem: &mut EmProblem, r: usize, config: &EmConfig) -> Option<Vec<
     h.factor().map(|f| f.marginal_covariances())
 }
 
+/// The M-step for robot `r`'s calibration (see the module docs). For `θ = (a, c)` the error of
+/// an observation is `e(θ) = h(x, m) − z̃(θ) = e₀ + θ`, with `e₀` that of the raw measurement,
+/// so `θ = (Σ w Ω + P)⁻¹ (−Σ w Ω e₀)` with the Huber weights `w` at the current calibration
+/// (an IRLS step, which cannot raise the objective). A robot without observations keeps its
+/// calibration.
+fn calibrate(problem: &mut EmProblem, r: usize, prior: &CalibrationPrior, huber_k: Option<f64>) {
+    let robot = &problem.robots[r];
+    let mut h = prior.information();
+    let mut g = Vector2::zeros();
+    for o in &robot.observations {
+        let landmark = &problem.landmarks[problem.assignment[&TrackKey { robot: r, track: o.track }]];
+        let pose = &robot.poses[o.pose];
+        let current = measurement_error(pose, landmark, &robot.corrected(o));
+        let (_, w) = robust((current.transpose() * o.information * current)[0], huber_k);
+        let raw = measurement_error(pose, landmark, &o.z);
+        let omega = o.information * w;
+        h += omega;
+        g -= omega * raw;
+    }
+    if robot.observations.is_empty() {
+        return;
+    }
+    if let Some(theta) = h.cholesky().map(|c| c.solve(&g)) {
+        problem.robots[r].calibration =
+            SensorCalibration { range_offset_m: theta[0], bearing_offset_rad: theta[1] };
+    }
+}
+
 /// Observations of every landmark: `(robot, observation index)` lists by landmark index.
 fn observations_by_landmark(problem: &EmProblem) -> Vec<Vec<(usize, usize)>> {
     let mut by_landmark = vec![Vec::new(); problem.landmarks.len()];
@@ -601,8 +725,9 @@ pub(crate) fn point_data(
 ) -> Vec<(Pose2, RangeBearing, Matrix2<f64>)> {
     observed
         .map(|(r, i)| {
-            let o = &problem.robots[r].observations[i];
-            (problem.robots[r].poses[o.pose], o.z, o.information)
+            let robot = &problem.robots[r];
+            let o = &robot.observations[i];
+            (robot.poses[o.pose], robot.corrected(o), o.information)
         })
         .collect()
 }

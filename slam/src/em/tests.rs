@@ -80,7 +80,13 @@ fn scene(seed: u64, landmarks: &[[f64; 2]], circles: &[([f64; 2], f64)], poses: 
                 assignment.insert(TrackKey { robot: r, track: j as u32 }, j);
             }
         }
-        robots.push(EmRobot { poses: dead_reckoning, odometry, observations, sightings: Vec::new() });
+        robots.push(EmRobot {
+            poses: dead_reckoning,
+            odometry,
+            observations,
+            sightings: Vec::new(),
+            calibration: SensorCalibration::default(),
+        });
         true_poses.push(truth);
     }
     let landmarks = true_landmarks
@@ -171,7 +177,7 @@ fn joint_optimum_cost(problem: &EmProblem) -> f64 {
                 let l = p.assignment[&TrackKey { robot: r, track: o.track }];
                 let (pose, m) = (&robot.poses[o.pose], &p.landmarks[l]);
                 let (h_x, h_m) = MODEL.jacobians(pose, m).unwrap();
-                let e = measurement_error(pose, m, &o.z);
+                let e = measurement_error(pose, m, &robot.corrected(o));
                 let (a, b) = (pose_offsets[r] + 3 * o.pose, landmark_offset + 2 * l);
                 let (ga, gb) =
                     (-(h_x.transpose() * o.information * e), -(h_m.transpose() * o.information * e));
@@ -234,7 +240,7 @@ fn joint_optimum_cost(problem: &EmProblem) -> f64 {
             break;
         }
     }
-    cost(&p, None).total()
+    cost(&p, &plain(1)).total()
 }
 
 #[test]
@@ -414,11 +420,11 @@ fn the_local_search_undoes_a_swap_that_the_poses_were_bent_to_fit() {
     // EM without any correspondence step settles into the swap.
     refine(p, &plain(200)).unwrap();
     assert!(!same_landmark(p, TrackKey { robot: 0, track: 2 }, TrackKey { robot: 1, track: 2 }));
-    let before = cost(p, None).total();
+    let before = cost(p, &plain(1)).total();
     let config = EmConfig { huber_k: None, ..EmConfig::default() };
     let moved = assoc::local_search(p, &LocalSearchConfig::default(), &config);
     assert!(moved >= 1);
-    assert!(cost(p, None).total() < before);
+    assert!(cost(p, &plain(1)).total() < before);
     for j in 0..6 {
         assert!(
             same_landmark(p, TrackKey { robot: 0, track: j }, TrackKey { robot: 1, track: j }),
@@ -499,4 +505,89 @@ fn the_local_search_keeps_apart_two_close_landmarks_no_robot_saw_both_of() {
     assert_eq!(assoc::local_search(p, &LocalSearchConfig::default(), &config), 0);
     assert!(!same_landmark(p, TrackKey { robot: 0, track: 3 }, TrackKey { robot: 2, track: 6 }));
     assert_eq!(used_landmarks(p), 7);
+}
+
+/// Landmark RMSE of `problem` against the truth, after the gauge of robot 0's first pose.
+fn landmark_rmse(scene: &Scene) -> f64 {
+    let truth = &scene.true_poses[0][0];
+    let truth_from_estimate = truth.compose(&scene.problem.robots[0].poses[0].inverse());
+    let squared: f64 = scene
+        .problem
+        .landmarks
+        .iter()
+        .zip(&scene.true_landmarks)
+        .map(|(m, t)| (truth_from_estimate.transform_point(m) - t).norm_squared())
+        .sum();
+    (squared / scene.true_landmarks.len() as f64).sqrt()
+}
+
+/// Re-measures every landmark observation of robot `r` through a sensor that is off by
+/// `bias` (the raw reading whose [`SensorCalibration::correct`] is the unbiased one).
+fn bias_sensor(scene: &mut Scene, r: usize, bias: SensorCalibration) {
+    let robot = &mut scene.problem.robots[r];
+    for o in &mut robot.observations {
+        let unbiased = o.z;
+        o.z = RangeBearing {
+            range_m: unbiased.range_m + bias.range_offset_m,
+            bearing_rad: wrap_angle(unbiased.bearing_rad + bias.bearing_offset_rad),
+        };
+        let back = bias.correct(&o.z);
+        assert!((back.range_m - unbiased.range_m).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn em_recovers_each_robots_sensor_calibration_and_the_map_with_it() {
+    let biases = [
+        SensorCalibration { range_offset_m: 0.06, bearing_offset_rad: -0.015 },
+        SensorCalibration { range_offset_m: -0.03, bearing_offset_rad: 0.01 },
+        SensorCalibration::default(),
+        SensorCalibration { range_offset_m: 0.02, bearing_offset_rad: -0.005 },
+    ];
+    for seed in [21, 22] {
+        let mut scene = scene(seed, &SIX, &FOUR_CIRCLES, 60);
+        for (r, bias) in biases.iter().enumerate() {
+            bias_sensor(&mut scene, r, *bias);
+        }
+        let mut uncalibrated = Scene {
+            problem: scene.problem.clone(),
+            true_poses: scene.true_poses.clone(),
+            true_landmarks: scene.true_landmarks.clone(),
+        };
+        let without = plain(3000);
+        refine(&mut uncalibrated.problem, &without).unwrap();
+        let with = EmConfig { calibration: Some(CalibrationPrior::default()), ..plain(3000) };
+        let report = refine(&mut scene.problem, &with).unwrap();
+
+        // Every iteration lowers the objective, calibration prior included.
+        let mut previous = report.initial.total();
+        for it in &report.iterations {
+            assert!(it.cost.total() <= previous * (1.0 + 1e-12), "{} after {previous}", it.cost.total());
+            previous = it.cost.total();
+        }
+        let last = report.iterations.last().unwrap().cost;
+        assert!(last.calibration > 0.0);
+        assert!(report.converged);
+        // Each robot's range offset near the truth (the biases are 0.02–0.06 m): it is told
+        // apart from the landmarks' positions where robots see them from several sides, and
+        // seeds 21–22 measured errors up to 0.011 m. A bearing offset is told apart from the
+        // robot's heading only through the odometry's direction of travel, and on these circles
+        // that is weak: errors up to 0.0135 rad on seed 22 at the converged optimum (unchanged
+        // with 20,000 iterations), against biases of 0.005–0.015. It moves no landmark, so only
+        // its staying inside the prior is asserted here, and the map below.
+        for (r, bias) in biases.iter().enumerate() {
+            let estimate = scene.problem.robots[r].calibration;
+            assert!(
+                (estimate.range_offset_m - bias.range_offset_m).abs() < 0.02
+                    && (estimate.bearing_offset_rad - bias.bearing_offset_rad).abs() < 0.02,
+                "seed {seed} robot {r}: estimated {estimate:?}, true {bias:?}"
+            );
+        }
+        // And the map is better for it.
+        let (rmse_without, rmse_with) = (landmark_rmse(&uncalibrated), landmark_rmse(&scene));
+        assert!(
+            rmse_with < 0.5 * rmse_without,
+            "seed {seed}: landmark RMSE {rmse_with:.4} m calibrated vs {rmse_without:.4} m not"
+        );
+    }
 }
