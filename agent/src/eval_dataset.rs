@@ -759,23 +759,65 @@ fn replay(agent: &mut AgentCore, plan: &ReplayPlan<'_>, quiet: bool) -> anyhow::
 /// `θ = atan2(Σ a×b, Σ a·b)` (a proper rotation by construction, so the reflection case of
 /// the SVD solution cannot arise), and `t = mean(to) − R(θ)·mean(from)`.
 pub fn rigid_alignment_2d(from: &[Vector2<f64>], to: &[Vector2<f64>]) -> Option<Pose2> {
-    if from.is_empty() || from.len() != to.len() {
+    let sums = CentredSums::of(from, to)?;
+    Some(sums.transform(1.0))
+}
+
+/// The similarity (rotation, translation and scale) that best maps `from` onto `to`,
+/// `to ≈ t + s R(θ) from`: the rigid part as a pose and the scale `s`; `None` without points,
+/// with mismatched lengths, or with all of `from` at one point.
+///
+/// Umeyama (1991, see [`rigid_alignment_2d`]) with the scale free: the same `θ`, and
+/// `s = √((Σ a·b)² + (Σ a×b)²) / Σ |a|²`, `t = mean(to) − s R(θ) mean(from)`. Used to tell a
+/// map's shape from its size: a map drawn right but a percent too large has a rigid-fit error
+/// that grows with its extent and a similarity-fit error that does not.
+pub fn similarity_alignment_2d(from: &[Vector2<f64>], to: &[Vector2<f64>]) -> Option<(Pose2, f64)> {
+    let sums = CentredSums::of(from, to)?;
+    if sums.from_norm2 <= 0.0 {
         return None;
     }
-    let n = from.len() as f64;
-    let mean_from = from.iter().sum::<Vector2<f64>>() / n;
-    let mean_to = to.iter().sum::<Vector2<f64>>() / n;
-    let (mut dot, mut cross) = (0.0, 0.0);
-    for (f, t) in from.iter().zip(to) {
-        let (a, b) = (f - mean_from, t - mean_to);
-        dot += a.dot(&b);
-        cross += a.x * b.y - a.y * b.x;
+    let scale = sums.dot.hypot(sums.cross) / sums.from_norm2;
+    Some((sums.transform(scale), scale))
+}
+
+/// The centroids and centred sums both fits are made of.
+struct CentredSums {
+    mean_from: Vector2<f64>,
+    mean_to: Vector2<f64>,
+    /// `Σ a·b`.
+    dot: f64,
+    /// `Σ a×b`.
+    cross: f64,
+    /// `Σ |a|²`.
+    from_norm2: f64,
+}
+
+impl CentredSums {
+    fn of(from: &[Vector2<f64>], to: &[Vector2<f64>]) -> Option<Self> {
+        if from.is_empty() || from.len() != to.len() {
+            return None;
+        }
+        let n = from.len() as f64;
+        let mean_from = from.iter().sum::<Vector2<f64>>() / n;
+        let mean_to = to.iter().sum::<Vector2<f64>>() / n;
+        let (mut dot, mut cross, mut from_norm2) = (0.0, 0.0, 0.0);
+        for (f, t) in from.iter().zip(to) {
+            let (a, b) = (f - mean_from, t - mean_to);
+            dot += a.dot(&b);
+            cross += a.x * b.y - a.y * b.x;
+            from_norm2 += a.norm_squared();
+        }
+        Some(Self { mean_from, mean_to, dot, cross, from_norm2 })
     }
-    let theta = cross.atan2(dot);
-    let (s, c) = theta.sin_cos();
-    let rotated_mean = Vector2::new(c * mean_from.x - s * mean_from.y, s * mean_from.x + c * mean_from.y);
-    let t = mean_to - rotated_mean;
-    Some(Pose2::new(t.x, t.y, theta))
+
+    /// The pose `(t, θ)` of the fit with scale `scale`: `t = mean(to) − scale R(θ) mean(from)`.
+    fn transform(&self, scale: f64) -> Pose2 {
+        let theta = self.cross.atan2(self.dot);
+        let (s, c) = theta.sin_cos();
+        let m = self.mean_from;
+        let t = self.mean_to - scale * Vector2::new(c * m.x - s * m.y, s * m.x + c * m.y);
+        Pose2::new(t.x, t.y, theta)
+    }
 }
 
 fn xy(v: &Vector2<f64>) -> [f64; 2] {
@@ -855,6 +897,25 @@ mod tests {
         assert!((fit.to_vector() - truth.to_vector()).norm() < 1e-9, "{fit:?}");
         assert!(rigid_alignment_2d(&[], &[]).is_none());
         assert!(rigid_alignment_2d(&from, &to[1..]).is_none());
+    }
+
+    #[test]
+    fn similarity_alignment_recovers_a_known_scale_and_transform() {
+        let (truth, scale) = (Pose2::new(3.0, -2.0, 2.5), 1.013);
+        let from: Vec<Vector2<f64>> =
+            (0..20).map(|k| Vector2::new((k as f64 * 0.7).sin() * 10.0, k as f64 * 0.3)).collect();
+        let to: Vec<Vector2<f64>> = from.iter().map(|p| truth.transform_point(&(scale * p))).collect();
+        let (fit, s) = similarity_alignment_2d(&from, &to).unwrap();
+        assert!((s - scale).abs() < 1e-12, "{s}");
+        assert!((fit.to_vector() - truth.to_vector()).norm() < 1e-9, "{fit:?}");
+        // The rigid fit of the same points keeps an error the similarity does not.
+        let rigid = rigid_alignment_2d(&from, &to).unwrap();
+        assert!((rigid.theta - truth.theta).abs() < 1e-12);
+        let worst =
+            from.iter().zip(&to).map(|(f, t)| (rigid.transform_point(f) - t).norm()).fold(0.0, f64::max);
+        assert!(worst > 0.05, "{worst}");
+        assert!(similarity_alignment_2d(&[Vector2::new(1.0, 1.0); 3], &to[..3]).is_none());
+        assert!(similarity_alignment_2d(&from, &to[1..]).is_none());
     }
 
     #[test]

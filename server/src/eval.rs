@@ -61,7 +61,9 @@ use std::time::Instant;
 use anyhow::Context;
 use fleetmap_agent::datasets::mrclam::{MrclamDataset, ROBOT_COUNT, RobotSighting};
 use fleetmap_agent::datasets::{PoseTrack, ReplayEvent, TimedPose};
-use fleetmap_agent::eval_dataset::{MAX_GROUND_TRUTH_GAP_S, mrclam_models, rigid_alignment_2d};
+use fleetmap_agent::eval_dataset::{
+    MAX_GROUND_TRUTH_GAP_S, mrclam_models, rigid_alignment_2d, similarity_alignment_2d,
+};
 use fleetmap_agent::filters::{FilterKind, FilterParams, build_estimator};
 use fleetmap_agent::progress::Progress;
 use fleetmap_agent::report::{PlotData, PlotTrack, plot_trajectory};
@@ -727,6 +729,11 @@ pub struct MapScores {
     pub landmark_rmse_m: Option<f64>,
     /// That RMSE over the batch optimum's.
     pub ratio_to_batch: Option<f64>,
+    /// The scale of the best similarity fit onto the survey: the map's size against the
+    /// survey's (1.01: a percent too large).
+    pub similarity_scale: Option<f64>,
+    /// RMSE after that similarity fit [m]: the map's shape error, its size error taken out.
+    pub landmark_rmse_similarity_m: Option<f64>,
     /// Every landmark: where it is and what it holds.
     pub detail: Vec<LandmarkDetail>,
 }
@@ -794,6 +801,11 @@ pub(crate) fn score_map(
         }
     }
     let (fit, rmse) = fit_onto_survey(&from, &to);
+    let similarity = (from.len() >= 3).then(|| similarity_alignment_2d(&from, &to)).flatten();
+    let rmse_similarity = similarity.and_then(|(pose, scale)| {
+        let scaled: Vec<Vector2<f64>> = from.iter().map(|p| scale * p).collect();
+        rmse_through(&pose, &scaled, &to)
+    });
     let truth_from_world = fit.unwrap_or_default();
     let detail = landmarks
         .iter()
@@ -820,6 +832,8 @@ pub(crate) fn score_map(
         wrong_members,
         landmark_rmse_m: rmse,
         ratio_to_batch: rmse.zip(batch_rmse_m).map(|(r, b)| r / b),
+        similarity_scale: similarity.map(|(_, scale)| scale),
+        landmark_rmse_similarity_m: rmse_similarity,
         detail,
     };
     ScoredMap { scores, fit, from, to }

@@ -497,18 +497,20 @@ fn print_table(r: &RefineReport) {
         r.replay_wall_s
     );
     println!(
-        "| map | landmarks | surveyed covered | duplicated | wrong members | landmark RMSE [m] | ratio to batch |"
+        "| map | landmarks | surveyed covered | duplicated | wrong members | landmark RMSE [m] | ratio to batch | size vs survey | RMSE, similarity fit [m] |"
     );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|");
     for (label, m) in [("online (server)", &r.online), ("EM-refined", &r.refined)] {
         println!(
-            "| {label} | {} | {} | {} | {} | {} | {} |",
+            "| {label} | {} | {} | {} | {} | {} | {} | {} | {} |",
             m.landmarks,
             m.covered,
             m.duplicated,
             m.wrong_members,
             fmt_opt(m.landmark_rmse_m, 4),
-            fmt_opt(m.ratio_to_batch, 2)
+            fmt_opt(m.ratio_to_batch, 2),
+            fmt_opt(m.similarity_scale, 4),
+            fmt_opt(m.landmark_rmse_similarity_m, 4)
         );
     }
     if let Some(b) = r.batch_rmse_m {
