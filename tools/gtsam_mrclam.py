@@ -209,6 +209,15 @@ def rigid_fit(src, dst):
     return r, md - r @ ms
 
 
+def similarity_fit(src, dst):
+    """(s, R, t) minimising sum |s R src + t - dst|^2 (Umeyama 1991 with the scale, 2-D)."""
+    r, _ = rigid_fit(src, dst)
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - ms, dst - md
+    s = np.hypot(np.sum(a * b), np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])) / np.sum(a * a)
+    return s, r, md - s * r @ ms
+
+
 def run(path, robot, nearest=False):
     wall0 = time.perf_counter()
     lm_gt = {int(r[0]): r[1:3] for r in load(path, "Landmark_Groundtruth.dat")}
@@ -291,8 +300,12 @@ def run_joint(path, nearest=False, sightings=False):
     dst = np.array([lm_gt[s] for s in lms])
     fit = rigid_fit(src, dst)
     lm_err = np.linalg.norm(src @ fit[0].T + fit[1] - dst, axis=1)
+    scale, r_s, t_s = similarity_fit(src, dst)
+    lm_err_similarity = np.linalg.norm(scale * src @ r_s.T + t_s - dst, axis=1)
     return {
         "mode": "joint",
+        "similarity_scale": float(scale),
+        "landmark_rmse_similarity_m": rmse(lm_err_similarity),
         "robots": [1, 2, 3, 4, 5],
         "attach": "nearest-grid" if nearest else "pose-at-measurement-time",
         "robot_sightings": n_sightings,
