@@ -19,8 +19,9 @@
 //!    already makes chance agreement negligible, such as a strongly meaningful landmark
 //!    alignment), and no *different* clique of the same size exists (one sharing fewer than
 //!    half of its members): a tie between two explanations of the evidence is not resolved by
-//!    picking one, so a conclusive candidate that another candidate contradicts is refused. Among tied cliques that overlap this much, the one whose fused estimate
-//!    fits its members best (least χ²) is taken. [`select_consistent_keeping`] breaks a tie
+//!    picking one, so a conclusive candidate that another candidate contradicts is refused.
+//!    Among tied cliques that overlap this much, the one whose fused estimate fits its members
+//!    best (least χ²) is taken. [`select_consistent_keeping`] breaks a tie
 //!    in favour of an *incumbent*: the candidate a previous decision accepted. Only the tied
 //!    cliques that hold it compete; a larger clique without it still wins, and a tie among
 //!    different cliques that all hold it is still refused. Without this, candidates that
