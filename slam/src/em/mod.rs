@@ -35,12 +35,12 @@
 //!
 //! # Sensor calibration
 //! With [`EmConfig::calibration`], each robot's range-bearing sensor also gets a calibration
-//! ([`SensorCalibration`]: a range offset and a bearing offset), estimated in
-//! the M-step from all of the robot's landmark observations at the current poses and map, with
-//! a zero-mean Gaussian prior ([`CalibrationPrior`]). This is EM estimating a parameter of the
-//! measurement model as well as the map, and what it models is physical: a camera mounted ahead
-//! of the robot's centre (range offset) or turned on its mount (bearing offset). On MR.CLAM dataset 6, fitted against Vicon, robot 4's
-//! bearings are off by −0.014 rad (1.7 σ of the bearing noise, in every landmark's
+//! ([`SensorCalibration`]: a range offset and a bearing offset), estimated in the M-step from
+//! all of the robot's landmark observations at the current poses and map, with a zero-mean
+//! Gaussian prior ([`CalibrationPrior`]). This is EM estimating a parameter of the measurement
+//! model as well as the map, and what it models is physical: a camera mounted ahead of the
+//! robot's centre (range offset) or turned on its mount (bearing offset). On MR.CLAM dataset 6,
+//! fitted against Vicon, robot 4's bearings are off by −0.014 rad (1.7 σ of the bearing noise, in every landmark's
 //! observations) and the range offsets are −0.02…+0.07 m; left unmodelled, each robot places a
 //! landmark a few centimetres off in its own direction, and the objective prefers one landmark
 //! per robot to the truth (docs/BENCHMARKS.md). The corrected measurement is
@@ -664,6 +664,9 @@ fn localize(problem: &mut EmProblem, r: usize, config: &EmConfig) -> Option<Vec<
 /// calibration.
 fn calibrate(problem: &mut EmProblem, r: usize, prior: &CalibrationPrior, huber_k: Option<f64>) {
     let robot = &problem.robots[r];
+    if robot.observations.is_empty() {
+        return;
+    }
     let mut h = prior.information();
     let mut g = Vector2::zeros();
     for o in &robot.observations {
@@ -675,9 +678,6 @@ fn calibrate(problem: &mut EmProblem, r: usize, prior: &CalibrationPrior, huber_
         let omega = o.information * w;
         h += omega;
         g -= omega * raw;
-    }
-    if robot.observations.is_empty() {
-        return;
     }
     if let Some(theta) = h.cholesky().map(|c| c.solve(&g)) {
         problem.robots[r].calibration =
