@@ -39,7 +39,7 @@ use fleetmap_agent::eval_dataset::MAX_GROUND_TRUTH_GAP_S;
 use fleetmap_agent::report::{PlotData, PlotTrack, plot_trajectory};
 use fleetmap_slam::em::{
     self, AssociationConfig, CalibrationPrior, EmConfig, EmProblem, EmRobot, LocalSearchConfig,
-    OdometryFactor, RobotSighting, SensorCalibration, TrackKey, TrackObservation,
+    OdometryFactor, RobotSighting, SensorCalibration, TrackKey, TrackObservation, TrackOffsetPrior,
 };
 use fleetmap_slam::{LandmarkId, Pose2, RangeBearingModel, VelocityControl, VelocityMotionModel};
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
@@ -71,11 +71,23 @@ pub struct RefineArgs {
     /// Do not let the local search merge two landmarks that no robot holds both of.
     #[arg(long)]
     pub no_merges: bool,
+    /// Do not let the local search re-partition two nearby landmarks' tracks between them.
+    #[arg(long)]
+    pub no_regroups: bool,
     /// Also estimate each robot's sensor calibration (a range and a bearing offset) in EM's
     /// M-step. Off by default: it improves MR.CLAM datasets 1 and 6 and worsens 3 and 4
     /// (docs/BENCHMARKS.md).
     #[arg(long)]
     pub calibration: bool,
+    /// The standard deviation [m] per axis of the zero-mean Gaussian prior on each track's
+    /// offset (where one robot's observations place a landmark, relative to the landmark),
+    /// estimated in EM's M-step. The default, 0.04 m, is where the estimated offsets' own
+    /// maximum-likelihood spread equals the prior on MR.CLAM dataset 6 (docs/BENCHMARKS.md).
+    #[arg(long, value_name = "STD_M", default_value_t = 0.04)]
+    pub track_offset_std_m: f64,
+    /// Model no track offsets: every observation's error independent of the others.
+    #[arg(long)]
+    pub no_track_offsets: bool,
 }
 
 /// Pose grid spacing [s] (the batch reference's).
@@ -156,6 +168,10 @@ pub struct RefineReport {
     pub reassigned: usize,
     /// Moves the local search kept.
     pub local_search_moves: usize,
+    /// The spread of the tracks' estimated offsets, `√(Σ |b_t|² / 2 Σ_l (k_l − 1))` over the
+    /// landmarks of `k_l ≥ 2` tracks (the maximum-likelihood `σ_b` for those offsets) [m];
+    /// `None` with `--no-track-offsets`.
+    pub track_offset_spread_m: Option<f64>,
     /// The cost after each iteration, and the tracks it moved.
     pub cost_by_iteration: Vec<(f64, usize)>,
     /// Wall time of the replay [s].
@@ -169,6 +185,11 @@ pub struct RefineReport {
 
 /// Runs `fleetmap-server refine`: prints a table (or JSON) and writes `--report`.
 pub fn run(args: &RefineArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.track_offset_std_m.is_finite() && args.track_offset_std_m > 0.0,
+        "--track-offset-std-m must be a positive number of metres, not {}",
+        args.track_offset_std_m
+    );
     let (name, robots, truth, settings) = load_mrclam_fleet(&args.eval)?;
     let batch_rmse_m = match &args.eval.batch {
         Some(path) => Some(crate::eval::read_batch(path, None)?.landmark_rmse_m),
@@ -181,11 +202,14 @@ pub fn run(args: &RefineArgs) -> anyhow::Result<()> {
             local_search: (!args.no_local_search).then_some(LocalSearchConfig {
                 splits: args.splits,
                 merges: !args.no_merges,
+                regroups: !args.no_regroups,
                 ..LocalSearchConfig::default()
             }),
             ..AssociationConfig::default()
         }),
         calibration: args.calibration.then(CalibrationPrior::default),
+        track_offsets: (!args.no_track_offsets)
+            .then_some(TrackOffsetPrior { std_m: args.track_offset_std_m }),
         ..EmConfig::default()
     };
     let report = refine_fleet(&name, &robots, &truth, &online, &FactorNoise::MRCLAM, &config, batch_rmse_m)?;
@@ -208,7 +232,12 @@ pub fn build_problem(
     online: &FleetEvalReport,
     noise: &FactorNoise,
 ) -> anyhow::Result<(EmProblem, Vec<(usize, Vec<f64>)>)> {
-    let mut problem = EmProblem { robots: Vec::new(), landmarks: Vec::new(), assignment: BTreeMap::new() };
+    let mut problem = EmProblem {
+        robots: Vec::new(),
+        landmarks: Vec::new(),
+        assignment: BTreeMap::new(),
+        track_offsets: BTreeMap::new(),
+    };
     let mut landmark_of: BTreeMap<(&str, LandmarkId), usize> = BTreeMap::new();
     for (members, mean) in &online.outcome.merged {
         let index = problem.landmarks.len();
@@ -475,6 +504,7 @@ pub fn refine_fleet(
         cost_final: last.total(),
         reassigned: em_report.iterations.iter().map(|i| i.reassigned).sum(),
         local_search_moves: em_report.local_search_moves,
+        track_offset_spread_m: config.track_offsets.and_then(|_| problem.track_offset_spread()),
         cost_by_iteration: em_report.iterations.iter().map(|i| (i.cost.total(), i.reassigned)).collect(),
         replay_wall_s: online.wall_s,
         em_wall_s,
@@ -496,6 +526,9 @@ fn print_table(r: &RefineReport) {
         r.em_wall_s,
         r.replay_wall_s
     );
+    if let Some(spread) = r.track_offset_spread_m {
+        println!("track offsets: spread {spread:.4} m (maximum-likelihood sigma of the estimated offsets)");
+    }
     println!(
         "| map | landmarks | surveyed covered | duplicated | wrong members | landmark RMSE [m] | ratio to batch | size vs survey | RMSE, similarity fit [m] |"
     );

@@ -9,7 +9,7 @@ use fleetmap_agent::FilterKind;
 use fleetmap_agent::datasets::{PoseTrack, ReplayEvent, TimedPose};
 use fleetmap_server::eval::{FleetRobot, FleetSettings, hide_ids, run_fleet};
 use fleetmap_server::refine::{FactorNoise, refine_fleet};
-use fleetmap_slam::em::EmConfig;
+use fleetmap_slam::em::{EmConfig, TrackOffsetPrior};
 use fleetmap_slam::{
     LandmarkId, Observation, Pose2, RangeBearing, RangeBearingModel, VelocityControl, VelocityMotionModel,
     wrap_angle,
@@ -221,48 +221,46 @@ fn em_refinement_undoes_a_wrong_merge_and_keeps_a_right_map_right() {
     let online = run_fleet(&robots, &landmarks, &settings()).unwrap();
     assert!(online.all_aligned && online.wrong_members == 0);
 
-    // A right map stays right: same landmarks, no worse.
-    let report =
-        refine_fleet("synthetic", &robots, &landmarks, &online, &SYNTHETIC_NOISE, &EmConfig::default(), None)
-            .unwrap();
-    assert!(report.cost_final < report.cost_initial);
-    assert_eq!(
-        (report.refined.landmarks, report.refined.duplicated, report.refined.wrong_members),
-        (15, 0, 0)
-    );
-    let (before, after) = (report.online.landmark_rmse_m.unwrap(), report.refined.landmark_rmse_m.unwrap());
-    assert!(after <= before * 1.05, "refined RMSE {after} m vs online {before} m");
-    assert!(
-        report.robots.iter().all(|r| r.refined && r.ate_refined_m.unwrap() < 0.1),
-        "{:#?}",
-        report.robots
-    );
+    // Both ways `refine` models the observations: independent errors (the library's default)
+    // and with track offsets (the command's).
+    let offsets = EmConfig { track_offsets: Some(TrackOffsetPrior { std_m: 0.04 }), ..EmConfig::default() };
+    for config in [EmConfig::default(), offsets] {
+        // A right map stays right: same landmarks, no worse.
+        let report =
+            refine_fleet("synthetic", &robots, &landmarks, &online, &SYNTHETIC_NOISE, &config, None).unwrap();
+        assert!(report.cost_final < report.cost_initial);
+        assert_eq!(
+            (report.refined.landmarks, report.refined.duplicated, report.refined.wrong_members),
+            (15, 0, 0)
+        );
+        let (before, after) =
+            (report.online.landmark_rmse_m.unwrap(), report.refined.landmark_rmse_m.unwrap());
+        assert!(after <= before * 1.05, "refined RMSE {after} m vs online {before} m");
+        assert!(
+            report.robots.iter().all(|r| r.refined && r.ate_refined_m.unwrap() < 0.1),
+            "{:#?}",
+            report.robots
+        );
 
-    // Wrong merges: two of r2's landmarks in each other's cluster, as a wrong alignment would
-    // leave them. EM must move both back.
-    let mut corrupted = online.clone();
-    let merged = &mut corrupted.outcome.merged;
-    let with_r2: Vec<usize> =
-        (0..merged.len()).filter(|&l| merged[l].0.iter().any(|(r, _)| r == "r2")).collect();
-    let (a, b) = (with_r2[0], with_r2[1]);
-    let slot = |members: &[(String, u32)]| members.iter().position(|(r, _)| r == "r2").unwrap();
-    let (sa, sb) = (slot(&merged[a].0), slot(&merged[b].0));
-    let member_a = merged[a].0[sa].clone();
-    merged[a].0[sa] = std::mem::replace(&mut merged[b].0[sb], member_a);
-    let report = refine_fleet(
-        "synthetic",
-        &robots,
-        &landmarks,
-        &corrupted,
-        &SYNTHETIC_NOISE,
-        &EmConfig::default(),
-        None,
-    )
-    .unwrap();
-    assert!(report.online.wrong_members >= 2, "the corruption is two wrong members: {:?}", report.online);
-    assert!(report.reassigned >= 2);
-    assert_eq!((report.refined.duplicated, report.refined.wrong_members), (0, 0), "{:?}", report.refined);
-    assert!(report.refined.landmark_rmse_m.unwrap() <= before * 1.05);
+        // Wrong merges: two of r2's landmarks in each other's cluster, as a wrong alignment would
+        // leave them. EM must move both back.
+        let mut corrupted = online.clone();
+        let merged = &mut corrupted.outcome.merged;
+        let with_r2: Vec<usize> =
+            (0..merged.len()).filter(|&l| merged[l].0.iter().any(|(r, _)| r == "r2")).collect();
+        let (a, b) = (with_r2[0], with_r2[1]);
+        let slot = |members: &[(String, u32)]| members.iter().position(|(r, _)| r == "r2").unwrap();
+        let (sa, sb) = (slot(&merged[a].0), slot(&merged[b].0));
+        let member_a = merged[a].0[sa].clone();
+        merged[a].0[sa] = std::mem::replace(&mut merged[b].0[sb], member_a);
+        let report =
+            refine_fleet("synthetic", &robots, &landmarks, &corrupted, &SYNTHETIC_NOISE, &config, None)
+                .unwrap();
+        assert!(report.online.wrong_members >= 2, "the corruption is two wrong members: {:?}", report.online);
+        assert!(report.reassigned >= 2);
+        assert_eq!((report.refined.duplicated, report.refined.wrong_members), (0, 0), "{:?}", report.refined);
+        assert!(report.refined.landmark_rmse_m.unwrap() <= before * 1.05);
+    }
 }
 
 fn eval_args(path: std::path::PathBuf) -> fleetmap_server::eval::FleetEvalArgs {

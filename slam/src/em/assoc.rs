@@ -79,6 +79,11 @@ pub struct LocalSearchConfig {
     /// held twice, each half by several robots, is what single moves cannot undo (moving one
     /// robot's track leaves the other half in place, so the penalty does not fall).
     pub merges: bool,
+    /// Also try re-partitioning the tracks of two nearby landmarks between them. Default on:
+    /// where two robots' tracks of one landmark sit in its neighbour's, and that neighbour's
+    /// other half is held twice, each single move or merge raises the objective on the way
+    /// (the poses were bent to fit), and only moving them together shows the better map.
+    pub regroups: bool,
 }
 
 impl Default for LocalSearchConfig {
@@ -92,6 +97,7 @@ impl Default for LocalSearchConfig {
             min_improvement: 1.0,
             splits: false,
             merges: true,
+            regroups: true,
         }
     }
 }
@@ -112,7 +118,7 @@ fn summarize(
 ) -> Option<Summary> {
     let robot = &problem.robots[key.robot];
     let data = point_data(problem, observations.iter().map(|&i| (key.robot, i)));
-    let start = problem.landmarks[problem.assignment[&key]];
+    let start = problem.track_point(key);
     let (mean, information) = fit_point(start, &data, config.huber_k, config.landmark_iterations);
     let noise = information.try_inverse()?;
     let mut from_poses = Matrix2::zeros();
@@ -122,7 +128,10 @@ fn summarize(
         from_poses += g_x * pose_covariances[o.pose] * g_x.transpose();
     }
     from_poses /= observations.len() as f64;
-    let covariance = noise + from_poses;
+    // With track offsets, where a track places its landmark differs from the landmark by its
+    // offset as well.
+    let offset = config.track_offsets.map_or(0.0, |prior| prior.std_m * prior.std_m);
+    let covariance = noise + from_poses + Matrix2::identity() * offset;
     covariance.iter().all(|v| v.is_finite()).then_some(Summary { mean, covariance })
 }
 
@@ -232,6 +241,7 @@ pub(crate) fn reassociate(
                     current
                 } else {
                     problem.landmarks.push(summaries[&key].mean);
+                    problem.track_offsets.remove(&key);
                     problem.landmarks.len() - 1
                 }
             };
@@ -264,11 +274,7 @@ pub(crate) fn reassociate(
 /// move *with* the poses re-optimized shows the better explanation. Best improvement per
 /// robot, robots in turn, then the best merge, until no move helps; returns the moves kept.
 pub(crate) fn local_search(problem: &mut EmProblem, search: &LocalSearchConfig, config: &EmConfig) -> usize {
-    let observations: usize = problem.robots.iter().map(|r| r.observations.len()).sum();
-    let penalty = 2.0 * (observations.max(1) as f64).ln();
-    let settle_config = EmConfig { pose_iterations: search.pose_iterations, ..*config };
-    let objective =
-        |p: &EmProblem| super::cost(p, config).total() + penalty * super::used_landmarks(p) as f64;
+    let (objective, settle_config) = search_objective(problem, search, config);
     let mut moves = 0;
     while moves < search.max_moves {
         let mut improved = false;
@@ -338,11 +344,47 @@ pub(crate) fn local_search(problem: &mut EmProblem, search: &LocalSearchConfig, 
             moves += 1;
             improved = true;
         }
+        if moves < search.max_moves
+            && search.regroups
+            && let Some(better) = best_regroup(problem, search, &settle_config, &objective)
+        {
+            *problem = better;
+            moves += 1;
+            improved = true;
+        }
         if !improved {
             break;
         }
     }
     moves
+}
+
+/// The local search's objective `J` for `problem` (its BIC charge depends on the number of
+/// observations only) and the configuration its trials settle with.
+fn search_objective<'a>(
+    problem: &EmProblem,
+    search: &LocalSearchConfig,
+    config: &'a EmConfig,
+) -> (impl Fn(&EmProblem) -> f64 + 'a, EmConfig) {
+    let observations: usize = problem.robots.iter().map(|r| r.observations.len()).sum();
+    let penalty = 2.0 * (observations.max(1) as f64).ln();
+    let objective =
+        move |p: &EmProblem| super::cost(p, config).total() + penalty * super::used_landmarks(p) as f64;
+    (objective, EmConfig { pose_iterations: search.pose_iterations, ..*config })
+}
+
+/// One step of the local search's re-partition move alone ([`best_regroup`]); whether it
+/// found one that lowers the objective.
+#[cfg(test)]
+pub(super) fn regroup_once(problem: &mut EmProblem, search: &LocalSearchConfig, config: &EmConfig) -> bool {
+    let (objective, settle_config) = search_objective(problem, search, config);
+    match best_regroup(problem, search, &settle_config, &objective) {
+        Some(better) => {
+            *problem = better;
+            true
+        }
+        None => false,
+    }
 }
 
 /// The E- and M-steps restricted to what a move touches: the landmarks `touched` and the poses
@@ -375,21 +417,162 @@ fn best_merge(
             if (problem.landmarks[a] - problem.landmarks[b]).norm() > search.radius_m || !ha.is_disjoint(hb) {
                 continue;
             }
-            let robots: Vec<usize> = ha.union(hb).copied().collect();
-            // The base is settled the same way, so the comparison charges the merge alone.
-            let mut base = problem.clone();
-            settle(&mut base, &robots, &[a, b], settle_config);
-            let base_objective = objective(&base);
-            let mut trial = base.clone();
-            for l in trial.assignment.values_mut() {
-                if *l == b {
-                    *l = a;
-                }
+            let robots: BTreeSet<usize> = ha.union(hb).copied().collect();
+            let placed: Vec<(TrackKey, usize)> =
+                problem.assignment.iter().filter(|&(_, &l)| l == b).map(|(key, _)| (*key, a)).collect();
+            keep_better(
+                &mut best,
+                settled_change(problem, &robots, &[a, b], &placed, settle_config, objective),
+                search,
+            );
+        }
+    }
+    best.map(|(_, p)| p)
+}
+
+/// What moving the tracks `placed` to their landmarks changes the objective by, and the
+/// problem after it, both settled the same way (the landmarks `touched`, the poses of
+/// `robots`), so that the comparison charges the move alone.
+fn settled_change(
+    problem: &EmProblem,
+    robots: &BTreeSet<usize>,
+    touched: &[usize],
+    placed: &[(TrackKey, usize)],
+    settle_config: &EmConfig,
+    objective: &impl Fn(&EmProblem) -> f64,
+) -> (f64, EmProblem) {
+    let robots: Vec<usize> = robots.iter().copied().collect();
+    let mut base = problem.clone();
+    settle(&mut base, &robots, touched, settle_config);
+    let base_objective = objective(&base);
+    let mut trial = base;
+    for &(key, l) in placed {
+        trial.assignment.insert(key, l);
+    }
+    settle(&mut trial, &robots, touched, settle_config);
+    (objective(&trial) - base_objective, trial)
+}
+
+/// Keeps `candidate` in `best` if it lowers the objective by the search's least improvement and
+/// more than `best` does.
+fn keep_better(best: &mut Option<(f64, EmProblem)>, candidate: (f64, EmProblem), search: &LocalSearchConfig) {
+    if candidate.0 < -search.min_improvement && best.as_ref().is_none_or(|(c, _)| candidate.0 < *c) {
+        *best = Some(candidate);
+    }
+}
+
+/// How many of the cheapest re-partitions, judged with the landmarks refitted but no robot
+/// re-localized, [`best_regroup`] settles in full.
+const REGROUPS_SETTLED: usize = 4;
+
+/// A re-partition of a pair of landmarks' tracks, as [`best_regroup`] screens it.
+struct Regroup {
+    /// The objective with the pair's landmarks refitted and the poses held.
+    screened: f64,
+    /// The two landmarks.
+    pair: [usize; 2],
+    /// Each track of the pair and the landmark of the two it goes to.
+    placed: Vec<(TrackKey, usize)>,
+}
+
+/// The best re-partition of two nearby landmarks' tracks between them (see
+/// [`LocalSearchConfig::regroups`]). Every way to place each robot's tracks of the pair — one
+/// track in either landmark, or two in either order; more than two and the pair is skipped — is
+/// screened with the two landmarks refitted and the poses held, which costs one evaluation of
+/// the objective each; the [`REGROUPS_SETTLED`] cheapest are then settled in full (every robot
+/// holding a track of the pair re-localized) and compared with the pair settled as it is, each
+/// also with either side joined to a nearby third landmark no robot of it holds.
+fn best_regroup(
+    problem: &EmProblem,
+    search: &LocalSearchConfig,
+    settle_config: &EmConfig,
+    objective: &impl Fn(&EmProblem) -> f64,
+) -> Option<EmProblem> {
+    let mut members: BTreeMap<usize, Vec<TrackKey>> = BTreeMap::new();
+    for (key, &l) in &problem.assignment {
+        members.entry(l).or_default().push(*key);
+    }
+    let landmarks: Vec<usize> = members.keys().copied().collect();
+    let mut screened: Vec<Regroup> = Vec::new();
+    for (i, &a) in landmarks.iter().enumerate() {
+        for &b in &landmarks[i + 1..] {
+            if (problem.landmarks[a] - problem.landmarks[b]).norm() > search.radius_m {
+                continue;
             }
-            settle(&mut trial, &robots, &[a], settle_config);
-            let change = objective(&trial) - base_objective;
-            if change < -search.min_improvement && best.as_ref().is_none_or(|(c, _)| change < *c) {
-                best = Some((change, trial));
+            let mut by_robot: BTreeMap<usize, Vec<TrackKey>> = BTreeMap::new();
+            for key in members[&a].iter().chain(&members[&b]) {
+                by_robot.entry(key.robot).or_default().push(*key);
+            }
+            if by_robot.values().any(|tracks| tracks.len() > 2) || by_robot.len() > 12 {
+                continue;
+            }
+            let robots: Vec<&Vec<TrackKey>> = by_robot.values().collect();
+            for choice in 0u32..(1 << robots.len()) {
+                let mut placed = Vec::new();
+                for (bit, tracks) in robots.iter().enumerate() {
+                    let flip = choice >> bit & 1 == 1;
+                    match tracks.as_slice() {
+                        [only] => placed.push((*only, if flip { b } else { a })),
+                        [first, second] => {
+                            let (x, y) = if flip { (b, a) } else { (a, b) };
+                            placed.push((*first, x));
+                            placed.push((*second, y));
+                        }
+                        _ => unreachable!("at most two tracks per robot"),
+                    }
+                }
+                // The partition as it is, or with the two landmarks' names exchanged, or a side
+                // left empty (a merge, which `best_merge` tries).
+                let swapped = |l: usize| if l == a { b } else { a };
+                if placed.iter().all(|(_, l)| *l == a)
+                    || placed.iter().all(|(_, l)| *l == b)
+                    || placed.iter().all(|(key, l)| problem.assignment[key] == *l)
+                    || placed.iter().all(|(key, l)| problem.assignment[key] == swapped(*l))
+                {
+                    continue;
+                }
+                let mut trial = problem.clone();
+                for &(key, l) in &placed {
+                    trial.assignment.insert(key, l);
+                }
+                super::map_some_landmarks(&mut trial, settle_config, &[a, b]);
+                screened.push(Regroup { screened: objective(&trial), pair: [a, b], placed });
+            }
+        }
+    }
+    screened.sort_by(|x, y| x.screened.total_cmp(&y.screened));
+    let mut best: Option<(f64, EmProblem)> = None;
+    let mut consider = |robots: &BTreeSet<usize>, touched: &[usize], placed: &[(TrackKey, usize)]| {
+        keep_better(
+            &mut best,
+            settled_change(problem, robots, touched, placed, settle_config, objective),
+            search,
+        );
+    };
+    for Regroup { pair: [a, b], placed, .. } in screened.into_iter().take(REGROUPS_SETTLED) {
+        let robots: BTreeSet<usize> = placed.iter().map(|(key, _)| key.robot).collect();
+        consider(&robots, &[a, b], &placed);
+        // The re-partition may leave one side a half of a third landmark nearby, which it
+        // then pays to join: a regroup and a merge together (each alone can raise the
+        // objective, the first by the landmark held twice).
+        for side in [a, b].into_iter().filter(|_| search.merges) {
+            let moved: Vec<TrackKey> =
+                placed.iter().filter(|(_, l)| *l == side).map(|(key, _)| *key).collect();
+            let side_robots: BTreeSet<usize> = moved.iter().map(|key| key.robot).collect();
+            if moved.is_empty() {
+                continue;
+            }
+            for &c in landmarks.iter().filter(|&&c| c != a && c != b) {
+                let c_robots: BTreeSet<usize> = members[&c].iter().map(|key| key.robot).collect();
+                if (problem.landmarks[side] - problem.landmarks[c]).norm() > search.radius_m
+                    || !side_robots.is_disjoint(&c_robots)
+                {
+                    continue;
+                }
+                let joined: Vec<(TrackKey, usize)> =
+                    placed.iter().map(|&(key, l)| (key, if l == side { c } else { l })).collect();
+                let all: BTreeSet<usize> = robots.union(&c_robots).copied().collect();
+                consider(&all, &[a, b, c], &joined);
             }
         }
     }

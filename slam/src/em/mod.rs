@@ -49,6 +49,27 @@
 //! other steps. Robot-robot sightings are left uncorrected: their target is another robot, not
 //! a landmark, at another height in the image.
 //!
+//! # Track offsets
+//! With [`EmConfig::track_offsets`], each track `t` (one robot's view of one landmark) gets an
+//! offset `b_t ~ N(0, σ_b² I)` in the world frame: its robot's observations see the landmark
+//! at `m + b_t`, not at `m`. This is the random-effects model of a measurement error that is
+//! systematic per (robot, landmark) pair rather than per observation: a camera that sees a
+//! barcoded tube a little off its centre, the same way each time from a similar viewpoint, or
+//! a range error that depends on the target. Without it, the hundreds of observations of one
+//! track each count as independent evidence of where the landmark is, so two robots' views a
+//! few centimetres apart are "certainly" two landmarks: on MR.CLAM dataset 6 the objective
+//! charged +28 to +640 χ² units for joining the two halves of one surveyed landmark
+//! (docs/BENCHMARKS.md), and the map kept 8 of them twice. With it, a track's information
+//! about its landmark is capped near `1/σ_b²`: joining two halves of `k_a` and `k_b` tracks
+//! whose points stand `d` apart costs about `k_a k_b / (k_a + k_b) · d² / σ_b²`, what the data
+//! say about them once the per-track error is admitted. The M-step fits each landmark and its
+//! tracks' offsets jointly ([`fit_landmark_with_offsets`]); the other steps see each track's
+//! landmark at `m + b_t` ([`EmProblem::track_point`]); the prior is a term of the objective
+//! ([`Cost::track_offsets`]), which every step still lowers. What the data identify is less
+//! than the offsets themselves: their mean per landmark is the landmark, and their mean per
+//! robot trades against that robot's whole trajectory, held only by the prior and by the
+//! sightings, so the alternation between E- and M-steps converges slowly along it.
+//!
 //! The gauge (a rigid motion of everything) is fixed by the initial map: each E-step holds the
 //! landmarks, each M-step the poses, so neither drifts.
 
@@ -57,7 +78,9 @@ pub mod chain;
 
 use std::collections::BTreeMap;
 
-use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
+use std::ops::AddAssign;
+
+use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Vector2, Vector3};
 
 use crate::error::SlamError;
 use crate::estimator::RangeBearing;
@@ -202,6 +225,48 @@ pub struct EmProblem {
     pub landmarks: Vec<Vector2<f64>>,
     /// Which landmark each observed track is (an index into `landmarks`).
     pub assignment: BTreeMap<TrackKey, usize>,
+    /// Each track's offset `b_t` in the world frame: where its robot's observations place its
+    /// landmark, relative to the landmark (see [`TrackOffsetPrior`]). A track without an entry
+    /// has none; given, and estimated with [`EmConfig::track_offsets`].
+    pub track_offsets: BTreeMap<TrackKey, Vector2<f64>>,
+}
+
+impl EmProblem {
+    /// Where track `key`'s observations place its landmark: the landmark plus the track's
+    /// offset.
+    pub fn track_point(&self, key: TrackKey) -> Vector2<f64> {
+        self.landmarks[self.assignment[&key]] + self.track_offset(key)
+    }
+
+    /// The spread of the track offsets, `√(Σ |b_t|² / 2 Σ_l (k_l − 1))` over the landmarks held
+    /// by `k_l ≥ 2` tracks: for offsets fitted with their mean removed (as the M-step does), the
+    /// maximum-likelihood `σ_b` of an isotropic Gaussian; `None` when no landmark has two tracks.
+    pub fn track_offset_spread(&self) -> Option<f64> {
+        let mut tracks = vec![0usize; self.landmarks.len()];
+        for &l in self.assignment.values() {
+            tracks[l] += 1;
+        }
+        let degrees: usize = tracks.iter().filter(|&&k| k >= 2).map(|k| 2 * (k - 1)).sum();
+        let squares: f64 = self
+            .assignment
+            .iter()
+            .filter(|&(_, &l)| tracks[l] >= 2)
+            .map(|(&key, _)| self.track_offset(key).norm_squared())
+            .sum();
+        (degrees > 0).then(|| (squares / degrees as f64).sqrt())
+    }
+
+    fn track_offset(&self, key: TrackKey) -> Vector2<f64> {
+        self.track_offsets.get(&key).copied().unwrap_or_else(Vector2::zeros)
+    }
+}
+
+/// The zero-mean isotropic Gaussian prior on every track's offset `b_t ~ N(0, σ_b² I)` (see
+/// the module docs, "Track offsets").
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackOffsetPrior {
+    /// `σ_b` \[m\].
+    pub std_m: f64,
 }
 
 /// Settings of [`refine`].
@@ -223,6 +288,9 @@ pub struct EmConfig {
     /// Estimate each robot's [`SensorCalibration`] in the M-step, with this prior (its cost is
     /// [`Cost::calibration`]); `None`: keep the given calibrations.
     pub calibration: Option<CalibrationPrior>,
+    /// Estimate each track's offset in the M-step, with this prior (its cost is
+    /// [`Cost::track_offsets`]); `None`: keep the given offsets.
+    pub track_offsets: Option<TrackOffsetPrior>,
 }
 
 impl Default for EmConfig {
@@ -236,6 +304,7 @@ impl Default for EmConfig {
             huber_k: Some(1.345),
             association: Some(AssociationConfig::default()),
             calibration: None,
+            track_offsets: None,
         }
     }
 }
@@ -252,12 +321,14 @@ pub struct Cost {
     /// `Σ θᵀ P θ` over the robots' calibrations `θ` under the prior `P` (0 without
     /// [`EmConfig::calibration`]).
     pub calibration: f64,
+    /// `Σ |b_t|² / σ_b²` over the tracks' offsets (0 without [`EmConfig::track_offsets`]).
+    pub track_offsets: f64,
 }
 
 impl Cost {
     /// The objective EM lowers.
     pub fn total(&self) -> f64 {
-        self.odometry + self.measurement + self.sighting + self.calibration
+        self.odometry + self.measurement + self.sighting + self.calibration + self.track_offsets
     }
 }
 
@@ -321,6 +392,13 @@ pub fn cost(problem: &EmProblem, config: &EmConfig) -> Cost {
             total.calibration += (theta.transpose() * prior.information() * theta)[0];
         }
     }
+    if let Some(prior) = &config.track_offsets {
+        total.track_offsets = problem
+            .assignment
+            .keys()
+            .map(|&key| problem.track_offset(key).norm_squared() / (prior.std_m * prior.std_m))
+            .sum();
+    }
     total
 }
 
@@ -348,8 +426,8 @@ fn measurement_cost(problem: &EmProblem, r: usize, huber_k: Option<f64>) -> f64 
         .observations
         .iter()
         .map(|o| {
-            let landmark = &problem.landmarks[problem.assignment[&TrackKey { robot: r, track: o.track }]];
-            let e = measurement_error(&robot.poses[o.pose], landmark, &robot.corrected(o));
+            let landmark = problem.track_point(TrackKey { robot: r, track: o.track });
+            let e = measurement_error(&robot.poses[o.pose], &landmark, &robot.corrected(o));
             robust((e.transpose() * o.information * e)[0], huber_k).0
         })
         .sum()
@@ -441,6 +519,14 @@ pub fn validate(problem: &EmProblem) -> Result<(), SlamError> {
     }
     if let Some(l) = problem.landmarks.iter().position(|m| !m.iter().all(|v| v.is_finite())) {
         return Err(invalid(format!("landmark {l} is not finite")));
+    }
+    for (key, offset) in &problem.track_offsets {
+        if !problem.assignment.contains_key(key) || !offset.iter().all(|v| v.is_finite()) {
+            return Err(invalid(format!(
+                "robot {}: the offset of track {} is not finite or names a track without a landmark",
+                key.robot, key.track
+            )));
+        }
     }
     Ok(())
 }
@@ -566,10 +652,10 @@ fn linearize_robot(
         g[k + 1] -= b.transpose() * omega * lin.error;
     }
     for o in &robot.observations {
-        let landmark = &problem.landmarks[problem.assignment[&TrackKey { robot: r, track: o.track }]];
+        let landmark = problem.track_point(TrackKey { robot: r, track: o.track });
         let pose = &robot.poses[o.pose];
-        let Some((h_x, _)) = MODEL.jacobians(pose, landmark) else { continue };
-        let e = measurement_error(pose, landmark, &robot.corrected(o));
+        let Some((h_x, _)) = MODEL.jacobians(pose, &landmark) else { continue };
+        let e = measurement_error(pose, &landmark, &robot.corrected(o));
         let (_, w) = robust((e.transpose() * o.information * e)[0], huber_k);
         let omega = o.information * w;
         h.diagonal[o.pose] += h_x.transpose() * omega * h_x;
@@ -670,11 +756,11 @@ fn calibrate(problem: &mut EmProblem, r: usize, prior: &CalibrationPrior, huber_
     let mut h = prior.information();
     let mut g = Vector2::zeros();
     for o in &robot.observations {
-        let landmark = &problem.landmarks[problem.assignment[&TrackKey { robot: r, track: o.track }]];
+        let landmark = problem.track_point(TrackKey { robot: r, track: o.track });
         let pose = &robot.poses[o.pose];
-        let current = measurement_error(pose, landmark, &robot.corrected(o));
+        let current = measurement_error(pose, &landmark, &robot.corrected(o));
         let (_, w) = robust((current.transpose() * o.information * current)[0], huber_k);
-        let raw = measurement_error(pose, landmark, &o.z);
+        let raw = measurement_error(pose, &landmark, &o.z);
         let omega = o.information * w;
         h += omega;
         g -= omega * raw;
@@ -711,9 +797,89 @@ fn map_some_landmarks(problem: &mut EmProblem, config: &EmConfig, which: &[usize
         if observed.is_empty() {
             continue;
         }
-        let data = point_data(problem, observed.iter().copied());
-        problem.landmarks[l] =
-            fit_point(problem.landmarks[l], &data, config.huber_k, config.landmark_iterations).0;
+        match &config.track_offsets {
+            None => {
+                let data = point_data(problem, observed.iter().copied());
+                problem.landmarks[l] =
+                    fit_point(problem.landmarks[l], &data, config.huber_k, config.landmark_iterations).0;
+            }
+            Some(prior) => fit_landmark_with_offsets(problem, l, observed, prior, config),
+        }
+    }
+}
+
+/// The M-step of landmark `l` with track offsets (module docs, "Track offsets"): Gauss–Newton
+/// on the points `p_t = m + b_t` of its tracks, with `m` eliminated (for given points the
+/// prior is least at their mean), so the objective is
+///
+/// ```text
+/// Σ_t Σ_i ρ(e_i(p_t)ᵀ Ω_i e_i(p_t))  +  (1/σ_b²) Σ_t |p_t − p̄|²
+/// ```
+///
+/// and its prior part is the quadratic `(1/σ_b²) (I_k − 𝟙𝟙ᵀ/k) ⊗ I₂` in the stacked points.
+/// Afterwards `m = p̄` and `b_t = p_t − p̄`. A landmark of one track has no offset.
+fn fit_landmark_with_offsets(
+    problem: &mut EmProblem,
+    l: usize,
+    observed: &[(usize, usize)],
+    prior: &TrackOffsetPrior,
+    config: &EmConfig,
+) {
+    let mut tracks: BTreeMap<TrackKey, Vec<(usize, usize)>> = BTreeMap::new();
+    for &(r, i) in observed {
+        tracks
+            .entry(TrackKey { robot: r, track: problem.robots[r].observations[i].track })
+            .or_default()
+            .push((r, i));
+    }
+    let keys: Vec<TrackKey> = tracks.keys().copied().collect();
+    let data: Vec<_> = tracks.values().map(|obs| point_data(problem, obs.iter().copied())).collect();
+    let mut points: Vec<Vector2<f64>> = keys.iter().map(|&key| problem.track_point(key)).collect();
+    let k = points.len();
+    let precision = prior.std_m.powi(-2);
+    let huber_k = config.huber_k;
+    let mean = |points: &[Vector2<f64>]| points.iter().sum::<Vector2<f64>>() / points.len() as f64;
+    let objective = |points: &[Vector2<f64>]| -> f64 {
+        let centre = mean(points);
+        points
+            .iter()
+            .zip(&data)
+            .map(|(p, d)| point_cost(p, d, huber_k) + precision * (p - centre).norm_squared())
+            .sum()
+    };
+    let mut current = objective(&points);
+    for _ in 0..config.landmark_iterations {
+        let n = 2 * k;
+        let mut h = DMatrix::<f64>::zeros(n, n);
+        let mut g = DVector::<f64>::zeros(n);
+        let centre = mean(&points);
+        for (t, (p, d)) in points.iter().zip(&data).enumerate() {
+            let (a, b) = point_normal(p, d, huber_k);
+            h.fixed_view_mut::<2, 2>(2 * t, 2 * t).add_assign(&a);
+            // −∇ of the prior's ½-scaled part: −(1/σ²)(p_t − p̄).
+            g.fixed_rows_mut::<2>(2 * t).add_assign(&(b - (p - centre) * precision));
+            for u in 0..k {
+                let entry = precision * (if t == u { 1.0 } else { 0.0 } - 1.0 / k as f64);
+                for i in 0..2 {
+                    h[(2 * t + i, 2 * u + i)] += entry;
+                }
+            }
+        }
+        let Some(step) = h.cholesky().map(|c| c.solve(&g)) else { break };
+        let along = |scale: f64| -> Vec<Vector2<f64>> {
+            points.iter().enumerate().map(|(t, p)| p + step.fixed_rows::<2>(2 * t) * scale).collect()
+        };
+        let Some(accepted) = backtrack(current, along, |p: &Vec<Vector2<f64>>| objective(p)) else { break };
+        points = accepted.point;
+        current = accepted.cost;
+        if !accepted.lowered || step.norm() * accepted.scale < 1e-9 {
+            break;
+        }
+    }
+    let centre = mean(&points);
+    problem.landmarks[l] = centre;
+    for (key, p) in keys.iter().zip(&points) {
+        problem.track_offsets.insert(*key, p - centre);
     }
 }
 
@@ -732,6 +898,33 @@ pub(crate) fn point_data(
         .collect()
 }
 
+/// `Σ ρ(eᵀ Ω e)` of the observations `data` of a point at `m`.
+fn point_cost(m: &Vector2<f64>, data: &[(Pose2, RangeBearing, Matrix2<f64>)], huber_k: Option<f64>) -> f64 {
+    data.iter()
+        .map(|(pose, z, omega)| {
+            let e = measurement_error(pose, m, z);
+            robust((e.transpose() * omega * e)[0], huber_k).0
+        })
+        .sum()
+}
+
+/// The IRLS normal equations of a point at `m`: `(Σ w H_mᵀ Ω H_m, −Σ w H_mᵀ Ω e)`.
+fn point_normal(
+    m: &Vector2<f64>,
+    data: &[(Pose2, RangeBearing, Matrix2<f64>)],
+    huber_k: Option<f64>,
+) -> (Matrix2<f64>, Vector2<f64>) {
+    let (mut h, mut g) = (Matrix2::zeros(), Vector2::zeros());
+    for (pose, z, omega) in data {
+        let Some((_, h_m)) = MODEL.jacobians(pose, m) else { continue };
+        let e = measurement_error(pose, m, z);
+        let (_, w) = robust((e.transpose() * omega * e)[0], huber_k);
+        h += h_m.transpose() * omega * h_m * w;
+        g -= h_m.transpose() * omega * e * w;
+    }
+    (h, g)
+}
+
 /// Gauss–Newton (IRLS) for one point seen from known poses, from `start`; returns the point
 /// and its information `Σ w H_mᵀ Ω H_m` at the result.
 pub(crate) fn fit_point(
@@ -740,48 +933,47 @@ pub(crate) fn fit_point(
     huber_k: Option<f64>,
     iterations: usize,
 ) -> (Vector2<f64>, Matrix2<f64>) {
-    let point_cost = |m: &Vector2<f64>| -> f64 {
-        data.iter()
-            .map(|(pose, z, omega)| {
-                let e = measurement_error(pose, m, z);
-                robust((e.transpose() * omega * e)[0], huber_k).0
-            })
-            .sum()
-    };
-    let normal = |m: &Vector2<f64>| -> (Matrix2<f64>, Vector2<f64>) {
-        let (mut h, mut g) = (Matrix2::zeros(), Vector2::zeros());
-        for (pose, z, omega) in data {
-            let Some((_, h_m)) = MODEL.jacobians(pose, m) else { continue };
-            let e = measurement_error(pose, m, z);
-            let (_, w) = robust((e.transpose() * omega * e)[0], huber_k);
-            h += h_m.transpose() * omega * h_m * w;
-            g -= h_m.transpose() * omega * e * w;
-        }
-        (h, g)
-    };
     let mut m = start;
-    let mut current = point_cost(&m);
+    let mut current = point_cost(&m, data, huber_k);
     for _ in 0..iterations {
-        let (h, g) = normal(&m);
+        let (h, g) = point_normal(&m, data, huber_k);
         let Some(step) = h.cholesky().map(|c| c.solve(&g)) else { break };
-        let mut scale = 1.0;
-        let mut moved = false;
-        while scale > 1e-3 {
-            let trial = m + step * scale;
-            let trial_cost = point_cost(&trial);
-            if trial_cost <= current {
-                moved = current - trial_cost > 1e-12 * current.max(f64::MIN_POSITIVE);
-                m = trial;
-                current = trial_cost;
-                break;
-            }
-            scale *= 0.5;
-        }
-        if !moved || step.norm() * scale < 1e-9 {
+        let Some(accepted) = backtrack(current, |scale| m + step * scale, |p| point_cost(p, data, huber_k))
+        else {
+            break;
+        };
+        m = accepted.point;
+        current = accepted.cost;
+        if !accepted.lowered || step.norm() * accepted.scale < 1e-9 {
             break;
         }
     }
-    (m, normal(&m).0)
+    (m, point_normal(&m, data, huber_k).0)
+}
+
+/// A point [`backtrack`] accepted.
+struct Accepted<X> {
+    point: X,
+    cost: f64,
+    scale: f64,
+    /// Whether it lowered the cost by more than round-off.
+    lowered: bool,
+}
+
+/// Backtracking along a Gauss–Newton step: the first of `along(s)`, `s` = 1, ½, ¼, … while
+/// `s > 10⁻³`, whose cost does not exceed `current`; `None` if none.
+fn backtrack<X>(current: f64, along: impl Fn(f64) -> X, cost: impl Fn(&X) -> f64) -> Option<Accepted<X>> {
+    let mut scale = 1.0;
+    while scale > 1e-3 {
+        let point = along(scale);
+        let trial = cost(&point);
+        if trial <= current {
+            let lowered = current - trial > 1e-12 * current.max(f64::MIN_POSITIVE);
+            return Some(Accepted { point, cost: trial, scale, lowered });
+        }
+        scale *= 0.5;
+    }
+    None
 }
 
 #[cfg(test)]

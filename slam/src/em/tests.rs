@@ -93,7 +93,11 @@ fn scene(seed: u64, landmarks: &[[f64; 2]], circles: &[([f64; 2], f64)], poses: 
         .iter()
         .map(|m| m + Vector2::new(0.1 * unit.sample(&mut rng), 0.1 * unit.sample(&mut rng)))
         .collect();
-    Scene { problem: EmProblem { robots, landmarks, assignment }, true_poses, true_landmarks }
+    Scene {
+        problem: EmProblem { robots, landmarks, assignment, track_offsets: BTreeMap::new() },
+        true_poses,
+        true_landmarks,
+    }
 }
 
 /// Every pose of robot a sees robot b's pose of the same index within 6 m (a → b only).
@@ -406,6 +410,14 @@ fn bad_problems_are_refused_naming_the_robot_and_item() {
     });
     let e = refine(&mut p, &EmConfig::default()).unwrap_err().to_string();
     assert!(e.contains("robot 0: sighting 0"), "{e}");
+    let mut p = base.clone();
+    p.track_offsets.insert(TrackKey { robot: 1, track: 99 }, Vector2::zeros());
+    let e = refine(&mut p, &EmConfig::default()).unwrap_err().to_string();
+    assert!(e.contains("robot 1: the offset of track 99"), "{e}");
+    let mut p = base.clone();
+    p.track_offsets.insert(TrackKey { robot: 0, track: 0 }, Vector2::new(f64::INFINITY, 0.0));
+    let e = refine(&mut p, &EmConfig::default()).unwrap_err().to_string();
+    assert!(e.contains("robot 0: the offset of track 0"), "{e}");
     let mut p = base;
     p.robots[0].poses[2].x = f64::NAN;
     assert!(refine(&mut p, &EmConfig::default()).is_err());
@@ -457,6 +469,34 @@ fn with_splits_the_local_search_separates_two_distinct_landmarks() {
     assert!(same_landmark(p, TrackKey { robot: 1, track: 4 }, TrackKey { robot: 0, track: 4 }));
 }
 
+/// As an online alignment that linked robots 0–1 and 2–3 but never the two pairs leaves it:
+/// landmark 2 held twice, robots 2–3's half 0.2 m from the other.
+fn hold_landmark_2_twice(p: &mut EmProblem) {
+    let duplicate = p.landmarks.len();
+    p.landmarks.push(p.landmarks[2] + Vector2::new(0.2, 0.0));
+    for robot in [2, 3] {
+        p.assignment.insert(TrackKey { robot, track: 2 }, duplicate);
+    }
+}
+
+/// Every robot's track 2 in one landmark, and six landmarks in all.
+fn assert_landmark_2_once(p: &EmProblem) {
+    for robot in 1..4 {
+        let (first, other) = (TrackKey { robot: 0, track: 2 }, TrackKey { robot, track: 2 });
+        assert!(same_landmark(p, first, other), "robot {robot}");
+    }
+    assert_eq!(used_landmarks(p), 6);
+}
+
+/// Robots 0–1 keep only their views of landmark 3, robots 2–3 only those of landmark 6.
+fn see_landmark_3_or_6(p: &mut EmProblem) {
+    for robot in 0..4 {
+        let unseen = if robot < 2 { 6 } else { 3 };
+        p.robots[robot].observations.retain(|o| o.track != unseen);
+        p.assignment.remove(&TrackKey { robot, track: unseen });
+    }
+}
+
 const FOUR_CIRCLES: [([f64; 2], f64); 4] =
     [([0.5, 1.0], 2.5), ([2.5, 2.0], 3.0), ([1.0, 2.5], 2.0), ([2.0, 0.5], 2.8)];
 
@@ -466,11 +506,7 @@ fn the_local_search_joins_a_landmark_held_twice_by_different_robots() {
     let p = &mut scene.problem;
     // An online alignment that linked robots 0–1 and 2–3 but never the two pairs: landmark 2
     // is held twice, each half by two robots.
-    let duplicate = p.landmarks.len();
-    p.landmarks.push(p.landmarks[2] + Vector2::new(0.2, 0.0));
-    for robot in [2, 3] {
-        p.assignment.insert(TrackKey { robot, track: 2 }, duplicate);
-    }
+    hold_landmark_2_twice(p);
     let config = EmConfig { association: None, ..EmConfig::default() };
     refine(p, &config).unwrap();
     let key = |robot| TrackKey { robot, track: 2 };
@@ -481,10 +517,7 @@ fn the_local_search_joins_a_landmark_held_twice_by_different_robots() {
     assoc::local_search(&mut single, &search, &config);
     assert!(!same_landmark(&single, key(0), key(2)) || !same_landmark(&single, key(0), key(3)));
     assert!(assoc::local_search(p, &LocalSearchConfig::default(), &config) >= 1);
-    for robot in 1..4 {
-        assert!(same_landmark(p, key(0), key(robot)), "robot {robot}");
-    }
-    assert_eq!(used_landmarks(p), 6);
+    assert_landmark_2_once(p);
 }
 
 #[test]
@@ -495,11 +528,7 @@ fn the_local_search_keeps_apart_two_close_landmarks_no_robot_saw_both_of() {
     landmarks.push([-3.2, 3.0]);
     let mut scene = scene(13, &landmarks, &FOUR_CIRCLES, 60);
     let p = &mut scene.problem;
-    for robot in 0..4 {
-        let unseen = if robot < 2 { 6 } else { 3 };
-        p.robots[robot].observations.retain(|o| o.track != unseen);
-        p.assignment.remove(&TrackKey { robot, track: unseen });
-    }
+    see_landmark_3_or_6(p);
     let config = EmConfig { association: None, ..EmConfig::default() };
     refine(p, &config).unwrap();
     assert_eq!(assoc::local_search(p, &LocalSearchConfig::default(), &config), 0);
@@ -590,4 +619,240 @@ fn em_recovers_each_robots_sensor_calibration_and_the_map_with_it() {
             "seed {seed}: landmark RMSE {rmse_with:.4} m calibrated vs {rmse_without:.4} m not"
         );
     }
+}
+
+/// Re-measures every observation robot `r` makes of landmark `j` (its track `j`) from its true
+/// poses as if the landmark stood at its true position plus `offset`, with fresh noise.
+fn offset_track(scene: &mut Scene, r: usize, j: u32, offset: Vector2<f64>, rng: &mut ChaCha8Rng) {
+    let unit = Normal::new(0.0, 1.0).unwrap();
+    let seen = scene.true_landmarks[j as usize] + offset;
+    let truth = &scene.true_poses[r];
+    for o in scene.problem.robots[r].observations.iter_mut().filter(|o| o.track == j) {
+        let exact = MODEL.predict(&truth[o.pose], &seen);
+        o.z = RangeBearing {
+            range_m: exact.range_m + RANGE_STD_M * unit.sample(rng),
+            bearing_rad: wrap_angle(exact.bearing_rad + BEARING_STD_RAD * unit.sample(rng)),
+        };
+    }
+}
+
+#[test]
+fn the_track_offset_m_step_is_the_closed_form_of_its_gaussian_model() {
+    // Each track's observations alone give a point `p̂_t` with information `A_t`; with offsets
+    // `b_t ~ N(0, σ² I)` the landmark is the fusion of those points with covariances
+    // `A_t⁻¹ + σ² I` (each track's point is the landmark plus its offset plus its noise). The
+    // M-step's joint Gauss–Newton must land there, up to the measurement model's curvature
+    // over a few centimetres.
+    let mut rng = ChaCha8Rng::seed_from_u64(31);
+    let offsets = Normal::new(0.0, 0.05).unwrap();
+    let mut scene = scene(31, &SIX, &FOUR_CIRCLES, 60);
+    for r in 0..4 {
+        scene.problem.robots[r].poses = scene.true_poses[r].clone();
+        let b = Vector2::new(offsets.sample(&mut rng), offsets.sample(&mut rng));
+        offset_track(&mut scene, r, 0, b, &mut rng);
+    }
+    let p = &scene.problem;
+    let holders: Vec<usize> =
+        (0..4).filter(|&r| p.assignment.contains_key(&TrackKey { robot: r, track: 0 })).collect();
+    assert!(holders.len() >= 3, "landmark 0 is seen by {holders:?}");
+    let by_landmark = observations_by_landmark(p);
+    for std_m in [0.01, 0.05, 0.2] {
+        let (mut information, mut vector) = (Matrix2::zeros(), Vector2::zeros());
+        let mut points = BTreeMap::new();
+        for &r in &holders {
+            let data = point_data(p, by_landmark[0].iter().copied().filter(|&(q, _)| q == r));
+            let (point, a) = fit_point(p.landmarks[0], &data, None, 50);
+            let w = (a.try_inverse().unwrap() + Matrix2::identity() * std_m * std_m).try_inverse().unwrap();
+            information += w;
+            vector += w * point;
+            points.insert(r, point);
+        }
+        let expected = information.try_inverse().unwrap() * vector;
+
+        let mut fitted = p.clone();
+        let config = EmConfig {
+            huber_k: None,
+            landmark_iterations: 50,
+            track_offsets: Some(TrackOffsetPrior { std_m }),
+            ..EmConfig::default()
+        };
+        map_some_landmarks(&mut fitted, &config, &[0]);
+        let error = (fitted.landmarks[0] - expected).norm();
+        assert!(error < 2e-4, "σ_b {std_m}: landmark {:?}, closed form {expected:?}", fitted.landmarks[0]);
+        // The offsets sum to zero, and each track's point moves towards its own fit as the
+        // prior loosens: at σ_b = 0.2 m each is within 1 mm of it.
+        let sum: Vector2<f64> =
+            holders.iter().map(|&r| fitted.track_offset(TrackKey { robot: r, track: 0 })).sum();
+        assert!(sum.norm() < 1e-9, "offsets sum to {sum:?}");
+        if std_m >= 0.2 {
+            for &r in &holders {
+                let point = fitted.track_point(TrackKey { robot: r, track: 0 });
+                assert!((point - points[&r]).norm() < 1e-3, "robot {r}: {point:?} vs {:?}", points[&r]);
+            }
+        }
+    }
+}
+
+#[test]
+fn with_track_offsets_each_iteration_lowers_the_objective_and_the_offsets_are_found() {
+    let mut rng = ChaCha8Rng::seed_from_u64(32);
+    let offsets = Normal::new(0.0, 0.05).unwrap();
+    let mut scene = scene(32, &SIX, &FOUR_CIRCLES, 60);
+    let mut truth = BTreeMap::new();
+    for r in 0..4 {
+        for j in 0..SIX.len() as u32 {
+            let b = Vector2::new(offsets.sample(&mut rng), offsets.sample(&mut rng));
+            offset_track(&mut scene, r, j, b, &mut rng);
+            if scene.problem.assignment.contains_key(&TrackKey { robot: r, track: j }) {
+                truth.insert(TrackKey { robot: r, track: j }, b);
+            }
+        }
+    }
+    // A robot's poses and its tracks' offsets trade against each other through the prior only, so
+    // the alternation converges slowly: a looser tolerance than `plain`'s 1e-12.
+    let config = EmConfig {
+        track_offsets: Some(TrackOffsetPrior { std_m: 0.05 }),
+        relative_tolerance: 1e-9,
+        ..plain(3000)
+    };
+    let report = refine(&mut scene.problem, &config).unwrap();
+    let mut previous = report.initial.total();
+    for it in &report.iterations {
+        assert!(it.cost.total() <= previous * (1.0 + 1e-12), "{} after {previous}", it.cost.total());
+        previous = it.cost.total();
+    }
+    assert!(report.converged);
+    assert!(report.iterations.last().unwrap().cost.track_offsets > 0.0);
+    // What the data identify is less than the offsets: their mean per landmark is the
+    // landmark's position, and their mean per robot moves with the robot's trajectory (nothing
+    // but the prior holds a robot's poses in place against all its tracks' offsets shifted
+    // together). So compare the two-way residuals, both means removed, of truth and estimate.
+    let p = &scene.problem;
+    let keys: Vec<TrackKey> = truth.keys().copied().collect();
+    let residuals = |offset: &dyn Fn(&TrackKey) -> Vector2<f64>| -> Vec<Vector2<f64>> {
+        let mut values: Vec<Vector2<f64>> = keys.iter().map(offset).collect();
+        for _ in 0..50 {
+            for group in [|k: &TrackKey| k.track as usize, |k: &TrackKey| 100 + k.robot] {
+                let mut sums: BTreeMap<usize, (Vector2<f64>, f64)> = BTreeMap::new();
+                for (k, v) in keys.iter().zip(&values) {
+                    let e = sums.entry(group(k)).or_insert((Vector2::zeros(), 0.0));
+                    e.0 += v;
+                    e.1 += 1.0;
+                }
+                for (k, v) in keys.iter().zip(values.iter_mut()) {
+                    let (sum, n) = sums[&group(k)];
+                    *v -= sum / n;
+                }
+            }
+        }
+        values
+    };
+    let (true_residuals, estimated) = (residuals(&|k| truth[k]), residuals(&|k| p.track_offset(*k)));
+    let dot: f64 = true_residuals.iter().zip(&estimated).map(|(t, e)| t.dot(e)).sum();
+    let norm = |v: &[Vector2<f64>]| v.iter().map(|x| x.norm_squared()).sum::<f64>().sqrt();
+    let correlation = dot / (norm(&true_residuals) * norm(&estimated));
+    assert!(correlation > 0.9, "estimated offsets correlate {correlation:.3} with the true ones");
+    let spread = p.track_offset_spread().unwrap();
+    assert!(spread > 0.02 && spread < 0.08, "spread {spread}");
+}
+
+/// Gives every track of `scene` an offset drawn from `N(0, std_m² I)` (see [`offset_track`]).
+fn offset_every_track(scene: &mut Scene, std_m: f64, seed: u64) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let offsets = Normal::new(0.0, std_m).unwrap();
+    for r in 0..scene.problem.robots.len() {
+        for j in 0..scene.true_landmarks.len() as u32 {
+            let b = Vector2::new(offsets.sample(&mut rng), offsets.sample(&mut rng));
+            offset_track(scene, r, j, b, &mut rng);
+        }
+    }
+}
+
+#[test]
+fn with_track_offsets_the_halves_of_a_landmark_each_robot_sees_off_join() {
+    // As `the_local_search_joins_a_landmark_held_twice_by_different_robots`, but each robot
+    // sees each landmark 4 cm off (σ per axis), the same way every time: without the offsets in
+    // the model, sixty observations per track make the halves' few centimetres apart decisive,
+    // and the map keeps landmark 2 twice; with them it is one.
+    let mut scene = scene(14, &SIX, &FOUR_CIRCLES, 60);
+    offset_every_track(&mut scene, 0.04, 14);
+    let p = &mut scene.problem;
+    hold_landmark_2_twice(p);
+    let key = |robot| TrackKey { robot, track: 2 };
+    // EM, then the objective-scored local search (the gated step is left out: it judges by
+    // its own χ² gate, not by the objective whose misspecification this is about).
+    let run = |p: &mut EmProblem, track_offsets| {
+        let config = EmConfig { association: None, track_offsets, ..EmConfig::default() };
+        refine(p, &config).unwrap();
+        assoc::local_search(p, &LocalSearchConfig::default(), &config);
+    };
+    let mut without = p.clone();
+    run(&mut without, None);
+    assert!(!same_landmark(&without, key(0), key(2)) && !same_landmark(&without, key(1), key(3)));
+    assert_eq!(used_landmarks(&without), 7);
+    run(p, Some(TrackOffsetPrior { std_m: 0.04 }));
+    assert_landmark_2_once(p);
+}
+
+#[test]
+fn with_track_offsets_two_landmarks_no_robot_saw_both_of_stay_apart() {
+    // Two halves of `k_a` and `k_b` tracks whose points stand `d` apart cost about
+    // `k_a k_b / (k_a + k_b) · d² / σ_b²` to join, against the `2 ln n` ≈ 19 a landmark costs:
+    // with two robots on each side and σ_b = 0.04 m, landmarks more than about 0.18 m apart that
+    // no robot saw both of stay two. Here they stand 0.3 m apart, each seen off by its robots.
+    let mut landmarks = SIX.to_vec();
+    landmarks.push([-3.3, 3.0]);
+    let mut scene = scene(15, &landmarks, &FOUR_CIRCLES, 60);
+    offset_every_track(&mut scene, 0.04, 15);
+    let p = &mut scene.problem;
+    see_landmark_3_or_6(p);
+    let config = EmConfig { track_offsets: Some(TrackOffsetPrior { std_m: 0.04 }), ..EmConfig::default() };
+    refine(p, &config).unwrap();
+    assert!(!same_landmark(p, TrackKey { robot: 0, track: 3 }, TrackKey { robot: 2, track: 6 }));
+    assert_eq!(used_landmarks(p), 7);
+}
+
+#[test]
+fn the_local_search_regroups_two_landmarks_whose_tracks_are_crossed() {
+    // Landmark 6 stands 0.27 m from landmark 3; every robot sees both. The online alignment
+    // left robots 2–3's views of landmark 3 in a cluster with robot 0's view of landmark 6,
+    // and the other robots' views of landmark 6 as a landmark of their own (what MR.CLAM
+    // dataset 6's tubes 6 and 7 ended as, docs/BENCHMARKS.md).
+    let mut landmarks = SIX.to_vec();
+    landmarks.push([-3.27, 3.0]);
+    let mut scene = scene(16, &landmarks, &FOUR_CIRCLES, 60);
+    offset_every_track(&mut scene, 0.04, 16);
+    let p = &mut scene.problem;
+    let key = |robot, track| TrackKey { robot, track };
+    for robot in 0..4 {
+        for track in [3, 6] {
+            assert!(p.assignment.contains_key(&key(robot, track)), "robot {robot} sees landmark {track}");
+        }
+    }
+    let alone = p.landmarks.len();
+    p.landmarks.push(p.landmarks[6] + Vector2::new(0.05, 0.05));
+    for robot in [2, 3] {
+        p.assignment.insert(key(robot, 3), 6);
+    }
+    for robot in 1..4 {
+        p.assignment.insert(key(robot, 6), alone);
+    }
+    let config = EmConfig {
+        association: None,
+        track_offsets: Some(TrackOffsetPrior { std_m: 0.04 }),
+        ..EmConfig::default()
+    };
+    refine(p, &config).unwrap();
+    // One re-partition of a pair puts every view of one of the two landmarks together (the
+    // other landmark is then held twice, which a merge joins).
+    let mut once = p.clone();
+    assert!(assoc::regroup_once(&mut once, &LocalSearchConfig::default(), &config));
+    let together = |q: &EmProblem, track| (1..4).all(|r| same_landmark(q, key(0, track), key(r, track)));
+    assert!(together(&once, 3) || together(&once, 6));
+    assoc::local_search(p, &LocalSearchConfig::default(), &config);
+    for robot in 1..4 {
+        assert!(same_landmark(p, key(0, 3), key(robot, 3)), "robot {robot}'s landmark 3");
+        assert!(same_landmark(p, key(0, 6), key(robot, 6)), "robot {robot}'s landmark 6");
+    }
+    assert_eq!(used_landmarks(p), 7);
 }
