@@ -272,7 +272,8 @@ pub(crate) fn reassociate(
 /// one robot's tracks are consistently wrong within a tight group, its E-step bends its poses
 /// to fit them and every single track then agrees with its wrong landmark; only trying the
 /// move *with* the poses re-optimized shows the better explanation. Best improvement per
-/// robot, robots in turn, then the best merge, until no move helps; returns the moves kept.
+/// robot, robots in turn, then the best merge, then the best re-partition of two nearby
+/// landmarks ([`LocalSearchConfig::regroups`]), until no move helps; returns the moves kept.
 pub(crate) fn local_search(problem: &mut EmProblem, search: &LocalSearchConfig, config: &EmConfig) -> usize {
     let (objective, settle_config) = search_objective(problem, search, config);
     let mut moves = 0;
@@ -477,7 +478,8 @@ struct Regroup {
 
 /// The best re-partition of two nearby landmarks' tracks between them (see
 /// [`LocalSearchConfig::regroups`]). Every way to place each robot's tracks of the pair — one
-/// track in either landmark, or two in either order; more than two and the pair is skipped — is
+/// track in either landmark, or two in either order; a pair with a robot holding more than two,
+/// or with more than 12 robots, is skipped — is
 /// screened with the two landmarks refitted and the poses held, which costs one evaluation of
 /// the objective each; the [`REGROUPS_SETTLED`] cheapest are then settled in full (every robot
 /// holding a track of the pair re-localized) and compared with the pair settled as it is, each
