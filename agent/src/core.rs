@@ -105,7 +105,7 @@ pub struct AgentConfig {
     pub robot_id: String,
     /// Incarnation; a new value tells the server to discard this robot's old contributions.
     pub epoch: u64,
-    /// Minimum time between two messages [s].
+    /// Minimum time between two messages \[s\].
     pub publish_period_s: f64,
     /// Entries per message (≤ [`proto::MAX_LANDMARK_ENTRIES`]).
     pub max_entries: usize,

@@ -73,9 +73,9 @@ pub struct EvalReport {
     pub landmarks_seen: usize,
     /// Estimated landmarks that stem from clutter (anonymous mode).
     pub spurious_landmarks: usize,
-    /// Robot position RMSE over all steps [m].
+    /// Robot position RMSE over all steps \[m\].
     pub ate_rmse_m: Option<f64>,
-    /// Landmark position RMSE of the final map [m].
+    /// Landmark position RMSE of the final map \[m\].
     pub landmark_rmse_m: Option<f64>,
     /// Mean robot-pose NEES over all steps (3 dof).
     pub nees_mean: Option<f64>,
@@ -83,9 +83,9 @@ pub struct EvalReport {
     pub association_accuracy: Option<f64>,
     /// Messages the agent core produced.
     pub messages: u64,
-    /// Largest encoded message [bytes].
+    /// Largest encoded message \[bytes\].
     pub max_message_bytes: usize,
-    /// Wall-clock time [s].
+    /// Wall-clock time \[s\].
     pub wall_s: f64,
     /// Steps per wall-clock second.
     pub steps_per_s: f64,

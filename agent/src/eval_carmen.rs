@@ -47,13 +47,13 @@ use fleetmap_slam::{OdometryMotionModel, Pose2};
 use rand::SeedableRng;
 use std::time::Instant;
 
-/// Readings below this are invalid [m] (a SICK reports nothing this close).
+/// Readings below this are invalid \[m\] (a SICK reports nothing this close).
 pub const MIN_RANGE_M: f64 = 0.02;
 
-/// Readings beyond this are integrated as free space up to it, not as hits [m].
+/// Readings beyond this are integrated as free space up to it, not as hits \[m\].
 pub const USABLE_RANGE_M: f64 = 30.0;
 
-/// Scan period assumed when the log's timestamps are unusable [s].
+/// Scan period assumed when the log's timestamps are unusable \[s\].
 pub const NOMINAL_SCAN_PERIOD_S: f64 = 0.2;
 
 /// Grid-filter statistics of a dataset run (the `grid` object of the JSON report).
@@ -61,11 +61,11 @@ pub const NOMINAL_SCAN_PERIOD_S: f64 = 0.2;
 pub struct GridEvalStats {
     /// Scans the filter processed (the rest were skipped for too little motion).
     pub processed_updates: u64,
-    /// Mean wall time of a processed update [ms].
+    /// Mean wall time of a processed update \[ms\].
     pub ms_per_update_mean: f64,
-    /// 99th percentile of the wall time of a processed update [ms].
+    /// 99th percentile of the wall time of a processed update \[ms\].
     pub ms_per_update_p99: f64,
-    /// Largest wall time of a processed update [ms].
+    /// Largest wall time of a processed update \[ms\].
     pub ms_per_update_max: f64,
     /// Scans per wall-clock second of the replay (skipped ones included).
     pub scans_per_s: f64,
@@ -80,15 +80,15 @@ pub struct GridEvalStats {
     /// Tile entries in all publisher messages.
     pub tiles_sent: u64,
     /// ATE RMSE after the best rigid 2-D fit of the estimated positions onto the corrected
-    /// ones ([`rigid_alignment_2d`]) [m]: the error left once a rotation of the whole map
+    /// ones ([`rigid_alignment_2d`]) \[m\]: the error left once a rotation of the whole map
     /// (which the no-alignment ATE counts in full) is taken out.
     pub ate_rigid_fit_rmse_m: Option<f64>,
-    /// Relative pose error between consecutive scans, translation RMSE [m]: of
+    /// Relative pose error between consecutive scans, translation RMSE \[m\]: of
     /// `(ref_k⁻¹ ⊕ ref_{k+1})⁻¹ ⊕ (est_k⁻¹ ⊕ est_{k+1})`, the local accuracy measure of
     /// Kümmerle et al., "On measuring the accuracy of SLAM algorithms", Autonomous Robots
     /// 27(4), 2009, with the corrected poses' consecutive displacements as the relations.
     pub rpe_translation_rmse_m: Option<f64>,
-    /// The same relative errors' rotation RMSE [rad].
+    /// The same relative errors' rotation RMSE \[rad\].
     pub rpe_rotation_rmse_rad: Option<f64>,
 }
 
@@ -127,7 +127,7 @@ pub fn carmen_slam_config(particles: usize) -> GridSlamConfig {
     }
 }
 
-/// Each scan's time from the log's first scan [s]: the log's timestamps where they are usable
+/// Each scan's time from the log's first scan \[s\]: the log's timestamps where they are usable
 /// ([`CarmenLog::timestamps_usable`]), else [`NOMINAL_SCAN_PERIOD_S`] apart.
 pub fn scan_times(log: &CarmenLog) -> Vec<f64> {
     let t0_s = log.scans.first().map_or(0.0, |s| s.t_s);

@@ -52,7 +52,7 @@ use nalgebra::Vector2;
 use std::path::PathBuf;
 use std::time::Instant;
 
-/// Longest Vicon dropout that is interpolated across [s]; inside longer gaps there is no
+/// Longest Vicon dropout that is interpolated across \[s\]; inside longer gaps there is no
 /// ground truth (dataset 6 has gaps of up to 2 s).
 pub const MAX_GROUND_TRUTH_GAP_S: f64 = 1.0;
 
@@ -191,15 +191,15 @@ pub struct DatasetEvalReport {
     pub landmarks: usize,
     /// Landmarks in the dataset's ground truth (MR.CLAM).
     pub landmarks_true: Option<usize>,
-    /// Robot position RMSE [m]; see `ate_alignment`.
+    /// Robot position RMSE \[m\]; see `ate_alignment`.
     pub ate_rmse_m: Option<f64>,
-    /// Dead reckoning over the same controls from the same start, same alignment [m].
+    /// Dead reckoning over the same controls from the same start, same alignment \[m\].
     pub dead_reckoning_ate_rmse_m: Option<f64>,
     /// How the trajectory was compared: `none` (known start) or `rigid` (fitted).
     pub ate_alignment: &'static str,
     /// Number of (estimate, truth) pairs in the ATE.
     pub ate_samples: u64,
-    /// Landmark position RMSE of the final map [m]; see `landmark_alignment`.
+    /// Landmark position RMSE of the final map \[m\]; see `landmark_alignment`.
     pub landmark_rmse_m: Option<f64>,
     /// How the map was compared: `none` or `rigid`.
     pub landmark_alignment: &'static str,
@@ -207,13 +207,13 @@ pub struct DatasetEvalReport {
     pub nees_mean: Option<f64>,
     /// Messages the agent core produced.
     pub messages: u64,
-    /// Largest encoded message [bytes].
+    /// Largest encoded message \[bytes\].
     pub max_message_bytes: usize,
     /// Input left out, by reason.
     pub dropped: DroppedCounts,
-    /// Wall-clock time to load and check the files [s].
+    /// Wall-clock time to load and check the files \[s\].
     pub load_s: f64,
-    /// Wall-clock time of the replay [s].
+    /// Wall-clock time of the replay \[s\].
     pub wall_s: f64,
     /// Steps per wall-clock second of the replay.
     pub steps_per_s: f64,
@@ -287,11 +287,11 @@ fn handles_unknown_correspondences(kind: FilterKind) -> bool {
 pub const MRCLAM_XY_STD_PER_SQRT_S: f64 = 0.0077;
 /// MR.CLAM heading noise [rad/√s] (same fit).
 pub const MRCLAM_THETA_STD_PER_SQRT_S: f64 = 0.0157;
-/// MR.CLAM landmark range noise, constant approximation [m]: the fit is σ ≈ 0.066 m + 0.020·r;
+/// MR.CLAM landmark range noise, constant approximation \[m\]: the fit is σ ≈ 0.066 m + 0.020·r;
 /// the landmark ranges of dataset 6 (all 5 robots, 15,383 sightings) have median 3.62 m
 /// (σ 0.138 m) and the RMS of σ(r) over them is 0.143 m.
 pub const MRCLAM_RANGE_STD_M: f64 = 0.14;
-/// MR.CLAM landmark bearing noise [rad] (fit: 0.0083 rad).
+/// MR.CLAM landmark bearing noise \[rad\] (fit: 0.0083 rad).
 pub const MRCLAM_BEARING_STD_RAD: f64 = 0.0083;
 
 /// The motion and sensor models used for every MR.CLAM run.

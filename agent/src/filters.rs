@@ -60,9 +60,9 @@ pub struct FilterParams {
     pub particles: usize,
     /// FastSLAM: seed of the filter's own random number generator.
     pub seed: u64,
-    /// FastSLAM: sensor range [m], to tell when a landmark should have been seen.
+    /// FastSLAM: sensor range \[m\], to tell when a landmark should have been seen.
     pub sensor_max_range_m: f64,
-    /// FastSLAM: sensor field of view, full angle [rad].
+    /// FastSLAM: sensor field of view, full angle \[rad\].
     pub sensor_fov_rad: f64,
 }
 

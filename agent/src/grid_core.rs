@@ -101,7 +101,7 @@ pub struct GridCoreConfig {
     pub robot_id: String,
     /// Incarnation; a new value tells the server to discard this robot's old tiles.
     pub epoch: u64,
-    /// Minimum time between two messages [s].
+    /// Minimum time between two messages \[s\].
     pub publish_period_s: f64,
     /// Bytes of every message's tile budget kept free of changed tiles for the round-robin
     /// share ([`proto::codec::GRID_TILE_BUDGET_BYTES`] in total). Default 512: one to three

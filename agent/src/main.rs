@@ -43,7 +43,7 @@ struct HealthCli {
     /// Zenoh endpoint(s) `--robot-id auto` looks up this machine's name towards.
     #[arg(long, env = "FLEETMAP_CONNECT", value_delimiter = ',', default_value = "tcp/127.0.0.1:7447")]
     connect: Vec<String>,
-    /// Unhealthy when the server has not answered for this long \[s\].
+    /// Unhealthy when the server has not answered for this long (s).
     #[arg(long, default_value_t = 30.0)]
     max_age_s: f64,
 }

@@ -15,7 +15,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::path::Path;
 
-/// What the trajectory plot shows; all coordinates are in the reference frame [m].
+/// What the trajectory plot shows; all coordinates are in the reference frame \[m\].
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct PlotData {
     /// Title line (ASCII).
@@ -45,9 +45,9 @@ pub struct PlotData {
 pub struct PlotTrack {
     /// Name in the key (ASCII).
     pub label: String,
-    /// Estimated path [m].
+    /// Estimated path \[m\].
     pub estimate: Vec<[f64; 2]>,
-    /// Reference path (ground truth) [m], drawn thin in the track's colour.
+    /// Reference path (ground truth) \[m\], drawn thin in the track's colour.
     pub reference: Vec<[f64; 2]>,
 }
 
@@ -63,11 +63,11 @@ const TRACK_COLOURS: [RGBColor; 5] = [
 /// One sample of the trajectory error, in the reference frame (after the alignment, if any).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct AteSample {
-    /// Dataset time [s].
+    /// Dataset time \[s\].
     pub t_s: f64,
-    /// Estimated position [m].
+    /// Estimated position \[m\].
     pub estimate_m: [f64; 2],
-    /// Reference position (ground truth or GPS) [m].
+    /// Reference position (ground truth or GPS) \[m\].
     pub reference_m: [f64; 2],
 }
 
@@ -96,9 +96,9 @@ pub const MAX_MAP_PIXELS: usize = 4096 * 4096;
 /// Row 0 is the top (largest y); column 0 the smallest x.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GrayImage {
-    /// Width [px].
+    /// Width \[px\].
     pub width: u32,
-    /// Height [px].
+    /// Height \[px\].
     pub height: u32,
     /// Grid cells per pixel along each axis (1 unless the grid exceeds [`MAX_MAP_PIXELS`]).
     pub cells_per_px: u32,

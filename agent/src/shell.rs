@@ -102,7 +102,7 @@ pub struct RunArgs {
     /// the same.
     #[arg(long, env = "FLEETMAP_ROBOTS", value_name = "N")]
     pub robots: Option<usize>,
-    /// Run the scenario this long instead of its own duration \[simulated s\] (its robots
+    /// Run the scenario this long instead of its own duration (simulated s) (its robots
     /// keep looping their paths): a fleet left running, a test that must outlast its faults.
     #[arg(long, env = "FLEETMAP_DURATION_S", value_name = "S")]
     pub duration_s: Option<f64>,

@@ -42,9 +42,9 @@ pub fn load_scenario(path_or_name: &str) -> anyhow::Result<Scenario> {
 /// One step of one robot's data.
 #[derive(Debug, Clone)]
 pub struct RobotSample {
-    /// Time at the end of the step [s].
+    /// Time at the end of the step \[s\].
     pub t_s: f64,
-    /// Step duration [s].
+    /// Step duration \[s\].
     pub dt_s: f64,
     /// Measured (noisy) control held during the step.
     pub control: VelocityControl,
@@ -105,7 +105,7 @@ impl SimRobotSource {
         self.sim.lidar().map(|l| l.robot_from_sensor())
     }
 
-    /// Scan range margin for [`grid_scan`]: 5 σ of the lidar's range noise [m].
+    /// Scan range margin for [`grid_scan`]: 5 σ of the lidar's range noise \[m\].
     pub fn lidar_range_margin_m(&self) -> f64 {
         self.sim.lidar().map_or(0.0, |l| 5.0 * l.config().range_std_m)
     }
@@ -190,7 +190,7 @@ impl CarmenSource {
         if self.own_frame { Pose2::identity() } else { self.log.scans[self.piece.start].world_from_laser }
     }
 
-    /// The time of the piece's last scan [s].
+    /// The time of the piece's last scan \[s\].
     pub fn end_t_s(&self) -> f64 {
         self.t_s(self.piece.end - 1)
     }

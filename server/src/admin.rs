@@ -1,7 +1,7 @@
 //! Admin endpoints, under [`ADMIN_PREFIX`](crate::http_security::ADMIN_PREFIX): operator
 //! actions on the fused state. They need the admin bearer token ([`crate::http_security`])
 //! and reach the core only through the fusion task's command channel
-//! ([`AdminCommand`](crate::ingest::AdminCommand)), so the core keeps a single writer.
+//! ([`crate::ingest::AdminCommand`]), so the core keeps a single writer.
 //!
 //! | route | effect |
 //! |---|---|

@@ -63,7 +63,7 @@ pub struct BenchArgs {
     /// Simulator seed (default: the scenario's own).
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Offered load of the latency phase \[messages/s, all robots together\].
+    /// Offered load of the latency phase (messages/s, all robots together).
     #[arg(long, default_value_t = 20_000.0)]
     pub rate: f64,
     /// Base TCP port: the bare router, the fused server and the latency server listen on

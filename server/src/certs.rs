@@ -38,7 +38,7 @@ pub struct CertsArgs {
     /// robots check.
     #[arg(long, value_name = "NAME")]
     pub server_name: Vec<String>,
-    /// Validity of new certificates \[days\].
+    /// Validity of new certificates (days).
     #[arg(long, default_value_t = 825)]
     pub days: u32,
     /// Give the private keys to this `UID:GID` (e.g. `65532:65532`, the images' user), so a

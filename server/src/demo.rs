@@ -68,7 +68,7 @@ pub struct DemoArgs {
     /// Simulated seconds per wall-clock second; 0 runs as fast as possible.
     #[arg(long, default_value_t = 1.0)]
     pub speed: f64,
-    /// Simulated duration \[s\]: run this long, print a JSON report and exit.
+    /// Simulated duration (s): run this long, print a JSON report and exit.
     #[arg(long)]
     pub duration: Option<f64>,
     /// Scenario: a TOML file or the name of a shipped scenario.

@@ -211,7 +211,7 @@ pub struct RobotResult {
     pub anchor: bool,
     /// Whether the server held it aligned at the end.
     pub aligned: bool,
-    /// Fleet time of the first poll that held it aligned [s].
+    /// Fleet time of the first poll that held it aligned \[s\].
     pub aligned_after_s: Option<f64>,
     /// Times its alignment was lost after it was first aligned.
     pub unaligned_again: u32,
@@ -227,7 +227,7 @@ pub struct RobotResult {
     pub alignment_refusals: u64,
     /// Refused alignment attempts by reason.
     pub refusals_by_reason: RefusalCounts,
-    /// Position RMSE in the truth frame (final alignment, then the map fit) [m]; aligned robots.
+    /// Position RMSE in the truth frame (final alignment, then the map fit) \[m\]; aligned robots.
     pub ate_rmse_m: Option<f64>,
     /// Pairs in the ATE.
     pub ate_samples: u64,
@@ -252,7 +252,7 @@ pub struct RobotResult {
 pub struct BatchComparison {
     /// Where it was read from.
     pub file: String,
-    /// Its landmark RMSE [m].
+    /// Its landmark RMSE \[m\].
     pub landmark_rmse_m: f64,
     /// Fused landmark RMSE / batch landmark RMSE.
     pub ratio: Option<f64>,
@@ -269,7 +269,7 @@ pub struct FleetEvalReport {
     pub filter: &'static str,
     /// Whether ids were shared across robots.
     pub known_ids: bool,
-    /// Fleet time replayed [s].
+    /// Fleet time replayed \[s\].
     pub duration_s: f64,
     /// Per robot, by id.
     pub robots: Vec<RobotResult>,
@@ -285,12 +285,12 @@ pub struct FleetEvalReport {
     pub wrong_members: usize,
     /// Surveyed landmarks held by more than one merged landmark.
     pub duplicate_landmarks: usize,
-    /// Merged-landmark RMSE after one rigid fit onto the survey [m].
+    /// Merged-landmark RMSE after one rigid fit onto the survey \[m\].
     pub landmark_rmse_m: Option<f64>,
     /// The fit `truth_from_world` `[x_m, y_m, θ_rad]`.
     pub map_fit: Option<[f64; 3]>,
     /// Merged-landmark RMSE with the world frame placed by the anchor's true start pose, no
-    /// fit [m].
+    /// fit \[m\].
     pub landmark_rmse_anchor_start_m: Option<f64>,
     /// The batch optimum, with `--batch`.
     pub batch: Option<BatchComparison>,
@@ -306,7 +306,7 @@ pub struct FleetEvalReport {
     pub sightings: Option<SightingStats>,
     /// Scans before their robot's first odometry row (not replayed).
     pub scans_before_start: u64,
-    /// Wall-clock time of the replay [s].
+    /// Wall-clock time of the replay \[s\].
     pub wall_s: f64,
     /// For `fleet.png` (not serialized).
     #[serde(skip)]
@@ -725,14 +725,14 @@ pub struct MapScores {
     pub duplicated: usize,
     /// Members that are another surveyed landmark than their landmark's label.
     pub wrong_members: usize,
-    /// RMSE after one rigid fit onto the survey [m].
+    /// RMSE after one rigid fit onto the survey \[m\].
     pub landmark_rmse_m: Option<f64>,
     /// That RMSE over the batch optimum's.
     pub ratio_to_batch: Option<f64>,
     /// The scale of the best similarity fit onto the survey: the map's size against the
     /// survey's (1.01: a percent too large).
     pub similarity_scale: Option<f64>,
-    /// RMSE after that similarity fit [m]: the map's shape error, its size error taken out.
+    /// RMSE after that similarity fit \[m\]: the map's shape error, its size error taken out.
     pub landmark_rmse_similarity_m: Option<f64>,
     /// Every landmark: where it is and what it holds.
     pub detail: Vec<LandmarkDetail>,
@@ -741,11 +741,11 @@ pub struct MapScores {
 /// One landmark of a scored map.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct LandmarkDetail {
-    /// Its position mapped by the fit onto the survey (unfitted if there is none) [m].
+    /// Its position mapped by the fit onto the survey (unfitted if there is none) \[m\].
     pub position_m: [f64; 2],
     /// The surveyed landmark it stands for (most of its members'), if any.
     pub label: Option<u32>,
-    /// Its distance from that surveyed landmark after the fit [m].
+    /// Its distance from that surveyed landmark after the fit \[m\].
     pub error_m: Option<f64>,
     /// Its members: robot, the robot's landmark id, and the surveyed landmark that is.
     pub members: Vec<(String, LandmarkId, Option<u32>)>,

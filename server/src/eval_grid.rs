@@ -21,7 +21,7 @@
 //! # Scores
 //! Per robot, against the corrected poses expressed in the anchor's start frame:
 //! - *start error*: where its aligned `world_from_robot` puts its start pose, against where
-//!   the corrected log has it (translation [m] and heading [°]);
+//!   the corrected log has it (translation \[m\] and heading [°]);
 //! - *ATE*: its filter's pose after every scan, mapped by its final `world_from_robot`, against
 //!   the corrected pose, without any further fit (local drift and alignment error together);
 //! - *time until aligned*, the candidate kind that aligned it, its grid-alignment counters
@@ -52,7 +52,7 @@ use crate::eval::{AlignmentWatch, FleetEvalArgs, fmt_opt};
 use crate::grid_alignment::GridAlignmentCounts;
 use crate::grid_render::{GridQuery, Plan};
 
-/// An alignment farther than this from the truth is wrong [m].
+/// An alignment farther than this from the truth is wrong \[m\].
 pub const WRONG_ALIGNMENT_M: f64 = 1.0;
 /// An alignment turned more than this from the truth is wrong [°].
 pub const WRONG_ALIGNMENT_DEG: f64 = 10.0;
@@ -70,7 +70,7 @@ pub struct GridRobotResult {
     pub anchor: bool,
     /// Aligned at the end of the run.
     pub aligned: bool,
-    /// Fleet time of the first poll that held it aligned [s].
+    /// Fleet time of the first poll that held it aligned \[s\].
     pub aligned_after_s: Option<f64>,
     /// The kind of the accepted candidate at the end.
     pub aligned_via: Option<&'static str>,
@@ -78,16 +78,16 @@ pub struct GridRobotResult {
     pub unaligned_again: u32,
     /// Its final `world_from_robot` `[x, y, θ]`.
     pub world_from_robot: Option<[f64; 3]>,
-    /// Error of its start pose through `world_from_robot` [m] (not for mirrored robots).
+    /// Error of its start pose through `world_from_robot` \[m\] (not for mirrored robots).
     pub start_error_m: Option<f64>,
     /// Heading error of its start pose [°].
     pub start_error_deg: Option<f64>,
     /// The alignment is wrong (see the module docs).
     pub wrong: bool,
-    /// RMS error of its poses through `world_from_robot` [m].
+    /// RMS error of its poses through `world_from_robot` \[m\].
     pub ate_m: Option<f64>,
     /// RMS error of its poses in its own frame against the corrected poses in its start's frame
-    /// (the local filter alone) [m].
+    /// (the local filter alone) \[m\].
     pub local_ate_m: Option<f64>,
     /// Tiles the server holds of it.
     pub tiles: usize,
@@ -112,13 +112,13 @@ pub struct GridFleetReport {
     pub seed: u64,
     /// Share of a piece two consecutive robots both replay.
     pub overlap: f64,
-    /// Fleet time replayed [s].
+    /// Fleet time replayed \[s\].
     pub duration_s: f64,
-    /// Wall time of the run [s].
+    /// Wall time of the run \[s\].
     pub wall_s: f64,
-    /// Of which in the server's alignment polls (grid alignments and PCM) [s].
+    /// Of which in the server's alignment polls (grid alignments and PCM) \[s\].
     pub alignment_s: f64,
-    /// The longest alignment poll [ms] (the fusion task holds messages back that long).
+    /// The longest alignment poll \[ms\] (the fusion task holds messages back that long).
     pub alignment_poll_max_ms: f64,
     /// Tiles of the merged grid.
     pub merged_tiles: usize,

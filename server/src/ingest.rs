@@ -6,7 +6,7 @@
 //! so a drop only delays convergence). The fusion task owns the [`ServerCore`]: it drains
 //! the channel in batches, applies every sample, and publishes a new [`MapVersion`](crate::map::MapVersion) at most
 //! every [`IngestConfig::publish_interval`] (and as soon as that interval has passed after a
-//! change), swapping it into the [`MapStore`] the HTTP handlers read.
+//! change), swapping it into the [`MapStore`](crate::http::MapStore) the HTTP handlers read.
 //!
 //! With a [`Store`], every publication first persists what changed in the accepted state
 //! ([`ServerCore::pending_durable`]) in one store transaction, on tokio's blocking pool, and

@@ -44,7 +44,7 @@ struct HealthArgs {
     /// The server's HTTP address.
     #[arg(long, default_value = "127.0.0.1:8080")]
     http: std::net::SocketAddr,
-    /// Give up after this long \[s\].
+    /// Give up after this long (s).
     #[arg(long, default_value_t = 3.0)]
     timeout_s: f64,
 }

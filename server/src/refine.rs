@@ -79,7 +79,7 @@ pub struct RefineArgs {
     /// (docs/BENCHMARKS.md).
     #[arg(long)]
     pub calibration: bool,
-    /// The standard deviation [m] per axis of the zero-mean Gaussian prior on each track's
+    /// The standard deviation (m) per axis of the zero-mean Gaussian prior on each track's
     /// offset (where one robot's observations place a landmark, relative to the landmark),
     /// estimated in EM's M-step. The default, 0.04 m, is where the estimated offsets' own
     /// maximum-likelihood spread equals the prior on MR.CLAM dataset 6 (docs/BENCHMARKS.md).
@@ -90,9 +90,9 @@ pub struct RefineArgs {
     pub no_track_offsets: bool,
 }
 
-/// Pose grid spacing [s] (the batch reference's).
+/// Pose grid spacing \[s\] (the batch reference's).
 pub const GRID_S: f64 = 0.2;
-/// A scan this close to an existing pose time uses that pose [s].
+/// A scan this close to an existing pose time uses that pose \[s\].
 pub const MERGE_S: f64 = 0.005;
 
 /// The noise of the refinement's factors.
@@ -100,11 +100,11 @@ pub const MERGE_S: f64 = 0.005;
 pub struct FactorNoise {
     /// Odometry noise per √s in x, y, θ of the robot frame.
     pub odometry_std_per_sqrt_s: [f64; 3],
-    /// Range noise `σ_r = a + b·r` [m]: `(a, b)`.
+    /// Range noise `σ_r = a + b·r` \[m\]: `(a, b)`.
     pub range_std: (f64, f64),
-    /// Bearing noise [rad].
+    /// Bearing noise \[rad\].
     pub bearing_std_rad: f64,
-    /// Robot-robot sighting noise: range [m] and bearing [rad].
+    /// Robot-robot sighting noise: range \[m\] and bearing \[rad\].
     pub sighting_std: (f64, f64),
 }
 
@@ -131,13 +131,13 @@ pub struct RefinedRobot {
     pub observations: usize,
     /// Its sightings of other refined robots, used as factors.
     pub sightings: usize,
-    /// ATE of the online filter (from the replay) [m].
+    /// ATE of the online filter (from the replay) \[m\].
     pub ate_online_m: Option<f64>,
-    /// ATE of the refined trajectory [m].
+    /// ATE of the refined trajectory \[m\].
     pub ate_refined_m: Option<f64>,
-    /// Its sensor's estimated range offset [m] (0 without `--calibration`).
+    /// Its sensor's estimated range offset \[m\] (0 without `--calibration`).
     pub range_offset_m: Option<f64>,
-    /// Its sensor's estimated bearing offset [rad].
+    /// Its sensor's estimated bearing offset \[rad\].
     pub bearing_offset_rad: Option<f64>,
 }
 
@@ -152,7 +152,7 @@ pub struct RefineReport {
     pub online: MapScores,
     /// After EM.
     pub refined: MapScores,
-    /// The batch optimum's landmark RMSE [m], with `--batch`.
+    /// The batch optimum's landmark RMSE \[m\], with `--batch`.
     pub batch_rmse_m: Option<f64>,
     /// Per robot.
     pub robots: Vec<RefinedRobot>,
@@ -169,14 +169,14 @@ pub struct RefineReport {
     /// Moves the local search kept.
     pub local_search_moves: usize,
     /// The spread of the tracks' estimated offsets, `√(Σ |b_t|² / 2 Σ_l (k_l − 1))` over the
-    /// landmarks of `k_l ≥ 2` tracks (the maximum-likelihood `σ_b` for those offsets) [m];
+    /// landmarks of `k_l ≥ 2` tracks (the maximum-likelihood `σ_b` for those offsets) \[m\];
     /// `None` with `--no-track-offsets`.
     pub track_offset_spread_m: Option<f64>,
     /// The cost after each iteration, and the tracks it moved.
     pub cost_by_iteration: Vec<(f64, usize)>,
-    /// Wall time of the replay [s].
+    /// Wall time of the replay \[s\].
     pub replay_wall_s: f64,
-    /// Wall time of EM [s].
+    /// Wall time of EM \[s\].
     pub em_wall_s: f64,
     /// For `refined.png` (not serialized).
     #[serde(skip)]

@@ -33,7 +33,7 @@ pub enum ScenarioError {
         placed: usize,
         /// How many landmarks were asked for.
         requested: usize,
-        /// The minimum separation in force [m].
+        /// The minimum separation in force \[m\].
         min_separation_m: f64,
         /// Tries spent on the landmark that failed.
         tries: usize,
@@ -54,7 +54,7 @@ pub(crate) fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Sc
     ScenarioError::Invalid { field: field.into(), reason: reason.into() }
 }
 
-/// Largest coordinate magnitude accepted anywhere [m]: keeps all arithmetic far from overflow.
+/// Largest coordinate magnitude accepted anywhere \[m\]: keeps all arithmetic far from overflow.
 pub const MAX_COORDINATE_M: f64 = 1.0e6;
 
 /// Requires a finite value.

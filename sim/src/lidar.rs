@@ -8,10 +8,10 @@
 //! | field                 | meaning                                                     | default  |
 //! |-----------------------|-------------------------------------------------------------|----------|
 //! | `beams`               | beams per scan                                              | —        |
-//! | `fov_deg`             | angular span of the scan [deg]                              | 360      |
-//! | `angle_min_deg`       | angle of the first beam in the sensor frame [deg]           | −fov / 2 |
-//! | `max_range_m`         | farthest wall that returns [m]                              | —        |
-//! | `range_std_m`         | std of the gaussian range noise [m]                         | 0.01     |
+//! | `fov_deg`             | angular span of the scan \[deg\]                              | 360      |
+//! | `angle_min_deg`       | angle of the first beam in the sensor frame \[deg\]           | −fov / 2 |
+//! | `max_range_m`         | farthest wall that returns \[m\]                              | —        |
+//! | `range_std_m`         | std of the gaussian range noise \[m\]                         | 0.01     |
 //! | `dropout_probability` | chance that a beam which hit a wall returns nothing         | 0        |
 //! | `period_steps`        | scans on steps `n, 2n, ...` (1 with `dt_s = 0.1`: 10 Hz)     | 1        |
 //! | `robot_from_sensor`   | mount pose `{ x_m, y_m, theta_deg }` on the robot           | identity |
@@ -40,7 +40,7 @@ use serde::{Deserialize, Serialize};
 
 /// Most beams per scan.
 pub const MAX_LIDAR_BEAMS: u32 = 65_536;
-/// Largest accepted `max_range_m` [m].
+/// Largest accepted `max_range_m` \[m\].
 pub const MAX_LIDAR_RANGE_M: f64 = 10_000.0;
 
 fn default_fov_deg() -> f64 {
@@ -58,13 +58,13 @@ fn default_period_steps() -> u32 {
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MountPose {
-    /// Forward offset in the robot frame [m].
+    /// Forward offset in the robot frame \[m\].
     #[serde(default)]
     pub x_m: f64,
-    /// Leftward offset in the robot frame [m].
+    /// Leftward offset in the robot frame \[m\].
     #[serde(default)]
     pub y_m: f64,
-    /// Yaw of the sensor's x axis from the robot's, counter-clockwise [deg].
+    /// Yaw of the sensor's x axis from the robot's, counter-clockwise \[deg\].
     #[serde(default)]
     pub theta_deg: f64,
 }
@@ -82,16 +82,16 @@ impl MountPose {
 pub struct LidarConfig {
     /// Beams per scan.
     pub beams: u32,
-    /// Angular span of the scan [deg], in `(0, 360]` (default 360).
+    /// Angular span of the scan \[deg\], in `(0, 360]` (default 360).
     #[serde(default = "default_fov_deg")]
     pub fov_deg: f64,
-    /// Angle of the first beam in the sensor frame [deg] (default `−fov_deg / 2`: the scan is
+    /// Angle of the first beam in the sensor frame \[deg\] (default `−fov_deg / 2`: the scan is
     /// centred straight ahead).
     #[serde(default)]
     pub angle_min_deg: Option<f64>,
-    /// Farthest wall that returns [m].
+    /// Farthest wall that returns \[m\].
     pub max_range_m: f64,
-    /// Standard deviation of the gaussian range noise [m] (default 0.01).
+    /// Standard deviation of the gaussian range noise \[m\] (default 0.01).
     #[serde(default = "default_range_std_m")]
     pub range_std_m: f64,
     /// Probability that a beam which hit a wall returns nothing (default 0).
@@ -153,25 +153,25 @@ impl LidarConfig {
 /// One lidar scan, as the robot gets it (sensor frame).
 #[derive(Debug, Clone, PartialEq)]
 pub struct LidarScan {
-    /// Time of the scan [s] (all beams are taken at once, at the end of the step).
+    /// Time of the scan \[s\] (all beams are taken at once, at the end of the step).
     pub stamp_s: f64,
-    /// Angle of beam 0 in the sensor frame [rad].
+    /// Angle of beam 0 in the sensor frame \[rad\].
     pub angle_min_rad: f64,
-    /// Angle from one beam to the next [rad].
+    /// Angle from one beam to the next \[rad\].
     pub angle_increment_rad: f64,
-    /// Measured range of every beam [m]; `f32::INFINITY` for no return.
+    /// Measured range of every beam \[m\]; `f32::INFINITY` for no return.
     pub ranges_m: Vec<f32>,
-    /// Farthest range the sensor reports a wall at [m] (noisy returns may exceed it by a few σ).
+    /// Farthest range the sensor reports a wall at \[m\] (noisy returns may exceed it by a few σ).
     pub max_range_m: f32,
 }
 
 impl LidarScan {
-    /// Angle of beam `i` in the sensor frame [rad].
+    /// Angle of beam `i` in the sensor frame \[rad\].
     pub fn angle_rad(&self, i: usize) -> f64 {
         self.angle_min_rad + i as f64 * self.angle_increment_rad
     }
 
-    /// The returns as points in the sensor frame `[x, y]` [m], with their beam index; beams
+    /// The returns as points in the sensor frame `[x, y]` \[m\], with their beam index; beams
     /// without a return are skipped.
     pub fn points_in_sensor(&self) -> impl Iterator<Item = (usize, [f64; 2])> + '_ {
         self.ranges_m.iter().enumerate().filter(|(_, r)| r.is_finite()).map(|(i, &r)| {
@@ -187,7 +187,7 @@ pub struct LidarTruth {
     /// True pose of the sensor at the scan, `world_from_sensor` (the true robot pose composed
     /// with the mount).
     pub world_from_sensor: Pose2,
-    /// Noise-free range of every beam to the nearest wall [m]; `f64::INFINITY` when no wall
+    /// Noise-free range of every beam to the nearest wall \[m\]; `f64::INFINITY` when no wall
     /// lies within `max_range_m`. A beam dropped out when this is finite and the measured
     /// range is infinite.
     pub ranges_m: Vec<f64>,
@@ -242,12 +242,12 @@ impl Lidar {
         self.robot_from_sensor
     }
 
-    /// Angle of beam 0 in the sensor frame [rad].
+    /// Angle of beam 0 in the sensor frame \[rad\].
     pub fn angle_min_rad(&self) -> f64 {
         self.angle_min_rad
     }
 
-    /// Angle from one beam to the next [rad].
+    /// Angle from one beam to the next \[rad\].
     pub fn angle_increment_rad(&self) -> f64 {
         self.angle_increment_rad
     }
@@ -262,7 +262,7 @@ impl Lidar {
         step.is_multiple_of(u64::from(self.config.period_steps))
     }
 
-    /// Noise-free range of every beam from `world_from_sensor` [m]; `f64::INFINITY` where no
+    /// Noise-free range of every beam from `world_from_sensor` \[m\]; `f64::INFINITY` where no
     /// wall lies within `max_range_m`.
     pub fn true_ranges(&self, world_from_sensor: &Pose2, world: &World) -> Vec<f64> {
         let origin_m = [world_from_sensor.x, world_from_sensor.y];

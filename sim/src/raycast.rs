@@ -25,7 +25,7 @@ const ENDPOINT_TOLERANCE: f64 = 1e-9;
 /// The nearest wall a ray hits.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RayHit {
-    /// Distance from the ray's origin to the hit point [m].
+    /// Distance from the ray's origin to the hit point \[m\].
     pub range_m: f64,
     /// Index of the wall in [`crate::World::walls`].
     pub wall: usize,

@@ -64,10 +64,10 @@ pub struct MotionConfig {
     /// Proportional gain from heading error to turn rate [1/s] (default 2).
     #[serde(default = "default_heading_gain_per_s")]
     pub heading_gain_per_s: f64,
-    /// How far ahead along the current segment the steering target lies [m] (default 1).
+    /// How far ahead along the current segment the steering target lies \[m\] (default 1).
     #[serde(default = "default_lookahead_m")]
     pub lookahead_m: f64,
-    /// A waypoint counts as reached within this distance [m] (default 0.25).
+    /// A waypoint counts as reached within this distance \[m\] (default 0.25).
     #[serde(default = "default_waypoint_tolerance_m")]
     pub waypoint_tolerance_m: f64,
 }
@@ -170,9 +170,9 @@ pub enum PathSpec {
     /// (nested loops, one lane per robot). With `stagger`, robot `index` starts at fraction
     /// `index / count` of the loop length instead of the lower-left corner.
     Perimeter {
-        /// Distance of the loop from the world border [m].
+        /// Distance of the loop from the world border \[m\].
         margin_m: f64,
-        /// Extra inset per robot index [m] (default 0: all robots on one loop).
+        /// Extra inset per robot index \[m\] (default 0: all robots on one loop).
         #[serde(default)]
         inset_step_m: f64,
         /// Spread the robots' start points along the loop (default false).
@@ -184,20 +184,20 @@ pub enum PathSpec {
     /// run along y at most `lane_spacing_m` apart (an even number of lanes, so the loop closes
     /// along the bottom edge).
     Lawnmower {
-        /// Distance of the area covered from the world border [m].
+        /// Distance of the area covered from the world border \[m\].
         margin_m: f64,
-        /// Largest distance between neighbouring lanes [m].
+        /// Largest distance between neighbouring lanes \[m\].
         lane_spacing_m: f64,
-        /// How far each strip reaches into its neighbours [m] (default 0).
+        /// How far each strip reaches into its neighbours \[m\] (default 0).
         #[serde(default)]
         overlap_m: f64,
     },
     /// The world rectangle shrunk by `margin_m` is cut into a near-square grid of `count`
     /// cells; robot `index` loops counter-clockwise around its cell grown by `overlap_m`.
     Cells {
-        /// Distance of the area covered from the world border [m].
+        /// Distance of the area covered from the world border \[m\].
         margin_m: f64,
-        /// How far each loop reaches into its neighbours' cells [m] (default 0).
+        /// How far each loop reaches into its neighbours' cells \[m\] (default 0).
         #[serde(default)]
         overlap_m: f64,
     },
@@ -369,11 +369,11 @@ pub(crate) fn validate_waypoints(field: &str, waypoints: &[[f64; 2]]) -> Result<
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StartPose {
-    /// World x [m].
+    /// World x \[m\].
     pub x_m: f64,
-    /// World y [m].
+    /// World y \[m\].
     pub y_m: f64,
-    /// Heading, counter-clockwise from the world x axis [deg] (default 0).
+    /// Heading, counter-clockwise from the world x axis \[deg\] (default 0).
     #[serde(default)]
     pub theta_deg: f64,
 }

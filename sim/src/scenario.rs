@@ -7,8 +7,8 @@
 //! |--------------|------------------------------------------------------------|---------|
 //! | `name`       | scenario name                                              | —       |
 //! | `seed`       | default seed (overridden by [`crate::Simulation::new`])    | 0       |
-//! | `dt_s`       | simulation step [s]                                        | 0.1     |
-//! | `duration_s` | simulated time [s]                                         | —       |
+//! | `dt_s`       | simulation step \[s\]                                        | 0.1     |
+//! | `duration_s` | simulated time \[s\]                                         | —       |
 //! | `[world]`    | [`WorldSpec`]: `area`, `landmarks` or `generator`, `walls` | —       |
 //! | `[robots]`   | [`RobotsSpec`]: `count` + `path`, or `[[robots.list]]`     | —       |
 //! | `[sensor]`   | [`SensorConfig`]: the landmark sensor                      | —       |
@@ -41,10 +41,10 @@ pub struct Scenario {
     /// Seed used when the caller has none of its own (default 0).
     #[serde(default)]
     pub seed: u64,
-    /// Simulation step [s] (default 0.1).
+    /// Simulation step \[s\] (default 0.1).
     #[serde(default = "default_dt_s")]
     pub dt_s: f64,
-    /// Simulated time [s]; the simulation runs `round(duration_s / dt_s)` steps.
+    /// Simulated time \[s\]; the simulation runs `round(duration_s / dt_s)` steps.
     pub duration_s: f64,
     /// The world.
     pub world: WorldSpec,
@@ -86,7 +86,7 @@ pub struct RobotSpec {
     /// Name (default `r<position in the list, from 1>`).
     #[serde(default)]
     pub name: Option<String>,
-    /// Explicit closed loop `[[x, y], ...]` [m] (exclusive with `path`).
+    /// Explicit closed loop `[[x, y], ...]` \[m\] (exclusive with `path`).
     #[serde(default)]
     pub waypoints: Option<Vec<[f64; 2]>>,
     /// Generated loop (exclusive with `waypoints`), laid out as robot `i` of the list length.
@@ -102,7 +102,7 @@ pub struct RobotSpec {
 pub struct ResolvedRobot {
     /// Name.
     pub name: String,
-    /// Closed waypoint loop [m].
+    /// Closed waypoint loop \[m\].
     pub waypoints: Vec<[f64; 2]>,
     /// True pose at t = 0, `world_from_robot`.
     pub start: fleetmap_slam::Pose2,

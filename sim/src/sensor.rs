@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 
 /// Largest accepted `clutter_per_scan`.
 pub const MAX_CLUTTER_PER_SCAN: f64 = 1000.0;
-/// Largest accepted `max_range_m` [m].
+/// Largest accepted `max_range_m` \[m\].
 pub const MAX_SENSOR_RANGE_M: f64 = 1.0e5;
 
 /// Whether detections carry the true landmark id.
@@ -63,21 +63,21 @@ pub struct SensorConfig {
     /// Known ids or anonymous detections (default `known_ids`).
     #[serde(default)]
     pub mode: IdMode,
-    /// Largest true range that can be detected [m].
+    /// Largest true range that can be detected \[m\].
     pub max_range_m: f64,
-    /// Smallest true range that can be detected [m] (default 0).
+    /// Smallest true range that can be detected \[m\] (default 0).
     #[serde(default)]
     pub min_range_m: f64,
-    /// Full field of view, centered straight ahead [deg] (default 360).
+    /// Full field of view, centered straight ahead \[deg\] (default 360).
     #[serde(default = "default_fov_deg")]
     pub fov_deg: f64,
-    /// Constant part of the range noise std [m] (default 0.1).
+    /// Constant part of the range noise std \[m\] (default 0.1).
     #[serde(default = "default_range_std_m")]
     pub range_std_m: f64,
     /// Range noise std per metre of true range, added to `range_std_m` (default 0).
     #[serde(default)]
     pub range_std_fraction: f64,
-    /// Bearing noise std [deg] (default 1).
+    /// Bearing noise std \[deg\] (default 1).
     #[serde(default = "default_bearing_std_deg")]
     pub bearing_std_deg: f64,
     /// Probability that a visible landmark is detected in a scan (default 1).
@@ -232,12 +232,12 @@ impl LandmarkSensor {
         step.is_multiple_of(u64::from(self.config.period_steps))
     }
 
-    /// Range noise std for a landmark at `true_range_m` [m].
+    /// Range noise std for a landmark at `true_range_m` \[m\].
     pub fn range_std_m(&self, true_range_m: f64) -> f64 {
         self.config.range_std_m + self.config.range_std_fraction * true_range_m
     }
 
-    /// Bearing noise std [rad].
+    /// Bearing noise std \[rad\].
     pub fn bearing_std_rad(&self) -> f64 {
         self.bearing_std_rad
     }

@@ -36,7 +36,7 @@ pub struct RobotStep {
     pub true_control: VelocityControl,
     /// Control reported by odometry (true control plus noise).
     pub measured_control: VelocityControl,
-    /// Duration of the step [s].
+    /// Duration of the step \[s\].
     pub dt_s: f64,
     /// Detections taken at the end of the step (empty on non-sensor steps).
     pub observations: Vec<Observation>,
@@ -61,7 +61,7 @@ pub struct RobotStep {
 pub struct SimStep {
     /// Step number, from 1.
     pub step: u64,
-    /// Time at the end of the step [s] (`step · dt_s`).
+    /// Time at the end of the step \[s\] (`step · dt_s`).
     pub t_s: f64,
     /// One entry per robot, in robot order.
     pub robots: Vec<RobotStep>,
@@ -193,7 +193,7 @@ impl Simulation {
         self.seed
     }
 
-    /// Step length [s].
+    /// Step length \[s\].
     pub fn dt_s(&self) -> f64 {
         self.dt_s
     }
@@ -208,7 +208,7 @@ impl Simulation {
         self.steps_done
     }
 
-    /// Simulated time so far [s].
+    /// Simulated time so far \[s\].
     pub fn t_s(&self) -> f64 {
         self.steps_done as f64 * self.dt_s
     }

@@ -20,17 +20,17 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 
-/// Default minimum distance between generated landmarks [m].
+/// Default minimum distance between generated landmarks \[m\].
 pub const DEFAULT_MIN_SEPARATION_M: f64 = 1.0;
 /// Rejection-sampling tries per generated landmark before giving up.
 pub const MAX_PLACEMENT_TRIES: usize = 1000;
 /// Largest number of landmarks a world may hold.
 pub const MAX_LANDMARKS: usize = 1_000_000;
-/// Default distance of corridor landmarks from their wall, inside the corridor [m].
+/// Default distance of corridor landmarks from their wall, inside the corridor \[m\].
 pub const DEFAULT_CORRIDOR_INSET_M: f64 = 0.3;
-/// Default distance of `rooms` and `aisles` landmarks from their wall, on its free side [m].
+/// Default distance of `rooms` and `aisles` landmarks from their wall, on its free side \[m\].
 pub const DEFAULT_WALL_LANDMARK_INSET_M: f64 = 0.3;
-/// Default door width of the `rooms` generator [m].
+/// Default door width of the `rooms` generator \[m\].
 pub const DEFAULT_DOOR_WIDTH_M: f64 = 1.2;
 /// Largest number of walls a world may hold (explicit and generated together).
 pub const MAX_WALLS: usize = 20_000;
@@ -41,32 +41,32 @@ pub const MAX_WALLS: usize = 20_000;
 pub struct Landmark {
     /// External id (reported with observations in known-ID mode).
     pub id: LandmarkId,
-    /// World x [m].
+    /// World x \[m\].
     pub x_m: f64,
-    /// World y [m].
+    /// World y \[m\].
     pub y_m: f64,
 }
 
 impl Landmark {
-    /// The position as `[x, y]` [m].
+    /// The position as `[x, y]` \[m\].
     pub fn position_m(&self) -> [f64; 2] {
         [self.x_m, self.y_m]
     }
 }
 
-/// A wall segment from `a` to `b` in the world frame [m]: what the lidar sees, and what hides
+/// A wall segment from `a` to `b` in the world frame \[m\]: what the lidar sees, and what hides
 /// landmarks from the landmark sensor.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Wall {
-    /// One end `[x, y]` [m].
+    /// One end `[x, y]` \[m\].
     pub a: [f64; 2],
-    /// The other end `[x, y]` [m].
+    /// The other end `[x, y]` \[m\].
     pub b: [f64; 2],
 }
 
 impl Wall {
-    /// Segment length [m].
+    /// Segment length \[m\].
     pub fn length_m(&self) -> f64 {
         (self.b[0] - self.a[0]).hypot(self.b[1] - self.a[1])
     }
@@ -76,9 +76,9 @@ impl Wall {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Rect {
-    /// Lower-left corner `[x, y]` [m].
+    /// Lower-left corner `[x, y]` \[m\].
     pub min_m: [f64; 2],
-    /// Upper-right corner `[x, y]` [m].
+    /// Upper-right corner `[x, y]` \[m\].
     pub max_m: [f64; 2],
 }
 
@@ -88,12 +88,12 @@ impl Rect {
         Self { min_m, max_m }
     }
 
-    /// Extent along x [m].
+    /// Extent along x \[m\].
     pub fn width_m(&self) -> f64 {
         self.max_m[0] - self.min_m[0]
     }
 
-    /// Extent along y [m].
+    /// Extent along y \[m\].
     pub fn height_m(&self) -> f64 {
         self.max_m[1] - self.min_m[1]
     }
@@ -169,30 +169,30 @@ pub enum WorldGenerator {
         count: usize,
         /// Number of cluster centers.
         clusters: usize,
-        /// Standard deviation of a landmark around its center, per axis [m].
+        /// Standard deviation of a landmark around its center, per axis \[m\].
         spread_m: f64,
     },
     /// A rectangular loop corridor: the outer wall is the area border, the inner wall the area
     /// shrunk by `width_m`. Landmarks line both walls every `spacing_m` (at least), `inset_m`
     /// inside the corridor, shifted along their wall by up to `±jitter_m`. Adds 8 walls.
     Corridor {
-        /// Corridor width, outer wall to inner wall [m].
+        /// Corridor width, outer wall to inner wall \[m\].
         width_m: f64,
-        /// Nominal landmark spacing along each wall [m].
+        /// Nominal landmark spacing along each wall \[m\].
         spacing_m: f64,
-        /// Largest shift of a landmark along its wall [m].
+        /// Largest shift of a landmark along its wall \[m\].
         #[serde(default)]
         jitter_m: f64,
-        /// Distance of the landmarks from their wall, inside the corridor [m].
+        /// Distance of the landmarks from their wall, inside the corridor \[m\].
         #[serde(default = "default_corridor_inset_m")]
         inset_m: f64,
     },
     /// A regular grid with `spacing_m`, centered in the area, each point shifted by a uniform
     /// offset of up to `±jitter_m` per axis.
     Grid {
-        /// Distance between neighbouring grid points [m].
+        /// Distance between neighbouring grid points \[m\].
         spacing_m: f64,
-        /// Largest shift per axis [m].
+        /// Largest shift per axis \[m\].
         #[serde(default)]
         jitter_m: f64,
     },
@@ -207,22 +207,22 @@ pub enum WorldGenerator {
     /// `landmark_spacing_m` interval at its middle, shifted along the wall by up to
     /// `±jitter_m`; without it the world has walls only.
     Rooms {
-        /// Depth of the rooms, outer wall to corridor wall [m].
+        /// Depth of the rooms, outer wall to corridor wall \[m\].
         room_depth_m: f64,
-        /// Nominal room width along the corridor [m].
+        /// Nominal room width along the corridor \[m\].
         room_width_m: f64,
-        /// Corridor width [m].
+        /// Corridor width \[m\].
         corridor_width_m: f64,
-        /// Door width [m] (default 1.2).
+        /// Door width \[m\] (default 1.2).
         #[serde(default = "default_door_width_m")]
         door_width_m: f64,
-        /// Nominal landmark spacing along a wall [m] (default: no landmarks).
+        /// Nominal landmark spacing along a wall \[m\] (default: no landmarks).
         #[serde(default)]
         landmark_spacing_m: Option<f64>,
-        /// Distance of the landmarks from their wall, on the free side [m] (default 0.3).
+        /// Distance of the landmarks from their wall, on the free side \[m\] (default 0.3).
         #[serde(default = "default_wall_landmark_inset_m")]
         landmark_inset_m: f64,
-        /// Largest shift of a landmark along its wall [m] (default 0).
+        /// Largest shift of a landmark along its wall \[m\] (default 0).
         #[serde(default)]
         jitter_m: f64,
     },
@@ -239,22 +239,22 @@ pub enum WorldGenerator {
         /// Blocks per row (default 1).
         #[serde(default = "default_sections")]
         sections: usize,
-        /// Depth of a row of shelving, along y [m].
+        /// Depth of a row of shelving, along y \[m\].
         shelf_depth_m: f64,
-        /// Free space between neighbouring rows [m].
+        /// Free space between neighbouring rows \[m\].
         aisle_width_m: f64,
-        /// Free space between the blocks of a row [m] (default `aisle_width_m`).
+        /// Free space between the blocks of a row \[m\] (default `aisle_width_m`).
         #[serde(default)]
         cross_aisle_width_m: Option<f64>,
-        /// Free space between the shelving and the outer wall [m].
+        /// Free space between the shelving and the outer wall \[m\].
         end_aisle_m: f64,
-        /// Nominal landmark spacing along a wall [m] (default: no landmarks).
+        /// Nominal landmark spacing along a wall \[m\] (default: no landmarks).
         #[serde(default)]
         landmark_spacing_m: Option<f64>,
-        /// Distance of the landmarks from their wall, on the free side [m] (default 0.3).
+        /// Distance of the landmarks from their wall, on the free side \[m\] (default 0.3).
         #[serde(default = "default_wall_landmark_inset_m")]
         landmark_inset_m: f64,
-        /// Largest shift of a landmark along its wall [m] (default 0).
+        /// Largest shift of a landmark along its wall \[m\] (default 0).
         #[serde(default)]
         jitter_m: f64,
     },
@@ -306,7 +306,7 @@ pub struct WorldSpec {
     /// gives a new world; set it to keep one world while varying the noise.
     #[serde(default)]
     pub seed: Option<u64>,
-    /// Minimum distance between generated landmarks [m] (explicit lists are taken as given).
+    /// Minimum distance between generated landmarks \[m\] (explicit lists are taken as given).
     #[serde(default = "default_min_separation_m")]
     pub min_separation_m: f64,
     /// Explicit landmarks (exclusive with `generator`). May be empty when there are walls.

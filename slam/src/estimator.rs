@@ -37,9 +37,9 @@ pub fn validate_dt(dt_s: f64) -> Result<(), SlamError> {
 /// A range-bearing measurement in the robot frame (bearing 0 = straight ahead, CCW positive).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct RangeBearing {
-    /// Range to the landmark [m].
+    /// Range to the landmark \[m\].
     pub range_m: f64,
-    /// Bearing to the landmark [rad].
+    /// Bearing to the landmark \[rad\].
     pub bearing_rad: f64,
 }
 
@@ -69,9 +69,9 @@ impl Observation {
 pub struct LandmarkEstimate {
     /// The landmark's id.
     pub id: LandmarkId,
-    /// Mean position [m].
+    /// Mean position \[m\].
     pub mean: Vector2<f64>,
-    /// Marginal covariance [m²].
+    /// Marginal covariance \[m²\].
     pub cov: Matrix2<f64>,
 }
 

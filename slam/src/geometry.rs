@@ -19,11 +19,11 @@ pub fn wrap_angle(angle_rad: f64) -> f64 {
 /// A planar pose, equivalently an SE(2) transform `parent_from_child`.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Pose2 {
-    /// Translation along the parent x axis [m].
+    /// Translation along the parent x axis \[m\].
     pub x: f64,
-    /// Translation along the parent y axis [m].
+    /// Translation along the parent y axis \[m\].
     pub y: f64,
-    /// Rotation from the parent to the child frame [rad], kept in `[-π, π)`.
+    /// Rotation from the parent to the child frame \[rad\], kept in `[-π, π)`.
     pub theta: f64,
 }
 

@@ -10,15 +10,15 @@ use crate::estimator::RangeBearing;
 use crate::geometry::{Pose2, wrap_angle};
 use nalgebra::{Matrix2, Matrix2x3, Vector2};
 
-/// Smallest range at which the model is evaluated [m]: below it the bearing is undefined.
+/// Smallest range at which the model is evaluated \[m\]: below it the bearing is undefined.
 pub const MIN_RANGE_M: f64 = 1e-6;
 
 /// A range-bearing sensor with independent Gaussian noise on range and bearing.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RangeBearingModel {
-    /// Range noise std [m].
+    /// Range noise std \[m\].
     pub range_std_m: f64,
-    /// Bearing noise std [rad].
+    /// Bearing noise std \[rad\].
     pub bearing_std_rad: f64,
 }
 

@@ -131,11 +131,11 @@ impl VelocityMotionModel {
 /// (Probabilistic Robotics Table 5.6).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct OdometryControl {
-    /// First rotation, towards the direction of travel [rad].
+    /// First rotation, towards the direction of travel \[rad\].
     pub rot1_rad: f64,
-    /// Translation [m].
+    /// Translation \[m\].
     pub trans_m: f64,
-    /// Second rotation, to the final heading [rad].
+    /// Second rotation, to the final heading \[rad\].
     pub rot2_rad: f64,
 }
 

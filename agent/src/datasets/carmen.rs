@@ -61,7 +61,7 @@ use std::collections::BTreeMap;
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
 use std::path::{Path, PathBuf};
 
-/// A reading within this distance of [`LaserScan::max_range_m`] means "no return" [m].
+/// A reading within this distance of [`LaserScan::max_range_m`] means "no return" \[m\].
 pub const NO_RETURN_MARGIN_M: f32 = 0.25;
 
 /// Default noise of [`OdometryNoise`]: `α₁..α₄` of Probabilistic Robotics Table 5.6. Each
@@ -79,7 +79,7 @@ pub const DEFAULT_ODOMETRY_ALPHA: [f64; 4] = [0.0025, 0.0001, 0.0025, 0.0001];
 pub struct LaserScan {
     /// 1-based line of the scan in the log.
     pub line: usize,
-    /// Time [s]: the message's `ipc_timestamp`, raised to the previous scan's time where it
+    /// Time \[s\]: the message's `ipc_timestamp`, raised to the previous scan's time where it
     /// goes backwards (see the [module documentation](self)).
     pub t_s: f64,
     /// Pose of the laser (`FLASER` `x y θ`, `ROBOTLASER1` laser pose). In a corrected log
@@ -88,17 +88,17 @@ pub struct LaserScan {
     /// The robot's odometry pose (`FLASER` `odom_x odom_y odom_θ`, `ROBOTLASER1` robot pose).
     /// In a corrected log it equals [`LaserScan::world_from_laser`].
     pub odom_from_robot: Pose2,
-    /// The range of each beam, in beam order [m].
+    /// The range of each beam, in beam order \[m\].
     pub ranges_m: Vec<f32>,
-    /// Direction of beam 0 in the laser frame (x forward, counter-clockwise) [rad].
+    /// Direction of beam 0 in the laser frame (x forward, counter-clockwise) \[rad\].
     pub angle_min_rad: f64,
-    /// Angle between consecutive beams [rad].
+    /// Angle between consecutive beams \[rad\].
     pub angle_increment_rad: f64,
-    /// Angle from the first to the last beam, `(n − 1)·increment` [rad]: 179° for the
+    /// Angle from the first to the last beam, `(n − 1)·increment` \[rad\]: 179° for the
     /// 180-beam `FLASER` logs (beams at −90°…+89°), 180° for 181 beams.
     pub fov_rad: f64,
     /// The sensor's maximum range: readings within [`NO_RETURN_MARGIN_M`] of it are no
-    /// returns [m].
+    /// returns \[m\].
     pub max_range_m: f32,
 }
 
@@ -108,7 +108,7 @@ impl LaserScan {
         self.ranges_m.len()
     }
 
-    /// Direction of beam `i` in the laser frame [rad].
+    /// Direction of beam `i` in the laser frame \[rad\].
     pub fn beam_angle_rad(&self, i: usize) -> f64 {
         self.angle_min_rad + i as f64 * self.angle_increment_rad
     }
@@ -124,7 +124,7 @@ impl LaserScan {
 pub struct OdometryReading {
     /// 1-based line in the log.
     pub line: usize,
-    /// `ipc_timestamp` [s].
+    /// `ipc_timestamp` \[s\].
     pub t_s: f64,
     /// The odometry pose.
     pub odom_from_robot: Pose2,

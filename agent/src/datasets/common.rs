@@ -223,7 +223,7 @@ pub fn sort_by_time<const N: usize>(rows: &mut [Row<N>]) -> usize {
 /// A pose at a time.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TimedPose {
-    /// Time [s] (the dataset's clock).
+    /// Time \[s\] (the dataset's clock).
     pub t_s: f64,
     /// The pose, `world_from_robot`.
     pub pose: Pose2,
@@ -258,12 +258,12 @@ impl PoseTrack {
         self.samples.is_empty()
     }
 
-    /// Time of the first sample [s].
+    /// Time of the first sample \[s\].
     pub fn start_s(&self) -> Option<f64> {
         self.samples.first().map(|s| s.t_s)
     }
 
-    /// Time of the last sample [s].
+    /// Time of the last sample \[s\].
     pub fn end_s(&self) -> Option<f64> {
         self.samples.last().map(|s| s.t_s)
     }
@@ -299,14 +299,14 @@ pub enum ReplayEvent {
     /// A new velocity control at the robot reference point, held from `t_s` until the next
     /// control (zero-order hold, as the robots executed their commands).
     Control {
-        /// Time [s].
+        /// Time \[s\].
         t_s: f64,
         /// The control.
         control: VelocityControl,
     },
     /// All landmark observations taken at `t_s` (one scan), robot frame.
     Scan {
-        /// Time [s].
+        /// Time \[s\].
         t_s: f64,
         /// The observations (`id: Some` with known correspondences, `None` otherwise).
         observations: Vec<Observation>,
@@ -314,7 +314,7 @@ pub enum ReplayEvent {
 }
 
 impl ReplayEvent {
-    /// The event's time [s].
+    /// The event's time \[s\].
     pub fn t_s(&self) -> f64 {
         match self {
             ReplayEvent::Control { t_s, .. } | ReplayEvent::Scan { t_s, .. } => *t_s,

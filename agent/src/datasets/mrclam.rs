@@ -48,13 +48,13 @@ pub fn is_robot_subject(subject: u32) -> bool {
 pub struct LandmarkTruth {
     /// Subject id (6–20); also the landmark id given to the filters.
     pub subject: u32,
-    /// x [m].
+    /// x \[m\].
     pub x_m: f64,
-    /// y [m].
+    /// y \[m\].
     pub y_m: f64,
-    /// Standard deviation of x over the survey [m].
+    /// Standard deviation of x over the survey \[m\].
     pub x_std_m: f64,
-    /// Standard deviation of y over the survey [m].
+    /// Standard deviation of y over the survey \[m\].
     pub y_std_m: f64,
 }
 
@@ -158,7 +158,7 @@ impl MrclamRobot {
         merge_events(controls, scans)
     }
 
-    /// Time of the first odometry row [s].
+    /// Time of the first odometry row \[s\].
     pub fn start_s(&self) -> Option<f64> {
         self.odometry.first().map(|o| o.t_s)
     }

@@ -37,42 +37,42 @@ use fleetmap_slam::{Observation, RangeBearing, VelocityControl};
 use std::f64::consts::{FRAC_PI_2, PI};
 use std::path::{Path, PathBuf};
 
-/// Largest accepted |steering angle| [rad].
+/// Largest accepted |steering angle| \[rad\].
 pub const MAX_STEERING_RAD: f64 = 1.0;
 
 /// Speed no GPS track of this car can exceed [m/s]: the encoder never reads above 6.7 m/s.
 pub const GPS_MAX_SPEED_MPS: f64 = 10.0;
 
 /// Distance beyond `GPS_MAX_SPEED_MPS · Δt` that a fix must be from both of its neighbours to
-/// count as a jump [m] (several times the GPS noise, so ordinary noise never qualifies).
+/// count as a jump \[m\] (several times the GPS noise, so ordinary noise never qualifies).
 pub const GPS_JUMP_SLACK_M: f64 = 5.0;
 
 /// One row of `inputs.dat`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VehicleInput {
-    /// Time [s].
+    /// Time \[s\].
     pub t_s: f64,
     /// Speed of the rear-left wheel encoder [m/s].
     pub encoder_speed_mps: f64,
-    /// Steering angle α, left positive [rad].
+    /// Steering angle α, left positive \[rad\].
     pub steering_rad: f64,
 }
 
 /// One tree detected in a laser scan.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TreeDetection {
-    /// Range from the laser [m].
+    /// Range from the laser \[m\].
     pub range_m: f64,
-    /// Bearing in the laser frame, 0…π, π/2 = straight ahead [rad].
+    /// Bearing in the laser frame, 0…π, π/2 = straight ahead \[rad\].
     pub laser_bearing_rad: f64,
-    /// Estimated trunk diameter [m] (a possible landmark signature; unused by the filters).
+    /// Estimated trunk diameter \[m\] (a possible landmark signature; unused by the filters).
     pub diameter_m: f64,
 }
 
 /// All trees detected in one laser scan.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TreeScan {
-    /// Time [s].
+    /// Time \[s\].
     pub t_s: f64,
     /// The detections, in file order.
     pub trees: Vec<TreeDetection>,
@@ -81,11 +81,11 @@ pub struct TreeScan {
 /// One GPS fix.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GpsFix {
-    /// Time [s].
+    /// Time \[s\].
     pub t_s: f64,
-    /// East-ish coordinate [m], roughly in the vehicle start frame.
+    /// East-ish coordinate \[m\], roughly in the vehicle start frame.
     pub x_m: f64,
-    /// North-ish coordinate [m].
+    /// North-ish coordinate \[m\].
     pub y_m: f64,
 }
 
@@ -120,11 +120,11 @@ pub struct VictoriaDataset {
 /// The geometry of the ACFR utility car (Guivant & Nebot's vehicle model).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AckermannGeometry {
-    /// Distance between the rear and the front axle, L [m].
+    /// Distance between the rear and the front axle, L \[m\].
     pub wheelbase_m: f64,
-    /// Lateral offset of the speed encoder (rear-left wheel) from the rear-axle centre, H [m].
+    /// Lateral offset of the speed encoder (rear-left wheel) from the rear-axle centre, H \[m\].
     pub encoder_offset_m: f64,
-    /// Laser position in the rear-axle frame (x forward, y left), (a, b) [m].
+    /// Laser position in the rear-axle frame (x forward, y left), (a, b) \[m\].
     pub laser_offset_m: [f64; 2],
 }
 

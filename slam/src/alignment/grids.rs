@@ -88,10 +88,10 @@ const SEARCH_LATTICE_POSES: usize = 1 << 28;
 /// Settings of [`align_grids`]. See the [module docs](self) for what each step does.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GridAlignmentConfig {
-    /// Cell size of the global search [m]; an integer multiple of the maps' resolution.
+    /// Cell size of the global search \[m\]; an integer multiple of the maps' resolution.
     /// Default 0.2 (4 cells at 5 cm): a 40 m × 40 m map pair is a ±200-cell window.
     pub search_resolution_m: f64,
-    /// Widest rotation sector of one correlative search [rad]. Default 30° (12 hypotheses).
+    /// Widest rotation sector of one correlative search \[rad\]. Default 30° (12 hypotheses).
     pub max_sector_rad: f64,
     /// Most of B's occupied coarse cells used as search points. Default 400 (80 m of wall).
     pub max_points: usize,
@@ -126,9 +126,9 @@ pub struct GridAlignmentConfig {
     /// of them (two buildings corner to corner) saw no space in common.
     pub min_shared_free_cells: usize,
     /// Hypotheses closer than this in translation (and [`Self::distinct_rad`] in rotation) to
-    /// the best are the same hypothesis [m]. Default 1.0.
+    /// the best are the same hypothesis \[m\]. Default 1.0.
     pub distinct_m: f64,
-    /// See [`Self::distinct_m`] [rad]. Default 10°.
+    /// See [`Self::distinct_m`] \[rad\]. Default 10°.
     pub distinct_rad: f64,
     /// Largest support of a distinct rival, as a fraction of the best's. Default 0.7.
     pub max_rival_ratio: f64,
@@ -141,9 +141,9 @@ pub struct GridAlignmentConfig {
     /// overlap.
     pub contradiction_weight: f64,
     /// Std of each map's own distortion in translation, added to the matcher's covariance
-    /// [m]. Default 0.1.
+    /// \[m\]. Default 0.1.
     pub map_distortion_sigma_m: f64,
-    /// Std of each map's own distortion in rotation [rad]. Default 1°.
+    /// Std of each map's own distortion in rotation \[rad\]. Default 1°.
     pub map_distortion_sigma_rad: f64,
 }
 

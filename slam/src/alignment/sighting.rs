@@ -49,9 +49,9 @@ pub struct PoseWithCovariance {
 /// Noise of a robot-robot range-bearing measurement (standard deviations).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SightingNoise {
-    /// Range σ [m].
+    /// Range σ \[m\].
     pub range_std_m: f64,
-    /// Bearing σ [rad].
+    /// Bearing σ \[rad\].
     pub bearing_std_rad: f64,
 }
 

@@ -44,7 +44,7 @@ pub struct AssociationConfig {
     /// How much nearer than the runner-up the chosen landmark must be [χ² units].
     pub ambiguity_margin: f64,
     /// After EM converges: search moves of single tracks scored by the objective itself
-    /// ([`local_search`]); `None`: none.
+    /// (`local_search`); `None`: none.
     pub local_search: Option<LocalSearchConfig>,
 }
 
@@ -59,10 +59,10 @@ impl Default for AssociationConfig {
     }
 }
 
-/// Settings of [`local_search`].
+/// Settings of `local_search`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LocalSearchConfig {
-    /// Candidate landmarks for a track lie within this distance of its current one [m].
+    /// Candidate landmarks for a track lie within this distance of its current one \[m\].
     pub radius_m: f64,
     /// Most moves accepted in one search.
     pub max_moves: usize,

@@ -29,7 +29,7 @@
 //! otherwise becomes a landmark of its own. One robot's tracks are distinct landmarks (each
 //! joins a different one). Robots are visited in turn and each move is seen by the next robot,
 //! so two halves of a duplicated landmark join rather than trade places. Once EM has
-//! converged, [`assoc::local_search`] tries single moves and swaps scored by the objective
+//! converged, `assoc::local_search` tries single moves and swaps scored by the objective
 //! itself (plus a BIC charge per landmark) with the robot re-localized, which catches what
 //! the gated step cannot: a robot whose poses were bent to fit several wrong links.
 //!
@@ -63,7 +63,7 @@
 //! about its landmark is capped near `1/σ_b²`: joining two halves of `k_a` and `k_b` tracks
 //! whose points stand `d` apart costs about `k_a k_b / (k_a + k_b) · d² / σ_b²`, what the data
 //! say about them once the per-track error is admitted. The M-step fits each landmark and its
-//! tracks' offsets jointly ([`fit_landmark_with_offsets`]); the other steps see each track's
+//! tracks' offsets jointly (`fit_landmark_with_offsets`); the other steps see each track's
 //! landmark at `m + b_t` ([`EmProblem::track_point`]); the prior is a term of the objective
 //! ([`Cost::track_offsets`]), which every step still lowers. What the data identify is less
 //! than the offsets themselves: their mean per landmark is the landmark, and their mean per
@@ -354,7 +354,7 @@ pub struct EmReport {
     pub converged: bool,
     /// Robots whose trajectory no observation fixes (left as given).
     pub unconstrained_robots: Vec<usize>,
-    /// Track moves the local search kept ([`assoc::local_search`]).
+    /// Track moves the local search kept (`assoc::local_search`).
     pub local_search_moves: usize,
 }
 

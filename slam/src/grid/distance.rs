@@ -26,10 +26,10 @@ use nalgebra::Vector2;
 /// Distance to the nearest obstacle at a world point, capped at [`Self::max_distance_m`].
 pub trait ObstacleDistance {
     /// Distance from the centre of the cell holding `point_in_world` to the nearest occupied
-    /// cell centre [m], at most [`Self::max_distance_m`] (also where nothing is known).
+    /// cell centre \[m\], at most [`Self::max_distance_m`] (also where nothing is known).
     fn distance_to_obstacle_m(&self, point_in_world: &Vector2<f64>) -> f64;
 
-    /// The cap on distances [m].
+    /// The cap on distances \[m\].
     fn max_distance_m(&self) -> f64;
 }
 
@@ -84,17 +84,17 @@ impl LikelihoodField {
         self.distance_m.rect()
     }
 
-    /// Side of a cell [m].
+    /// Side of a cell \[m\].
     pub fn resolution_m(&self) -> f64 {
         self.resolution_m
     }
 
-    /// The distances [m], row-major over [`Self::rect`].
+    /// The distances \[m\], row-major over [`Self::rect`].
     pub fn distances(&self) -> &Raster<f32> {
         &self.distance_m
     }
 
-    /// Distance at `cell` [m] (the cap outside the region).
+    /// Distance at `cell` \[m\] (the cap outside the region).
     pub fn distance_at_cell_m(&self, cell: CellIndex) -> f64 {
         self.distance_m.get(cell).map_or(self.max_distance_m, f64::from)
     }

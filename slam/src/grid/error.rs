@@ -27,9 +27,9 @@ pub enum GridError {
     OutOfBounds {
         /// Which point (e.g. "world_from_sensor", "beam end point").
         what: &'static str,
-        /// Its x [m].
+        /// Its x \[m\].
         x_m: f64,
-        /// Its y [m].
+        /// Its y \[m\].
         y_m: f64,
     },
     /// A region larger than [`MAX_RASTER_CELLS`](super::MAX_RASTER_CELLS).

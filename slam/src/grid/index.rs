@@ -212,7 +212,7 @@ pub fn cell_of_point(point_in_world: &Vector2<f64>, resolution_m: f64) -> Option
     Some(CellIndex { x: x as i32, y: y as i32 })
 }
 
-/// The world position of the centre of `cell` [m].
+/// The world position of the centre of `cell` \[m\].
 pub fn cell_center(cell: CellIndex, resolution_m: f64) -> Vector2<f64> {
     Vector2::new((f64::from(cell.x) + 0.5) * resolution_m, (f64::from(cell.y) + 0.5) * resolution_m)
 }

@@ -23,7 +23,7 @@ pub struct LikelihoodFieldModel {
     /// Default 0.05. `z_hit + z_rand ≤ 1`; the rest of the book's mixture, `z_max`, is the
     /// weight of no-return readings, which this model skips.
     pub z_rand: f64,
-    /// Std of the end point's distance to the nearest obstacle [m]. Default 0.1: range noise,
+    /// Std of the end point's distance to the nearest obstacle \[m\]. Default 0.1: range noise,
     /// the grid's half-cell quantization and the spread of a particle cloud all widen it.
     pub sigma_hit_m: f64,
 }

@@ -66,7 +66,7 @@ use std::sync::Arc;
 /// Resolution and clamping of a grid.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GridConfig {
-    /// Side of a cell [m]. Default 0.05 (the resolution at which Grisetti et al.'s grid RBPF
+    /// Side of a cell \[m\]. Default 0.05 (the resolution at which Grisetti et al.'s grid RBPF
     /// scan-matches, per the CSE-571 notes in `../shared/seeds/003_*.txt`).
     pub resolution_m: f64,
     /// Lower clamp of the log-odds. Default −2.0 (p ≈ 0.12).
@@ -169,7 +169,7 @@ impl OccupancyGrid {
         &self.config
     }
 
-    /// Side of a cell [m].
+    /// Side of a cell \[m\].
     pub fn resolution_m(&self) -> f64 {
         self.config.resolution_m
     }
@@ -188,7 +188,7 @@ impl OccupancyGrid {
         })
     }
 
-    /// The centre of `cell` in the world frame [m].
+    /// The centre of `cell` in the world frame \[m\].
     pub fn cell_center(&self, cell: CellIndex) -> Vector2<f64> {
         cell_center(cell, self.config.resolution_m)
     }

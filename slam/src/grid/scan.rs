@@ -14,22 +14,22 @@ use nalgebra::Vector2;
 /// One sweep of a planar range finder.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scan {
-    /// Angle of the first beam in the sensor frame [rad].
+    /// Angle of the first beam in the sensor frame \[rad\].
     pub angle_min_rad: f64,
-    /// Angle between consecutive beams [rad] (negative for clockwise sweeps).
+    /// Angle between consecutive beams \[rad\] (negative for clockwise sweeps).
     pub angle_increment_rad: f64,
-    /// Readings below this are invalid [m].
+    /// Readings below this are invalid \[m\].
     pub range_min_m: f64,
-    /// Readings at or above this are "no return" [m]: the sensor's maximum range `z_max`.
+    /// Readings at or above this are "no return" \[m\]: the sensor's maximum range `z_max`.
     pub range_max_m: f64,
-    /// One reading per beam [m].
+    /// One reading per beam \[m\].
     pub ranges_m: Vec<f32>,
 }
 
 /// What a reading says.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Reading {
-    /// An obstacle at this range [m].
+    /// An obstacle at this range \[m\].
     Hit(f64),
     /// Nothing within `range_max_m`.
     NoReturn,
@@ -59,7 +59,7 @@ impl Scan {
         Ok(())
     }
 
-    /// Angle of beam `beam` in the sensor frame [rad].
+    /// Angle of beam `beam` in the sensor frame \[rad\].
     pub fn beam_angle_rad(&self, beam: usize) -> f64 {
         self.angle_min_rad + beam as f64 * self.angle_increment_rad
     }
@@ -81,7 +81,7 @@ impl Scan {
         (0..self.ranges_m.len()).map(|i| (self.beam_angle_rad(i), self.reading(i)))
     }
 
-    /// The end points of the hits in the sensor frame [m], in beam order.
+    /// The end points of the hits in the sensor frame \[m\], in beam order.
     pub fn hit_points_in_sensor(&self) -> Vec<Vector2<f64>> {
         self.beams()
             .filter_map(|(angle, reading)| match reading {

@@ -48,7 +48,7 @@ pub struct InverseSensorModel {
     /// count for about twice a miss: a cell passed by many beams of a wall seen at a grazing
     /// angle, and hit by some, stays occupied.
     pub log_odds_free: f32,
-    /// Readings beyond this are treated as "no return" at this range [m]; `None` uses every
+    /// Readings beyond this are treated as "no return" at this range \[m\]; `None` uses every
     /// reading up to the scan's `range_max_m`.
     pub usable_range_m: Option<f64>,
 }

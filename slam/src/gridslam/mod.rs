@@ -81,16 +81,16 @@ pub struct GridSlamConfig {
     pub scan_match: ScanMatchConfig,
     /// The likelihood-field model `p(z | m, x)` of the weights.
     pub likelihood: LikelihoodFieldModel,
-    /// Cap on the distance to the nearest obstacle in the likelihood field [m]. Default 0.3,
+    /// Cap on the distance to the nearest obstacle in the likelihood field \[m\]. Default 0.3,
     /// 3 σ_hit of the default model: beyond it the Gaussian term is below 1.1 % of its peak.
     pub likelihood_max_distance_m: f64,
     /// Resample when `N_eff < resample_threshold · particles`. Default 0.5 (Grisetti et al.
     /// §IV-B, GMapping's `resampleThreshold`).
     pub resample_threshold: f64,
-    /// Process a scan once the robot has travelled this far since the last one [m].
+    /// Process a scan once the robot has travelled this far since the last one \[m\].
     /// Default 0.1 (GMapping's `linearUpdate`).
     pub min_travel_m: f64,
-    /// … or turned this much [rad]. Default 5° (GMapping's `angularUpdate` is 0.5 rad; 5° keeps
+    /// … or turned this much \[rad\]. Default 5° (GMapping's `angularUpdate` is 0.5 rad; 5° keeps
     /// consecutive scans well inside the matcher's 10° window).
     pub min_rotation_rad: f64,
     /// Draw poses from the scan-matched Gaussian proposal (true, default) or from the motion
@@ -106,10 +106,10 @@ pub struct GridSlamConfig {
     /// separates its prediction from its match. `None` searches the fixed window of
     /// `scan_match`.
     pub match_window_sigmas: Option<f64>,
-    /// Smallest linear half-window with [`Self::match_window_sigmas`] [m]. Default 0.1 (two
+    /// Smallest linear half-window with [`Self::match_window_sigmas`] \[m\]. Default 0.1 (two
     /// cells at 5 cm): odometry that is better than its model says still slips.
     pub min_match_window_m: f64,
-    /// Smallest angular half-window with [`Self::match_window_sigmas`] [rad]. Default 2°.
+    /// Smallest angular half-window with [`Self::match_window_sigmas`] \[rad\]. Default 2°.
     pub min_match_window_rad: f64,
     /// Use every `match_beam_stride`-th hit of a scan for the proposal: the scan match, the
     /// lattice scoring and the weights (GMapping's `lskip`; AMCL weights with 30–60 beams).
@@ -220,11 +220,11 @@ pub enum GridSlamError {
     NonFinitePose {
         /// Which input ("odometry_delta", "robot_from_sensor", "initial_pose").
         what: &'static str,
-        /// x [m].
+        /// x \[m\].
         x: f64,
-        /// y [m].
+        /// y \[m\].
         y: f64,
-        /// θ [rad].
+        /// θ \[rad\].
         theta: f64,
     },
     /// The motion model's process covariance is not positive definite.
@@ -276,9 +276,9 @@ pub enum UpdateOutcome {
     /// The robot has not moved far enough since the last processed scan: only the odometry
     /// was accumulated.
     Skipped {
-        /// Translation accumulated since the last processed scan [m].
+        /// Translation accumulated since the last processed scan \[m\].
         pending_translation_m: f64,
-        /// Rotation accumulated since the last processed scan [rad].
+        /// Rotation accumulated since the last processed scan \[rad\].
         pending_rotation_rad: f64,
     },
     /// The scan was processed.

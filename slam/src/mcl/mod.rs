@@ -89,7 +89,7 @@ pub struct MclConfig {
     /// by ~1 m. σ_hit = 0.3 m with the cap at 3σ keeps such a particle in the Gaussian's
     /// support; the estimate stays precise since its std is about σ_hit / √max_beams ≈ 5 cm.
     pub likelihood: LikelihoodFieldModel,
-    /// Cap on the distance to the nearest obstacle in the field [m]. Default 0.9, 3 σ_hit
+    /// Cap on the distance to the nearest obstacle in the field \[m\]. Default 0.9, 3 σ_hit
     /// (the Gaussian term is below 1.1 % of its peak beyond).
     pub likelihood_max_distance_m: f64,
     /// Beams weighted per scan, evenly spaced (a stride over the scan). Default 30 (AMCL's
@@ -184,11 +184,11 @@ pub enum MclError {
     NonFinitePose {
         /// Which input ("odometry_delta", "robot_from_sensor", "mean").
         what: &'static str,
-        /// x [m].
+        /// x \[m\].
         x: f64,
-        /// y [m].
+        /// y \[m\].
         y: f64,
-        /// θ [rad].
+        /// θ \[rad\].
         theta: f64,
     },
     /// A prior covariance that is not finite and positive definite.

@@ -60,18 +60,18 @@ pub const MAX_LATTICE_POSES: usize = 1 << 22;
 /// Search window, table and refinement settings of [`match_scan`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ScanMatchConfig {
-    /// Half-width of the translation window along world x and y [m]. Default 0.5: several
+    /// Half-width of the translation window along world x and y \[m\]. Default 0.5: several
     /// times the odometry error over one 10 Hz step, so that slip and bumps stay inside.
     pub linear_window_m: f64,
-    /// Half-width of the rotation window [rad]. Default 10°.
+    /// Half-width of the rotation window \[rad\]. Default 10°.
     pub angular_window_rad: f64,
-    /// Rotation step [rad]; `None` (default) for the angle that moves the farthest end point
+    /// Rotation step \[rad\]; `None` (default) for the angle that moves the farthest end point
     /// by one cell, the coarsest step that still lets every point reach every cell.
     pub angular_step_rad: Option<f64>,
     /// Pooled levels above the table: the coarsest search nodes are `2^depth` cells wide.
     /// Default 4 (16 cells, 0.8 m at 5 cm: a 0.5 m window is 2 × 2 nodes per rotation).
     pub branch_depth: u32,
-    /// Std of the table's Gaussian kernel [m]. Default 0.05 (one cell at the default
+    /// Std of the table's Gaussian kernel \[m\]. Default 0.05 (one cell at the default
     /// resolution): wide enough for a smooth interpolated surface and a convergence basin of a
     /// lattice step, narrow enough that walls 2–3 cells apart stay separate. Keep it at least
     /// about the grid resolution.
@@ -159,7 +159,7 @@ pub struct Match {
     pub correlative_score: f64,
     /// End points used.
     pub points: usize,
-    /// Rotation step of the lattice [rad].
+    /// Rotation step of the lattice \[rad\].
     pub angular_step_rad: f64,
     /// Search nodes scored by branch and bound (of all levels).
     pub nodes_scored: usize,
@@ -183,11 +183,11 @@ pub enum ScanMatchError {
     /// The prior pose has NaN or infinite components.
     #[error("prior pose ({x}, {y}, {theta}) is not finite")]
     NonFinitePrior {
-        /// x [m].
+        /// x \[m\].
         x: f64,
-        /// y [m].
+        /// y \[m\].
         y: f64,
-        /// θ [rad].
+        /// θ \[rad\].
         theta: f64,
     },
     /// The scan, or the region it covers, was rejected by the grid.
