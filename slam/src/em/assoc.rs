@@ -496,6 +496,7 @@ fn best_regroup(
     }
     let landmarks: Vec<usize> = members.keys().copied().collect();
     let mut screened: Vec<Regroup> = Vec::new();
+    let mut scratch = problem.clone();
     for (i, &a) in landmarks.iter().enumerate() {
         for &b in &landmarks[i + 1..] {
             if (problem.landmarks[a] - problem.landmarks[b]).norm() > search.radius_m {
@@ -533,12 +534,26 @@ fn best_regroup(
                 {
                     continue;
                 }
-                let mut trial = problem.clone();
+                // Screened in one scratch copy, put back afterwards: the refit touches only the
+                // pair's two landmarks and its tracks' assignments and offsets.
+                let landmarks_before = [scratch.landmarks[a], scratch.landmarks[b]];
+                let tracks_before: Vec<(TrackKey, usize, Option<Vector2<f64>>)> = placed
+                    .iter()
+                    .map(|(key, _)| (*key, scratch.assignment[key], scratch.track_offsets.get(key).copied()))
+                    .collect();
                 for &(key, l) in &placed {
-                    trial.assignment.insert(key, l);
+                    scratch.assignment.insert(key, l);
                 }
-                super::map_some_landmarks(&mut trial, settle_config, &[a, b]);
-                screened.push(Regroup { screened: objective(&trial), pair: [a, b], placed });
+                super::map_some_landmarks(&mut scratch, settle_config, &[a, b]);
+                screened.push(Regroup { screened: objective(&scratch), pair: [a, b], placed });
+                [scratch.landmarks[a], scratch.landmarks[b]] = landmarks_before;
+                for (key, l, offset) in tracks_before {
+                    scratch.assignment.insert(key, l);
+                    match offset {
+                        Some(kept) => scratch.track_offsets.insert(key, kept),
+                        None => scratch.track_offsets.remove(&key),
+                    };
+                }
             }
         }
     }
