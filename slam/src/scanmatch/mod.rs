@@ -372,9 +372,13 @@ pub(crate) fn match_points(
         }
     }
     let reach = CellRect::spanning(min, max);
-    // Room for every translation of every search node (so no translated point leaves its row of
-    // the table), and for the 4×4 bicubic neighbourhood.
-    let rect = reach.expanded(window_cells + (1 << config.branch_depth) + 2);
+    // Room for every translation of the lattice, which is every node's first translation (so
+    // no translated point leaves its row of the table), plus 4 cells: the refinement's one
+    // lattice step, the 4×4 bicubic neighbourhood, and the two cells the RBPF proposal's field
+    // adds around the matched end points (`gridslam::proposal`). A pooled node's block may reach
+    // past the table's edge: it then bounds the translations inside the window, the only ones
+    // the search scores, and that is all branch and bound needs.
+    let rect = reach.expanded(window_cells + 4);
     let pyramid = lookup::LookupPyramid::build_with(
         map,
         rect,
