@@ -358,43 +358,36 @@ impl OccupancyGrid {
         self.revision.checked_add(1).ok_or(GridError::RevisionExhausted(self.revision))
     }
 
-    /// Adds `delta_by_mark[mark]` to every cell of `marks.rect()` whose mark is non-zero,
-    /// clamped, tile by tile. A tile is created, copied (if shared) and stamped with
-    /// `revision` only when one of its values actually changes. Returns the tiles changed.
-    fn apply_marks(&mut self, marks: &Raster<u8>, delta_by_mark: &[f32], revision: u32) -> usize {
-        let rect = marks.rect();
+    /// Adds `delta_by_mark[mark]` to every marked cell of `marks`, clamped, tile by tile. A tile
+    /// is created, copied (if shared) and stamped with `revision` only when one of its values
+    /// actually changes. Returns the tiles changed.
+    fn apply_marks(
+        &mut self,
+        marks: &sensor_model::TileMarks,
+        delta_by_mark: &[f32],
+        revision: u32,
+    ) -> usize {
         let (l_min, l_max) = (self.config.log_odds_min, self.config.log_odds_max);
         let update = |old: f32, mark: u8| (old + delta_by_mark[usize::from(mark)]).clamp(l_min, l_max);
         let mut tiles_changed = 0;
-        for tile_index in rect.tiles() {
-            let part = tile_index.rect().intersection(&rect).expect("rect.tiles() overlap rect");
-            let run = part.width();
-            let rows = || {
-                (part.min.y..=part.max.y).map(move |y| {
-                    let from = CellIndex::new(part.min.x, y);
-                    (from.index_in_tile(), rect.index_of_unchecked(from))
-                })
-            };
+        for (tile_index, block) in marks.blocks() {
             // A read-only pass first, so that an unchanged tile is neither created nor copied.
-            let existing = self.tiles.get(&tile_index);
-            let changes = rows().any(|(src, dst)| {
-                marks.values()[dst..dst + run].iter().enumerate().any(|(k, &mark)| {
-                    let old = existing.map_or(0.0, |t| t.log_odds[src + k]);
-                    mark != 0 && update(old, mark) != old
-                })
-            });
+            let changes = match self.tiles.get(&tile_index) {
+                Some(tile) => block
+                    .iter()
+                    .zip(&tile.log_odds)
+                    .any(|(&mark, &old)| mark != 0 && update(old, mark) != old),
+                None => block.iter().any(|&mark| mark != 0 && update(0.0, mark) != 0.0),
+            };
             if !changes {
                 continue;
             }
             let arc = self.tiles.entry(tile_index).or_insert_with(|| Arc::new(Tile::unobserved(revision)));
             let tile = Arc::make_mut(arc);
             tile.version = revision;
-            for (src, dst) in rows() {
-                let cells = &mut tile.log_odds[src..src + run];
-                for (cell, &mark) in cells.iter_mut().zip(&marks.values()[dst..dst + run]) {
-                    if mark != 0 {
-                        *cell = update(*cell, mark);
-                    }
+            for (cell, &mark) in tile.log_odds.iter_mut().zip(block) {
+                if mark != 0 {
+                    *cell = update(*cell, mark);
                 }
             }
             tiles_changed += 1;

@@ -20,13 +20,15 @@
 //!   always the beam that ended there; giving hits priority also keeps thin walls seen at
 //!   grazing angles from being erased by their neighbours' rays).
 //!
-//! The once-per-scan marks live in a byte raster over the scan's footprint, filled before
-//! the grid is touched; the grid is then updated tile by tile (one map lookup and at most one
-//! copy per tile).
+//! The once-per-scan marks live in one byte block per tile the beams cross ([`TileMarks`]),
+//! filled before the grid is touched; the grid is then updated tile by tile (one map lookup
+//! and at most one copy per tile). The cost is that of the rays, not of the footprint's
+//! bounding box: a scan with a few long no-return beams spans a box of tens of metres a side,
+//! of which its rays cross a few per cent.
 
 use super::error::GridError;
-use super::index::{CellIndex, CellRect};
-use super::raster::{MAX_RASTER_CELLS, Raster};
+use super::index::{CellIndex, CellRect, TILE_CELLS, TileIndex};
+use super::raster::MAX_RASTER_CELLS;
 use super::raycast::{SubcellPoint, walk_cells};
 use super::scan::{Reading, Scan};
 use super::{OccupancyGrid, log_odds_from_probability};
@@ -110,7 +112,7 @@ pub struct ScanIntegration {
 /// rejected scan then leaves every map as it was.
 #[derive(Debug, Clone)]
 pub struct ScanMarks {
-    marks: Raster<u8>,
+    marks: TileMarks,
     resolution_m: f64,
     delta_by_mark: [f32; 3],
     hits: usize,
@@ -122,7 +124,66 @@ pub struct ScanMarks {
 impl ScanMarks {
     /// The scan's footprint: every cell its beams reach, and the sensor's.
     pub fn footprint(&self) -> CellRect {
-        self.marks.rect()
+        self.marks.footprint
+    }
+}
+
+/// Once-per-scan marks ([`UNMARKED`], [`FREE`], [`OCCUPIED`]) by cell, stored as one block of
+/// [`TILE_CELLS`] bytes (laid out as a tile's cells) per tile that holds a marked cell: a
+/// dense index over the footprint's tiles points into the blocks.
+#[derive(Debug, Clone)]
+pub(super) struct TileMarks {
+    footprint: CellRect,
+    /// The footprint's lowest tile and its width in tiles.
+    tile_min: TileIndex,
+    tiles_wide: usize,
+    /// Per tile of the footprint, row-major: its block's position in `blocks`, or `NO_BLOCK`.
+    slots: Vec<u32>,
+    /// The blocks' tiles, in the order the blocks were created.
+    tiles: Vec<TileIndex>,
+    /// `tiles.len()` blocks of `TILE_CELLS` marks.
+    blocks: Vec<u8>,
+}
+
+const NO_BLOCK: u32 = u32::MAX;
+
+impl TileMarks {
+    /// No cell of `footprint` marked.
+    fn new(footprint: CellRect) -> Self {
+        let (lo, hi) = (footprint.min.tile(), footprint.max.tile());
+        let tiles_wide = (hi.x - lo.x + 1) as usize;
+        let tiles_high = (hi.y - lo.y + 1) as usize;
+        Self {
+            footprint,
+            tile_min: lo,
+            tiles_wide,
+            slots: vec![NO_BLOCK; tiles_wide * tiles_high],
+            tiles: Vec::new(),
+            blocks: Vec::new(),
+        }
+    }
+
+    /// The mark of `cell` (within the footprint), creating its tile's block if needed.
+    fn mark_mut(&mut self, cell: CellIndex) -> &mut u8 {
+        let tile = cell.tile();
+        let slot =
+            (tile.y - self.tile_min.y) as usize * self.tiles_wide + (tile.x - self.tile_min.x) as usize;
+        let block = match self.slots[slot] {
+            NO_BLOCK => {
+                let block = self.tiles.len();
+                self.slots[slot] = block as u32;
+                self.tiles.push(tile);
+                self.blocks.resize(self.blocks.len() + TILE_CELLS, UNMARKED);
+                block
+            }
+            block => block as usize,
+        };
+        &mut self.blocks[block * TILE_CELLS + cell.index_in_tile()]
+    }
+
+    /// Every tile with a block and its marks, laid out as the tile's cells.
+    pub(super) fn blocks(&self) -> impl Iterator<Item = (TileIndex, &[u8])> {
+        self.tiles.iter().copied().zip(self.blocks.chunks_exact(TILE_CELLS))
     }
 }
 
@@ -183,19 +244,21 @@ impl OccupancyGrid {
         let footprint = beams
             .iter()
             .fold(CellRect::spanning(origin.cell(), origin.cell()), |r, (end, _)| r.including(end.cell()));
-        let mut marks = Raster::filled(footprint, UNMARKED).ok_or(GridError::RegionTooLarge {
-            what: "scan footprint",
-            width: footprint.width(),
-            height: footprint.height(),
-            max: MAX_RASTER_CELLS,
-        })?;
-        let (min, width) = (footprint.min, footprint.width());
-        let local = |cell: CellIndex| (cell.y - min.y) as usize * width + (cell.x - min.x) as usize;
+        // The same bound as a dense raster over the footprint: a footprint this large is a
+        // range reading of kilometres, an input error.
+        if footprint.width().checked_mul(footprint.height()).is_none_or(|n| n > MAX_RASTER_CELLS) {
+            return Err(GridError::RegionTooLarge {
+                what: "scan footprint",
+                width: footprint.width(),
+                height: footprint.height(),
+                max: MAX_RASTER_CELLS,
+            });
+        }
+        let mut marks = TileMarks::new(footprint);
 
         // Hits first, so that no ray of this scan frees a cell another beam ended in.
-        let values = marks.values_mut();
         for (end, _) in beams.iter().filter(|(_, hit)| *hit) {
-            values[local(end.cell())] = OCCUPIED;
+            *marks.mark_mut(end.cell()) = OCCUPIED;
         }
         for &(end, hit) in &beams {
             let end_cell = end.cell();
@@ -203,14 +266,14 @@ impl OccupancyGrid {
                 if hit && cell == end_cell {
                     return false;
                 }
-                let mark = &mut values[local(cell)];
+                let mark = marks.mark_mut(cell);
                 if *mark == UNMARKED {
                     *mark = FREE;
                 }
                 true
             });
         }
-        let cells_marked = values.iter().filter(|&&m| m != UNMARKED).count();
+        let cells_marked = marks.blocks.iter().filter(|&&m| m != UNMARKED).count();
         let hits = beams.iter().filter(|(_, hit)| *hit).count();
 
         Ok(ScanMarks {
