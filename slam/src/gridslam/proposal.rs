@@ -99,8 +99,11 @@ pub(crate) fn sensor_covariance(
 }
 
 /// The matcher's configuration for one particle: the window scaled to the motion noise
-/// (`GridSlamConfig::match_window_sigmas`), and the branch-and-bound depth cut to the
-/// smallest whose top-level nodes still cover the window in two per axis.
+/// (`GridSlamConfig::match_window_sigmas`), and the branch-and-bound depth cut so that three
+/// or four top-level nodes per axis cover the window. One level fewer than the smallest depth
+/// that covers it in two: the top level then has about twice the nodes, but every level is a
+/// pass over the whole lookup table, and the fewer passes cost less (session 17 in
+/// docs/BENCHMARKS.md).
 fn scaled_window(
     models: &ProposalModels<'_>,
     motion_covariance: &Matrix3<f64>,
@@ -113,8 +116,9 @@ fn scaled_window(
         config.linear_window_m = (k * linear_std).max(min_linear).min(config.linear_window_m);
         config.angular_window_rad = (k * angular_std).max(min_angular).min(config.angular_window_rad);
         let window_cells = (config.linear_window_m / resolution_m).ceil() as u32;
-        // 2^depth ≥ window + 1: the nodes from −W in steps of 2^depth reach +W in two.
-        let depth = u32::BITS - window_cells.leading_zeros();
+        // 2^depth = the largest power of two ≤ W (0 for W = 0), so 2^depth > W / 2: the nodes
+        // from −W in steps of 2^depth reach +W in three or four.
+        let depth = (u32::BITS - window_cells.leading_zeros()).saturating_sub(1);
         config.branch_depth = config.branch_depth.min(depth);
     }
     config
