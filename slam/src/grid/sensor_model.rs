@@ -143,6 +143,11 @@ pub(super) struct TileMarks {
     tiles: Vec<TileIndex>,
     /// `tiles.len()` blocks of `TILE_CELLS` marks.
     blocks: Vec<u8>,
+    /// The tile of the last [`Self::mark_mut`] and its block's first mark: consecutive cells of a
+    /// ray are mostly in one tile, so most calls skip the slot lookup.
+    last: Option<(TileIndex, usize)>,
+    /// Cells with a mark other than [`UNMARKED`].
+    marked: usize,
 }
 
 const NO_BLOCK: u32 = u32::MAX;
@@ -160,12 +165,28 @@ impl TileMarks {
             slots: vec![NO_BLOCK; tiles_wide * tiles_high],
             tiles: Vec::new(),
             blocks: Vec::new(),
+            last: None,
+            marked: 0,
+        }
+    }
+
+    /// Marks `cell` (within the footprint) with `mark` unless it already holds a mark.
+    fn mark_if_unmarked(&mut self, cell: CellIndex, mark: u8) {
+        let slot = self.mark_mut(cell);
+        if *slot == UNMARKED {
+            *slot = mark;
+            self.marked += 1;
         }
     }
 
     /// The mark of `cell` (within the footprint), creating its tile's block if needed.
     fn mark_mut(&mut self, cell: CellIndex) -> &mut u8 {
         let tile = cell.tile();
+        if let Some((last, first)) = self.last
+            && last == tile
+        {
+            return &mut self.blocks[first + cell.index_in_tile()];
+        }
         let slot =
             (tile.y - self.tile_min.y) as usize * self.tiles_wide + (tile.x - self.tile_min.x) as usize;
         let block = match self.slots[slot] {
@@ -178,6 +199,7 @@ impl TileMarks {
             }
             block => block as usize,
         };
+        self.last = Some((tile, block * TILE_CELLS));
         &mut self.blocks[block * TILE_CELLS + cell.index_in_tile()]
     }
 
@@ -258,7 +280,7 @@ impl OccupancyGrid {
 
         // Hits first, so that no ray of this scan frees a cell another beam ended in.
         for (end, _) in beams.iter().filter(|(_, hit)| *hit) {
-            *marks.mark_mut(end.cell()) = OCCUPIED;
+            marks.mark_if_unmarked(end.cell(), OCCUPIED);
         }
         for &(end, hit) in &beams {
             let end_cell = end.cell();
@@ -266,14 +288,11 @@ impl OccupancyGrid {
                 if hit && cell == end_cell {
                     return false;
                 }
-                let mark = marks.mark_mut(cell);
-                if *mark == UNMARKED {
-                    *mark = FREE;
-                }
+                marks.mark_if_unmarked(cell, FREE);
                 true
             });
         }
-        let cells_marked = marks.blocks.iter().filter(|&&m| m != UNMARKED).count();
+        let cells_marked = marks.marked;
         let hits = beams.iter().filter(|(_, hit)| *hit).count();
 
         Ok(ScanMarks {
