@@ -146,6 +146,13 @@ impl LookupPyramid {
     }
 }
 
+/// The larger of two table values, which are never NaN. `f32::max` also orders NaN, which costs
+/// a compare and a blend per value on x86-64; this is one `maxps` lane.
+#[inline]
+fn larger(a: f32, b: f32) -> f32 {
+    if a > b { a } else { b }
+}
+
 /// `out(x, y) = max over {0, shift}² of input(x + i, y + j)`: doubles the pooled block side.
 fn max_pool(input: &Raster<f32>, shift: usize) -> Raster<f32> {
     let rect = input.rect();
@@ -157,7 +164,7 @@ fn max_pool(input: &Raster<f32>, shift: usize) -> Raster<f32> {
     for (out_row, in_row) in values.chunks_exact_mut(w).zip(input.chunks_exact(w)) {
         let split = w.saturating_sub(shift);
         for ((o, &a), &b) in out_row[..split].iter_mut().zip(&in_row[..split]).zip(&in_row[shift..]) {
-            *o = a.max(b);
+            *o = larger(a, b);
         }
         out_row[split..].copy_from_slice(&in_row[split..]);
     }
@@ -165,7 +172,7 @@ fn max_pool(input: &Raster<f32>, shift: usize) -> Raster<f32> {
     for y in 0..h.saturating_sub(shift) {
         let (head, tail) = values.split_at_mut((y + shift) * w);
         for (o, &below) in head[y * w..][..w].iter_mut().zip(&tail[..w]) {
-            *o = o.max(below);
+            *o = larger(*o, below);
         }
     }
     out
