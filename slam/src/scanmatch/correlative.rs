@@ -40,12 +40,26 @@ impl Rotations {
     }
 
     /// Sum of `table` over rotation `angle`'s points translated by `(dx, dy)` cells.
+    ///
+    /// Four partial sums, point `j` into sum `j mod 4`: one running sum makes every addition
+    /// wait for the one before (a float add's latency, ≈ 4 cycles, per point), four let the
+    /// lookups and additions overlap. The order is fixed, so a pose's score does not depend on
+    /// anything but the pose.
     fn sum(&self, table: &[f32], angle: usize, dx: i32, dy: i32) -> f32 {
         let offset = dy as isize * self.width as isize + dx as isize;
-        self.cells[angle]
-            .iter()
-            .map(|&i| table.get(i.wrapping_add_signed(offset)).copied().unwrap_or(0.0))
-            .sum()
+        let at = |i: usize| table.get(i.wrapping_add_signed(offset)).copied().unwrap_or(0.0);
+        let cells = &self.cells[angle];
+        let mut partial = [0.0f32; 4];
+        let mut quads = cells.chunks_exact(4);
+        for quad in &mut quads {
+            for (sum, &i) in partial.iter_mut().zip(quad) {
+                *sum += at(i);
+            }
+        }
+        for (sum, &i) in partial.iter_mut().zip(quads.remainder()) {
+            *sum += at(i);
+        }
+        (partial[0] + partial[1]) + (partial[2] + partial[3])
     }
 }
 
