@@ -99,7 +99,8 @@ impl LookupPyramid {
         let unreached = squared_cells.unreached;
         let base = if unreached <= 1 << 12 {
             let by_value: Vec<f32> = (0..=unreached).map(kernel).collect();
-            squared_cells.raster.map(|v| by_value[v.clamp(0, unreached) as usize])
+            // Indexed directly: the transform stores nothing outside 0..=unreached.
+            squared_cells.raster.map(|v| by_value[v as usize])
         } else {
             squared_cells.raster.map(kernel)
         };
