@@ -22,9 +22,8 @@
 //!
 //! The once-per-scan marks live in one byte block per tile the beams cross ([`TileMarks`]),
 //! filled before the grid is touched; the grid is then updated tile by tile (one map lookup
-//! and at most one copy per tile). The cost is that of the rays, not of the footprint's
-//! bounding box: a scan with a few long no-return beams spans a box of tens of metres a side,
-//! of which its rays cross a few per cent.
+//! and at most one copy per tile). The cost follows the tiles the rays cross, not the
+//! footprint's bounding box, which a few long no-return beams make far larger.
 
 use super::error::GridError;
 use super::index::{CellIndex, CellRect, TILE_CELLS, TileIndex};
