@@ -3,17 +3,19 @@
 #
 #   bench/ab_grid.sh BASE_AGENT CANDIDATE_AGENT [ROUNDS] [-- extra eval args]
 #
-# On a shared VM the same binary's time moves by ±15 % from run to run (other tenants), which
-# hides the few-per-cent changes a speed-up brings. This runs both builds *at the same time*,
-# one thread each, pinned to different cores, and swaps the cores every round, so that both see
-# the same neighbours: the per-round ratio of their CPU times is far steadier than either time.
-# Prints, per round, each build's user CPU seconds, ms/update and ATE, then the median ratio
-# candidate / base. Needs 2 cores, `taskset` (util-linux), GNU `time` and python3.
-# LOG (default ../shared/data/carmen/intel-corrected.log), PARTICLES (30), SEED (1).
+# On a shared VM the same binary's time moves by ±15 % from run to run (other tenants). This
+# runs both builds *at the same time*, one thread each, pinned to different cores, swapping the
+# cores every round, so that both meet the same busy periods. A neighbour can still slow one
+# core alone, so read a median within ±10 % as no change; bench/cachegrind_grid.sh counts
+# instead. Prints, per round, each build's user CPU seconds, ms/update and ATE, then the median
+# ratio candidate / base. Run from the repository root. Needs 2 cores, `taskset` (util-linux),
+# GNU `time` and python3. LOG (default ../shared/data/carmen/intel-corrected.log),
+# PARTICLES (30), SEED (1).
 set -euo pipefail
+. bench/lib.sh
 
 if [ $# -lt 2 ]; then
-  sed -n '2,12p' "$0" >&2
+  sed -n '2,13p' "$0" >&2
   exit 2
 fi
 base=$1 candidate=$2
@@ -28,17 +30,12 @@ extra=("$@")
 log=${LOG:-../shared/data/carmen/intel-corrected.log}
 particles=${PARTICLES:-30}
 seed=${SEED:-1}
-for bin in "$base" "$candidate"; do
-  [ -x "$bin" ] || { echo "ab_grid: $bin is not an executable" >&2; exit 2; }
-done
 [ -r "$log" ] || { echo "ab_grid: cannot read the log $log (set LOG=...)" >&2; exit 2; }
 [ "$(nproc)" -ge 2 ] || { echo "ab_grid: needs 2 cores, has $(nproc)" >&2; exit 2; }
 
 scratch=$(mktemp -d)
 trap 'rm -rf "$scratch"' EXIT
-# Private copies: a rebuild into the same target directory cannot swap a binary mid-run.
-cp "$base" "$scratch/a"
-cp "$candidate" "$scratch/b"
+private_agent_pair ab_grid "$scratch" "$base" "$candidate" || exit 2
 
 run() { # NAME BINARY CORE ROUND
   RAYON_NUM_THREADS=1 /usr/bin/time -f "%U" -o "$scratch/$1.$4.time" taskset -c "$3" "$scratch/$2" eval \

@@ -7,13 +7,14 @@
 # changes that timings there cannot (bench/ab_grid.sh; docs/BENCHMARKS.md, session 17). Each
 # build runs under valgrind's cachegrind, one thread, on the first SCANS (default 60) scans of
 # LOG (default ../shared/data/carmen/intel-corrected.log), both at once; cache simulation is on
-# with SIM=yes (the default; SIM=no counts instructions only and runs about 3× faster). About
-# 16× slower than native with SIM=no: 200 scans take ≈ 2 min. Prints each build's ATE and the
-# counts, and the ratios candidate / base. Needs valgrind and python3. PARTICLES (30), SEED (1).
+# unless SIM=no (instructions only). About 16× slower than native with SIM=no: 200 scans take
+# ≈ 2 min. Prints each build's ATE and the counts, and the ratios candidate / base. Run from the
+# repository root. Needs valgrind and python3. PARTICLES (30), SEED (1).
 set -euo pipefail
+. bench/lib.sh
 
 if [ $# -lt 2 ]; then
-  sed -n '2,13p' "$0" >&2
+  sed -n '2,12p' "$0" >&2
   exit 2
 fi
 base=$1 candidate=$2 scans=${3:-60}
@@ -21,18 +22,13 @@ log=${LOG:-../shared/data/carmen/intel-corrected.log}
 particles=${PARTICLES:-30}
 seed=${SEED:-1}
 sim=${SIM:-yes}
-for bin in "$base" "$candidate"; do
-  [ -x "$bin" ] || { echo "cachegrind_grid: $bin is not an executable" >&2; exit 2; }
-done
 [ -r "$log" ] || { echo "cachegrind_grid: cannot read the log $log (set LOG=...)" >&2; exit 2; }
 command -v valgrind >/dev/null || { echo "cachegrind_grid: needs valgrind (apt-get install valgrind)" >&2; exit 2; }
 case $scans in '' | *[!0-9]* | 0) echo "cachegrind_grid: SCANS must be a positive whole number, got '$scans'" >&2; exit 2 ;; esac
 
 scratch=$(mktemp -d)
 trap 'rm -rf "$scratch"' EXIT
-# Same-length names: the length of argv[0] moves the initial stack (see ab_grid.sh).
-cp "$base" "$scratch/a"
-cp "$candidate" "$scratch/b"
+private_agent_pair cachegrind_grid "$scratch" "$base" "$candidate" || exit 2
 # The log's lines up to and including its SCANS-th laser scan.
 awk -v n="$scans" '{ print } /^FLASER / && ++k == n { exit }' "$log" >"$scratch/prefix.log"
 

@@ -16,3 +16,17 @@ private_binaries() {
   fi
   chmod +x "$server" "$agent"
 }
+
+# private_agent_pair TOOL SCRATCH BASE CANDIDATE: checks that BASE and CANDIDATE are
+# executables and copies them to SCRATCH/a and SCRATCH/b, for the A/B scripts (ab_grid.sh,
+# cachegrind_grid.sh). Private copies, so that a rebuild into the target directory cannot swap
+# a binary mid-run; names of equal length, because the length of argv[0] moves the initial stack
+# and, with it, the run time by up to 10 % (docs/BENCHMARKS.md, session 17).
+private_agent_pair() {
+  local tool=$1 scratch=$2 bin
+  for bin in "$3" "$4"; do
+    [ -x "$bin" ] || { echo "$tool: $bin is not an executable" >&2; return 2; }
+  done
+  cp "$3" "$scratch/a"
+  cp "$4" "$scratch/b"
+}
