@@ -10,7 +10,7 @@
 mod grid_support;
 
 use fleetmap_slam::Pose2;
-use fleetmap_slam::grid::{OccupancyGrid, Scan};
+use fleetmap_slam::grid::{GridError, OccupancyGrid, Scan};
 use fleetmap_slam::scanmatch::{Match, ScanMatchConfig, ScanMatchError, match_scan, match_scan_with_prior};
 use fleetmap_slam::wrap_angle;
 use grid_support::{LIDAR, build_map, corridor, random_room_pose, raycast, room, room_mapping_poses};
@@ -222,6 +222,15 @@ fn scanmatch_rejects_bad_inputs_naming_them() {
         match_scan(&map, &blind, &prior, &Default::default()),
         Err(ScanMatchError::TooFewPoints { usable: 0, required: 20 })
     );
+    // A prior beyond the grid's 2³⁰ cells puts the end points there: an error naming the first
+    // such point, not a search over wrapped cells.
+    let beyond = Pose2::new(1e8, -3.0, 0.0);
+    match match_scan(&map, &scan, &beyond, &Default::default()) {
+        Err(ScanMatchError::Grid(GridError::OutOfBounds { what: "point", x_m, .. })) => {
+            assert!((x_m - 1e8).abs() < 20.0, "the point lies near the prior, got x = {x_m}")
+        }
+        other => panic!("expected an out-of-bounds point, got {other:?}"),
+    }
     let broken = Scan { range_max_m: f64::NAN, ..scan };
     assert!(matches!(match_scan(&map, &broken, &prior, &Default::default()), Err(ScanMatchError::Grid(_))));
 }

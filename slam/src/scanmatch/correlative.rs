@@ -26,17 +26,38 @@ use super::lookup::LookupPyramid;
 
 /// The scan's end points per rotation, as row-major positions in the lookup table at zero
 /// translation. The table's margins keep every translated point inside its row.
+///
+/// One flat buffer of `u32` positions (a table has at most `MAX_RASTER_CELLS` = 2²⁶ cells), not
+/// a vector per rotation: one allocation per match instead of one per rotation, and half the
+/// bytes for the scoring loop to stream.
 #[derive(Debug, Clone)]
 pub(crate) struct Rotations {
     /// Cells per row of the table.
-    pub width: usize,
-    /// Per rotation, one table position per end point.
-    pub cells: Vec<Vec<usize>>,
+    width: usize,
+    /// End points per rotation.
+    points: usize,
+    /// Rotation `k`'s positions are `cells[k · points..][..points]`.
+    cells: Vec<u32>,
 }
 
 impl Rotations {
+    /// `cells` holds `points` positions per rotation, rotation after rotation.
+    pub(crate) fn new(width: usize, points: usize, cells: Vec<u32>) -> Self {
+        assert!(
+            points > 0 && cells.len().is_multiple_of(points),
+            "{} positions for {points} per rotation",
+            cells.len()
+        );
+        Self { width, points, cells }
+    }
+
     fn len(&self) -> usize {
-        self.cells.len()
+        self.cells.len() / self.points
+    }
+
+    /// Rotation `angle`'s table positions, one per end point.
+    fn of(&self, angle: usize) -> &[u32] {
+        &self.cells[angle * self.points..][..self.points]
     }
 
     /// Sum of `table` over rotation `angle`'s points translated by `(dx, dy)` cells.
@@ -47,8 +68,8 @@ impl Rotations {
     /// anything but the pose.
     fn sum(&self, table: &[f32], angle: usize, dx: i32, dy: i32) -> f32 {
         let offset = dy as isize * self.width as isize + dx as isize;
-        let at = |i: usize| table.get(i.wrapping_add_signed(offset)).copied().unwrap_or(0.0);
-        let cells = &self.cells[angle];
+        let at = |i: u32| table.get((i as usize).wrapping_add_signed(offset)).copied().unwrap_or(0.0);
+        let cells = self.of(angle);
         let mut partial = [0.0f32; 4];
         let mut quads = cells.chunks_exact(4);
         for quad in &mut quads {
@@ -209,9 +230,10 @@ pub(crate) fn lattice_covariance(
                     let slot = &mut log_weight[index([dx, dy, k])];
                     if slot.is_nan() {
                         let offset = dy as isize * rotations.width as isize + dx as isize;
-                        *slot = rotations.cells[k as usize]
+                        *slot = rotations
+                            .of(k as usize)
                             .iter()
-                            .map(|&i| pyramid.log_kernel_at(i.wrapping_add_signed(offset)))
+                            .map(|&i| pyramid.log_kernel_at((i as usize).wrapping_add_signed(offset)))
                             .sum();
                         peak = peak.max(*slot);
                         scored += 1;
@@ -418,14 +440,11 @@ mod tests {
             // Points 30 cells or more from the table's edges: room for the window (≤ 11) and
             // the largest block (16), as `match_scan` leaves.
             let width = rect.width();
-            let cells = (0..rng.random_range(1..4))
-                .map(|_| {
-                    (0..rng.random_range(3..30))
-                        .map(|_| rng.random_range(30..90) * width + rng.random_range(30..90))
-                        .collect()
-                })
+            let points = rng.random_range(3..30);
+            let cells = (0..rng.random_range(1..4) * points)
+                .map(|_| (rng.random_range(30..90) * width + rng.random_range(30..90)) as u32)
                 .collect();
-            let rotations = Rotations { width, cells };
+            let rotations = Rotations::new(width, points, cells);
             let window = rng.random_range(0..12);
             let reference = exhaustive(&pyramid, &rotations, None, window);
             let found =

@@ -280,6 +280,14 @@ pub(crate) fn floor_coord(v: f64) -> Option<i32> {
     Some((if (t as f64) > v { t - 1 } else { t }) as i32)
 }
 
+/// `⌊v⌋` for `|v| <` [`crate::grid::MAX_CELL_COORD`], as [`floor_coord`] gives it, without its
+/// range check (the caller checks the range; beyond it the result is meaningless but defined).
+#[inline]
+fn floor_in_range(v: f64) -> i32 {
+    let t = v as i32;
+    t - i32::from(f64::from(t) > v)
+}
+
 /// What [`match_points`] computes beyond the match itself.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct MatchOptions {
@@ -355,22 +363,40 @@ pub(crate) fn match_points(
     let angles: Vec<f64> =
         (-angular_steps..=angular_steps).map(|k| prior.theta + k as f64 * angular_step).collect();
 
-    // The end points' cells per rotation, at the prior translation, in one flat buffer.
+    // The end points' cells per rotation, at the prior translation, in one flat buffer. The
+    // loop has no early exit and no branch per point (the range check is folded into one flag
+    // and the floor is a truncation and a compare), so that the compiler can vectorize it; it
+    // gives the cells `floor_coord` gives.
     let n_points = points.len();
-    let mut rotated_cells = Vec::with_capacity(angles.len() * n_points);
-    let (mut min, mut max) = (CellIndex::new(i32::MAX, i32::MAX), CellIndex::new(i32::MIN, i32::MIN));
-    for &theta in &angles {
-        let (s, c) = theta.sin_cos();
-        for p in points {
-            let (x, y) = (prior.x + c * p.x - s * p.y, prior.y + s * p.x + c * p.y);
-            let (Some(cx), Some(cy)) = (floor_coord(x / resolution), floor_coord(y / resolution)) else {
-                return Err(GridError::OutOfBounds { what: "point", x_m: x, y_m: y }.into());
-            };
-            min = CellIndex::new(min.x.min(cx), min.y.min(cy));
-            max = CellIndex::new(max.x.max(cx), max.y.max(cy));
-            rotated_cells.push(CellIndex::new(cx, cy));
+    let in_world =
+        |(s, c): (f64, f64), p: &Vector2<f64>| (prior.x + c * p.x - s * p.y, prior.y + s * p.x + c * p.y);
+    let limit = crate::grid::MAX_CELL_COORD as f64;
+    let mut rotated_cells = vec![[0i32; 2]; angles.len() * n_points];
+    let mut in_range = true;
+    let (mut min, mut max) = ([i32::MAX; 2], [i32::MIN; 2]);
+    for (&theta, cells) in angles.iter().zip(rotated_cells.chunks_exact_mut(n_points)) {
+        let rotation = theta.sin_cos();
+        for (cell, p) in cells.iter_mut().zip(points) {
+            let (x, y) = in_world(rotation, p);
+            let (x, y) = (x / resolution, y / resolution);
+            // False for NaN too.
+            in_range &= x.abs() < limit && y.abs() < limit;
+            *cell = [floor_in_range(x), floor_in_range(y)];
+            for axis in 0..2 {
+                min[axis] = min[axis].min(cell[axis]);
+                max[axis] = max[axis].max(cell[axis]);
+            }
         }
     }
+    if !in_range {
+        let (x, y) = angles
+            .iter()
+            .flat_map(|&theta| points.iter().map(move |p| in_world(theta.sin_cos(), p)))
+            .find(|&(x, y)| floor_coord(x / resolution).is_none() || floor_coord(y / resolution).is_none())
+            .expect("some point is out of range");
+        return Err(GridError::OutOfBounds { what: "point", x_m: x, y_m: y }.into());
+    }
+    let (min, max) = (CellIndex::new(min[0], min[1]), CellIndex::new(max[0], max[1]));
     let reach = CellRect::spanning(min, max);
     // Room for every translation of the lattice, which is every node's first translation (so
     // no translated point leaves its row of the table), plus 4 cells: the refinement's one
@@ -389,18 +415,14 @@ pub(crate) fn match_points(
         free_penalty,
     )?;
     let width = rect.width();
-    let rotations = correlative::Rotations {
+    let rotations = correlative::Rotations::new(
         width,
-        cells: rotated_cells
-            .chunks_exact(n_points)
-            .map(|cells| {
-                cells
-                    .iter()
-                    .map(|&c| (c.y - rect.min.y) as usize * width + (c.x - rect.min.x) as usize)
-                    .collect()
-            })
+        n_points,
+        rotated_cells
+            .iter()
+            .map(|&[x, y]| ((y - rect.min.y) as usize * width + (x - rect.min.x) as usize) as u32)
             .collect(),
-    };
+    );
 
     let n = points.len() as f64;
     let min_total = (config.min_score * n) as f32;
@@ -490,4 +512,23 @@ fn refinement_covariance(
         information.try_inverse().expect("window information makes the matrix positive definite");
     // Symmetrize away the inverse's rounding.
     (covariance + covariance.transpose()) * 0.5
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn floor_in_range_is_the_floor_that_floor_coord_gives() {
+        let limit = crate::grid::MAX_CELL_COORD as f64;
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        let edges = [0.0, -0.0, 0.5, -0.5, 1.0, -1.0, 1.0 - 1e-12, -1.0 + 1e-12, limit - 0.5, -limit + 0.5];
+        let random = (0..10_000).map(|_| rng.random_range(-1e4..1e4) * rng.random_range(0.0f64..1.0).powi(3));
+        for v in edges.into_iter().chain(random) {
+            assert_eq!(Some(floor_in_range(v)), floor_coord(v), "{v}");
+            assert_eq!(f64::from(floor_in_range(v)), v.floor(), "{v}");
+        }
+    }
 }
