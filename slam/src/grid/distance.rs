@@ -284,6 +284,7 @@ pub(crate) fn squared_distance_transform_int(
 /// cells at or beyond the cap. Sweeps down, then up taking the minimum, one whole row at a time
 /// so that memory is read in order. Generic over the integer width (i32 for the envelope path,
 /// i16 for the windowed one).
+#[inline(always)]
 fn squared_column_distances<T>(occupied: &[bool], w: usize, h: usize, far: T, one: T, unreached: T) -> Vec<T>
 where
     T: Copy + Ord + Default + std::ops::Add<Output = T> + std::ops::Mul<Output = T>,
@@ -318,6 +319,7 @@ where
 /// [`squared_distance_transform_int`] for a cap of at most [`WINDOWED_MAX_RADIUS`] cells, the same
 /// values computed in `i16` (every value is at most `(radius + 1)² + radius²` < 2¹⁰), which
 /// vectorizes twice as wide as `i32` and has a native minimum on every x86-64.
+#[multiversion::multiversion(targets("x86_64+avx2"))]
 fn windowed_squared_distance_transform(
     occupied: &Raster<bool>,
     cap_sq: f64,

@@ -22,6 +22,12 @@ impl<T: Copy> Raster<T> {
         (n <= MAX_RASTER_CELLS).then(|| Self { rect, values: vec![value; n] })
     }
 
+    /// `rect`'s cells holding `values`, row-major (one per cell).
+    pub(crate) fn with_values(rect: CellRect, values: Vec<T>) -> Self {
+        assert_eq!(values.len(), rect.width() * rect.height(), "one value per cell of {rect:?}");
+        Self { rect, values }
+    }
+
     /// The cells covered.
     pub fn rect(&self) -> CellRect {
         self.rect

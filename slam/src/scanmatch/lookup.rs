@@ -99,8 +99,7 @@ impl LookupPyramid {
         let unreached = squared_cells.unreached;
         let base = if unreached <= 1 << 12 {
             let by_value: Vec<f32> = (0..=unreached).map(kernel).collect();
-            // Indexed directly: the transform stores nothing outside 0..=unreached.
-            squared_cells.raster.map(|v| by_value[v as usize])
+            Raster::with_values(rect, look_up_each(squared_cells.raster.values(), &by_value))
         } else {
             squared_cells.raster.map(kernel)
         };
@@ -147,6 +146,19 @@ impl LookupPyramid {
     }
 }
 
+/// `table[i]` for each `i` of `indices`, all of which lie in `0..table.len()` (the transform
+/// stores nothing outside `0..=unreached`; an empty table gives zeros). The index is clamped to
+/// the table's last entry, which changes no value here but proves the read in bounds: the loop
+/// has no check and branch per cell.
+fn look_up_each(indices: &[i32], table: &[f32]) -> Vec<f32> {
+    let Some(last) = table.len().checked_sub(1) else { return vec![0.0; indices.len()] };
+    let mut values = vec![0.0f32; indices.len()];
+    for (value, &i) in values.iter_mut().zip(indices) {
+        *value = table[(i as usize).min(last)];
+    }
+    values
+}
+
 /// The larger of two table values, which are never NaN. `f32::max` also orders NaN, which costs
 /// a compare and a blend per value on x86-64; this is one `maxps` lane.
 #[inline]
@@ -155,6 +167,7 @@ fn larger(a: f32, b: f32) -> f32 {
 }
 
 /// `out(x, y) = max over {0, shift}² of input(x + i, y + j)`: doubles the pooled block side.
+#[multiversion::multiversion(targets("x86_64+avx2"))]
 fn max_pool(input: &Raster<f32>, shift: usize) -> Raster<f32> {
     let rect = input.rect();
     let (w, h) = (rect.width(), rect.height());

@@ -288,6 +288,50 @@ fn floor_in_range(v: f64) -> i32 {
     t - i32::from(f64::from(t) > v)
 }
 
+/// Sensor-frame point `p` in the world at `prior`'s translation turned by the angle whose
+/// `(sin, cos)` is `rotation`.
+#[inline]
+fn in_world(prior: &Pose2, (s, c): (f64, f64), p: &Vector2<f64>) -> (f64, f64) {
+    (prior.x + c * p.x - s * p.y, prior.y + s * p.x + c * p.y)
+}
+
+/// The cells of `points` at `prior`'s translation turned by each of `angles`, rotation after
+/// rotation, with their box (`min`, `max` per axis), and whether every point lies within
+/// [`crate::grid::MAX_CELL_COORD`] (the cells are meaningless where not). The cells are the ones
+/// [`floor_coord`] gives.
+///
+/// The loop has no early exit and no branch per point (the range check is folded into one flag
+/// and the floor is a truncation and a compare), so that it vectorizes; it is also compiled for
+/// AVX2 and picked at run time. The arithmetic is the same IEEE operations in either build, so the
+/// cells are too.
+#[multiversion::multiversion(targets("x86_64+avx2"))]
+fn rotated_cells(
+    prior: &Pose2,
+    points: &[Vector2<f64>],
+    angles: &[f64],
+    resolution: f64,
+) -> (Vec<[i32; 2]>, [i32; 2], [i32; 2], bool) {
+    let limit = crate::grid::MAX_CELL_COORD as f64;
+    let mut cells = vec![[0i32; 2]; angles.len() * points.len()];
+    let mut in_range = true;
+    let (mut min, mut max) = ([i32::MAX; 2], [i32::MIN; 2]);
+    for (&theta, rotation_cells) in angles.iter().zip(cells.chunks_exact_mut(points.len())) {
+        let rotation = theta.sin_cos();
+        for (cell, p) in rotation_cells.iter_mut().zip(points) {
+            let (x, y) = in_world(prior, rotation, p);
+            let (x, y) = (x / resolution, y / resolution);
+            // False for NaN too.
+            in_range &= x.abs() < limit && y.abs() < limit;
+            *cell = [floor_in_range(x), floor_in_range(y)];
+            for axis in 0..2 {
+                min[axis] = min[axis].min(cell[axis]);
+                max[axis] = max[axis].max(cell[axis]);
+            }
+        }
+    }
+    (cells, min, max, in_range)
+}
+
 /// What [`match_points`] computes beyond the match itself.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct MatchOptions {
@@ -363,35 +407,13 @@ pub(crate) fn match_points(
     let angles: Vec<f64> =
         (-angular_steps..=angular_steps).map(|k| prior.theta + k as f64 * angular_step).collect();
 
-    // The end points' cells per rotation, at the prior translation, in one flat buffer. The
-    // loop has no early exit and no branch per point (the range check is folded into one flag
-    // and the floor is a truncation and a compare), so that the compiler can vectorize it; it
-    // gives the cells `floor_coord` gives.
+    // The end points' cells per rotation, at the prior translation, in one flat buffer.
     let n_points = points.len();
-    let in_world =
-        |(s, c): (f64, f64), p: &Vector2<f64>| (prior.x + c * p.x - s * p.y, prior.y + s * p.x + c * p.y);
-    let limit = crate::grid::MAX_CELL_COORD as f64;
-    let mut rotated_cells = vec![[0i32; 2]; angles.len() * n_points];
-    let mut in_range = true;
-    let (mut min, mut max) = ([i32::MAX; 2], [i32::MIN; 2]);
-    for (&theta, cells) in angles.iter().zip(rotated_cells.chunks_exact_mut(n_points)) {
-        let rotation = theta.sin_cos();
-        for (cell, p) in cells.iter_mut().zip(points) {
-            let (x, y) = in_world(rotation, p);
-            let (x, y) = (x / resolution, y / resolution);
-            // False for NaN too.
-            in_range &= x.abs() < limit && y.abs() < limit;
-            *cell = [floor_in_range(x), floor_in_range(y)];
-            for axis in 0..2 {
-                min[axis] = min[axis].min(cell[axis]);
-                max[axis] = max[axis].max(cell[axis]);
-            }
-        }
-    }
+    let (rotated_cells, min, max, in_range) = rotated_cells(prior, points, &angles, resolution);
     if !in_range {
         let (x, y) = angles
             .iter()
-            .flat_map(|&theta| points.iter().map(move |p| in_world(theta.sin_cos(), p)))
+            .flat_map(|&theta| points.iter().map(move |p| in_world(prior, theta.sin_cos(), p)))
             .find(|&(x, y)| floor_coord(x / resolution).is_none() || floor_coord(y / resolution).is_none())
             .expect("some point is out of range");
         return Err(GridError::OutOfBounds { what: "point", x_m: x, y_m: y }.into());
