@@ -331,19 +331,7 @@ impl OccupancyGrid {
             height: rect.height(),
             max: MAX_RASTER_CELLS,
         })?;
-        for tile_index in rect.tiles() {
-            let Some(tile) = self.tiles.get(&tile_index) else { continue };
-            let part = tile_index.rect().intersection(&rect).expect("rect.tiles() overlap rect");
-            let run = part.width();
-            for y in part.min.y..=part.max.y {
-                let from = CellIndex::new(part.min.x, y);
-                let src = &tile.log_odds[from.index_in_tile()..][..run];
-                let dst = &mut raster.values_mut()[rect.index_of_unchecked(from)..][..run];
-                for (d, &l) in dst.iter_mut().zip(src) {
-                    *d = f(l);
-                }
-            }
-        }
+        fill_from_tiles(&self.tiles, &mut raster, f);
         Ok(raster)
     }
 
@@ -364,20 +352,16 @@ impl OccupancyGrid {
     fn apply_marks(
         &mut self,
         marks: &sensor_model::TileMarks,
-        delta_by_mark: &[f32],
+        delta_by_mark: &[f32; 3],
         revision: u32,
     ) -> usize {
-        let (l_min, l_max) = (self.config.log_odds_min, self.config.log_odds_max);
-        let update = |old: f32, mark: u8| (old + delta_by_mark[usize::from(mark)]).clamp(l_min, l_max);
+        let clamps = (self.config.log_odds_min, self.config.log_odds_max);
         let mut tiles_changed = 0;
         for (tile_index, block) in marks.blocks() {
             // A read-only pass first, so that an unchanged tile is neither created nor copied.
             let changes = match self.tiles.get(&tile_index) {
-                Some(tile) => block
-                    .iter()
-                    .zip(&tile.log_odds)
-                    .any(|(&mark, &old)| mark != 0 && update(old, mark) != old),
-                None => block.iter().any(|&mark| mark != 0 && update(0.0, mark) != 0.0),
+                Some(tile) => marks_change(block, &tile.log_odds, delta_by_mark, clamps),
+                None => marks_change(block, &[0.0; TILE_CELLS], delta_by_mark, clamps),
             };
             if !changes {
                 continue;
@@ -385,13 +369,75 @@ impl OccupancyGrid {
             let arc = self.tiles.entry(tile_index).or_insert_with(|| Arc::new(Tile::unobserved(revision)));
             let tile = Arc::make_mut(arc);
             tile.version = revision;
-            for (cell, &mark) in tile.log_odds.iter_mut().zip(block) {
-                if mark != 0 {
-                    *cell = update(*cell, mark);
-                }
-            }
+            write_marks(block, &mut tile.log_odds, delta_by_mark, clamps);
             tiles_changed += 1;
         }
         tiles_changed
+    }
+}
+
+/// Writes `f(log-odds)` of every allocated cell of `raster`'s rect into it, tile row by tile row
+/// (cells of absent tiles keep what `raster` holds). Also compiled for AVX2 and picked at run
+/// time: the occupancy raster under every matcher table reads ≈ 80,000 cells per plan.
+#[multiversion::multiversion(targets("x86_64+avx2"))]
+fn fill_from_tiles<T: Copy>(
+    tiles: &BTreeMap<TileIndex, Arc<Tile>>,
+    raster: &mut Raster<T>,
+    f: impl Fn(f32) -> T,
+) {
+    let rect = raster.rect();
+    for tile_index in rect.tiles() {
+        let Some(tile) = tiles.get(&tile_index) else { continue };
+        let part = tile_index.rect().intersection(&rect).expect("rect.tiles() overlap rect");
+        let run = part.width();
+        for y in part.min.y..=part.max.y {
+            let from = CellIndex::new(part.min.x, y);
+            let src = &tile.log_odds[from.index_in_tile()..][..run];
+            let dst = &mut raster.values_mut()[rect.index_of_unchecked(from)..][..run];
+            for (d, &l) in dst.iter_mut().zip(src) {
+                *d = f(l);
+            }
+        }
+    }
+}
+
+/// `clamp(old + delta_by_mark[mark])` for a marked cell ([`sensor_model::FREE`] or
+/// [`sensor_model::OCCUPIED`]), `old` for an unmarked one: what a scan's marks make of one cell.
+/// Selects rather than branches, so that the loops below vectorize (the unmarked case keeps `old`
+/// itself, not `old + 0`, which would turn −0 into +0).
+#[inline(always)]
+fn marked_value(old: f32, mark: u8, delta_by_mark: &[f32; 3], (l_min, l_max): (f32, f32)) -> f32 {
+    let delta = if mark == sensor_model::OCCUPIED {
+        delta_by_mark[usize::from(sensor_model::OCCUPIED)]
+    } else {
+        delta_by_mark[usize::from(sensor_model::FREE)]
+    };
+    let new = (old + delta).clamp(l_min, l_max);
+    if mark == sensor_model::UNMARKED { old } else { new }
+}
+
+/// Whether `block`'s marks change any value of `log_odds` ([`marked_value`]). In runs of 64
+/// cells without an early exit inside a run, so that each run vectorizes; also compiled for AVX2
+/// and picked at run time (the same IEEE additions and compares either way).
+#[multiversion::multiversion(targets("x86_64+avx2"))]
+fn marks_change(
+    block: &[u8],
+    log_odds: &[f32; TILE_CELLS],
+    delta_by_mark: &[f32; 3],
+    clamps: (f32, f32),
+) -> bool {
+    block.chunks(64).zip(log_odds.chunks(64)).any(|(marks, old)| {
+        marks.iter().zip(old).fold(false, |changed, (&mark, &old)| {
+            changed | (marked_value(old, mark, delta_by_mark, clamps) != old)
+        })
+    })
+}
+
+/// Writes `block`'s marks into `log_odds` ([`marked_value`]); also compiled for AVX2 and picked
+/// at run time.
+#[multiversion::multiversion(targets("x86_64+avx2"))]
+fn write_marks(block: &[u8], log_odds: &mut [f32; TILE_CELLS], delta_by_mark: &[f32; 3], clamps: (f32, f32)) {
+    for (cell, &mark) in log_odds.iter_mut().zip(block) {
+        *cell = marked_value(*cell, mark, delta_by_mark, clamps);
     }
 }

@@ -34,9 +34,9 @@ use super::{OccupancyGrid, log_odds_from_probability};
 use crate::geometry::Pose2;
 use nalgebra::Vector2;
 
-const UNMARKED: u8 = 0;
-const FREE: u8 = 1;
-const OCCUPIED: u8 = 2;
+pub(super) const UNMARKED: u8 = 0;
+pub(super) const FREE: u8 = 1;
+pub(super) const OCCUPIED: u8 = 2;
 
 /// Log-odds increments of one reading (Probabilistic Robotics Table 9.2's `l_occ`, `l_free`).
 #[derive(Debug, Clone, Copy, PartialEq)]
