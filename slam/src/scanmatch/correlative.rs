@@ -38,6 +38,8 @@ pub(crate) struct Rotations {
     points: usize,
     /// Rotation `k`'s positions are `cells[k · points..][..points]`.
     cells: Vec<u32>,
+    /// Rotation `k`'s smallest and largest position.
+    extents: Vec<(u32, u32)>,
 }
 
 impl Rotations {
@@ -48,7 +50,11 @@ impl Rotations {
             "{} positions for {points} per rotation",
             cells.len()
         );
-        Self { width, points, cells }
+        let extents = cells
+            .chunks_exact(points)
+            .map(|c| c.iter().fold((u32::MAX, 0), |(lo, hi), &i| (lo.min(i), hi.max(i))))
+            .collect();
+        Self { width, points, cells, extents }
     }
 
     fn len(&self) -> usize {
@@ -60,28 +66,57 @@ impl Rotations {
         &self.cells[angle * self.points..][..self.points]
     }
 
-    /// Sum of `table` over rotation `angle`'s points translated by `(dx, dy)` cells.
+    /// Sum of `table` over rotation `angle`'s points translated by `(dx, dy)` cells (0 for a
+    /// point beyond the table).
     ///
-    /// Four partial sums, point `j` into sum `j mod 4`: one running sum makes every addition
-    /// wait for the one before (a float add's latency, ≈ 4 cycles, per point), four let the
-    /// lookups and additions overlap. The order is fixed, so a pose's score does not depend on
-    /// anything but the pose.
+    /// Where every point lands in the table (always, inside the window the matcher's margins
+    /// leave), [`sum_in_bounds`] reads without a check per point; otherwise each read is checked.
+    /// Both add in the same order ([`four_partial_sums`]), so a pose's score does not depend on
+    /// which one ran.
     fn sum(&self, table: &[f32], angle: usize, dx: i32, dy: i32) -> f32 {
         let offset = dy as isize * self.width as isize + dx as isize;
-        let at = |i: u32| table.get((i as usize).wrapping_add_signed(offset)).copied().unwrap_or(0.0);
         let cells = self.of(angle);
-        let mut partial = [0.0f32; 4];
-        let mut quads = cells.chunks_exact(4);
-        for quad in &mut quads {
-            for (sum, &i) in partial.iter_mut().zip(quad) {
-                *sum += at(i);
-            }
+        let (lo, hi) = self.extents[angle];
+        let inside = (lo as isize).checked_add(offset).is_some_and(|first| first >= 0)
+            && (hi as isize).checked_add(offset).is_some_and(|last| (last as usize) < table.len());
+        if inside {
+            sum_in_bounds(cells, table, offset)
+        } else {
+            four_partial_sums(cells, |i| {
+                table.get((i as usize).wrapping_add_signed(offset)).copied().unwrap_or(0.0)
+            })
         }
-        for (sum, &i) in partial.iter_mut().zip(quads.remainder()) {
+    }
+}
+
+/// `Σ at(i)` over `cells` in four partial sums, point `j` into sum `j mod 4`: one running sum
+/// makes every addition wait for the one before (a float add's latency, ≈ 4 cycles, per point),
+/// four let the lookups and additions overlap (and are one SSE register's lanes). The order is
+/// fixed.
+#[inline(always)]
+fn four_partial_sums(cells: &[u32], at: impl Fn(u32) -> f32) -> f32 {
+    let mut partial = [0.0f32; 4];
+    let mut quads = cells.chunks_exact(4);
+    for quad in &mut quads {
+        for (sum, &i) in partial.iter_mut().zip(quad) {
             *sum += at(i);
         }
-        (partial[0] + partial[1]) + (partial[2] + partial[3])
     }
+    for (sum, &i) in partial.iter_mut().zip(quads.remainder()) {
+        *sum += at(i);
+    }
+    (partial[0] + partial[1]) + (partial[2] + partial[3])
+}
+
+/// [`four_partial_sums`] of `table[i + offset]` where every `i + offset` lies in `table` (the
+/// caller checked the extremes). The clamp to the last entry changes nothing then, but proves each
+/// read in bounds, so there is no check and branch per point. Also compiled for AVX2 and picked
+/// at run time: the reads stay scalar, but the VEX forms take 2 % off the instructions of the
+/// whole intel run (`bench/cachegrind_grid.sh`); the additions are the same, in the same order.
+#[multiversion::multiversion(targets("x86_64+avx2"))]
+fn sum_in_bounds(cells: &[u32], table: &[f32], offset: isize) -> f32 {
+    let Some(last) = table.len().checked_sub(1) else { return 0.0 };
+    four_partial_sums(cells, |i| table[(i as usize).wrapping_add_signed(offset).min(last)])
 }
 
 /// A Gaussian prior on the lattice: `penalty(v) = ½ vᵀ Λ v` with `v = (dx·r, dy·r, (k − k₀)·δθ)`
