@@ -43,6 +43,7 @@ const DEFLATE_LEVEL: u8 = 6;
 
 /// Quantizes log-odds `l` to a cell value: `round(16·l)` (halves away from zero), saturated to
 /// the `i8` range; NaN becomes `0` (unknown).
+#[inline]
 pub fn quantize_log_odds(l: f32) -> i8 {
     // `f32::round` is a libm call on x86-64 without SSE4.1, once per cell of every published
     // tile (1.7 % of the agent's time on the intel log). `trunc(|y| + ½)` is the same rounding:
