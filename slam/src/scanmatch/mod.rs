@@ -272,16 +272,17 @@ pub(crate) fn prior_information(covariance: &Matrix3<f64>) -> Result<Matrix3<f64
 /// for NaN): the same as [`crate::grid::cell_of_point`]'s, without a libm call.
 #[inline]
 pub(crate) fn floor_coord(v: f64) -> Option<i32> {
-    // Also rejects NaN.
-    if v.is_nan() || v.abs() >= crate::grid::MAX_CELL_COORD as f64 {
-        return None;
-    }
-    let t = v as i64;
-    Some((if (t as f64) > v { t - 1 } else { t }) as i32)
+    within_cell_range(v).then(|| floor_in_range(v))
 }
 
-/// `⌊v⌋` for `|v| <` [`crate::grid::MAX_CELL_COORD`], as [`floor_coord`] gives it, without its
-/// range check (the caller checks the range; beyond it the result is meaningless but defined).
+/// `|v| <` [`crate::grid::MAX_CELL_COORD`]; false for NaN.
+#[inline]
+fn within_cell_range(v: f64) -> bool {
+    v.abs() < crate::grid::MAX_CELL_COORD as f64
+}
+
+/// `⌊v⌋` where [`within_cell_range`] holds, without checking it (beyond it the result is
+/// meaningless but defined): a truncation and a compare.
 #[inline]
 fn floor_in_range(v: f64) -> i32 {
     let t = v as i32;
@@ -311,7 +312,6 @@ fn rotated_cells(
     angles: &[f64],
     resolution: f64,
 ) -> (Vec<[i32; 2]>, [i32; 2], [i32; 2], bool) {
-    let limit = crate::grid::MAX_CELL_COORD as f64;
     let mut cells = vec![[0i32; 2]; angles.len() * points.len()];
     let mut in_range = true;
     let (mut min, mut max) = ([i32::MAX; 2], [i32::MIN; 2]);
@@ -320,8 +320,7 @@ fn rotated_cells(
         for (cell, p) in rotation_cells.iter_mut().zip(points) {
             let (x, y) = in_world(prior, rotation, p);
             let (x, y) = (x / resolution, y / resolution);
-            // False for NaN too.
-            in_range &= x.abs() < limit && y.abs() < limit;
+            in_range &= within_cell_range(x) && within_cell_range(y);
             *cell = [floor_in_range(x), floor_in_range(y)];
             for axis in 0..2 {
                 min[axis] = min[axis].min(cell[axis]);
@@ -414,7 +413,7 @@ pub(crate) fn match_points(
         let (x, y) = angles
             .iter()
             .flat_map(|&theta| points.iter().map(move |p| in_world(prior, theta.sin_cos(), p)))
-            .find(|&(x, y)| floor_coord(x / resolution).is_none() || floor_coord(y / resolution).is_none())
+            .find(|&(x, y)| !(within_cell_range(x / resolution) && within_cell_range(y / resolution)))
             .expect("some point is out of range");
         return Err(GridError::OutOfBounds { what: "point", x_m: x, y_m: y }.into());
     }
