@@ -74,18 +74,37 @@ impl Rotations {
     /// Both add in the same order ([`four_partial_sums`]), so a pose's score does not depend on
     /// which one ran.
     fn sum(&self, table: &[f32], angle: usize, dx: i32, dy: i32) -> f32 {
+        match self.inside(table.len(), angle, dx, dy) {
+            Some(offset) => sum_in_bounds(self.of(angle), table, offset),
+            None => self.sum_checked(table.len(), angle, dx, dy, |i| table[i]),
+        }
+    }
+
+    /// [`Self::sum`] of a table of codes: `decoded[codes[i]]` for each point.
+    fn sum_decoded(&self, codes: &[u8], decoded: &[f32; 256], angle: usize, dx: i32, dy: i32) -> f32 {
+        match self.inside(codes.len(), angle, dx, dy) {
+            Some(offset) => sum_decoded_in_bounds(self.of(angle), codes, decoded, offset),
+            None => self.sum_checked(codes.len(), angle, dx, dy, |i| decoded[usize::from(codes[i])]),
+        }
+    }
+
+    /// The offset of translation `(dx, dy)` when rotation `angle`'s points all land in a table
+    /// of `len` cells.
+    fn inside(&self, len: usize, angle: usize, dx: i32, dy: i32) -> Option<isize> {
         let offset = dy as isize * self.width as isize + dx as isize;
-        let cells = self.of(angle);
         let (lo, hi) = self.extents[angle];
         let inside = (lo as isize).checked_add(offset).is_some_and(|first| first >= 0)
-            && (hi as isize).checked_add(offset).is_some_and(|last| (last as usize) < table.len());
-        if inside {
-            sum_in_bounds(cells, table, offset)
-        } else {
-            four_partial_sums(cells, |i| {
-                table.get((i as usize).wrapping_add_signed(offset)).copied().unwrap_or(0.0)
-            })
-        }
+            && (hi as isize).checked_add(offset).is_some_and(|last| (last as usize) < len);
+        inside.then_some(offset)
+    }
+
+    /// The sum with a check per point, for translations that reach beyond the table.
+    fn sum_checked(&self, len: usize, angle: usize, dx: i32, dy: i32, at: impl Fn(usize) -> f32) -> f32 {
+        let offset = dy as isize * self.width as isize + dx as isize;
+        four_partial_sums(self.of(angle), |i| {
+            let index = (i as usize).wrapping_add_signed(offset);
+            if index < len { at(index) } else { 0.0 }
+        })
     }
 }
 
@@ -117,6 +136,16 @@ fn four_partial_sums(cells: &[u32], at: impl Fn(u32) -> f32) -> f32 {
 fn sum_in_bounds(cells: &[u32], table: &[f32], offset: isize) -> f32 {
     let Some(last) = table.len().checked_sub(1) else { return 0.0 };
     four_partial_sums(cells, |i| table[(i as usize).wrapping_add_signed(offset).min(last)])
+}
+
+/// [`sum_in_bounds`] of a table of byte codes: `decoded[codes[i + offset]]` (every byte indexes
+/// `decoded`, so only the position needs the clamp).
+#[multiversion::multiversion(targets("x86_64+avx2"))]
+fn sum_decoded_in_bounds(cells: &[u32], codes: &[u8], decoded: &[f32; 256], offset: isize) -> f32 {
+    let Some(last) = codes.len().checked_sub(1) else { return 0.0 };
+    four_partial_sums(cells, |i| {
+        decoded[usize::from(codes[(i as usize).wrapping_add_signed(offset).min(last)])]
+    })
 }
 
 /// A Gaussian prior on the lattice: `penalty(v) = ½ vᵀ Λ v` with `v = (dx·r, dy·r, (k − k₀)·δθ)`
@@ -403,7 +432,12 @@ fn scored(
     dx: i32,
     dy: i32,
 ) -> Candidate {
-    let sum = rotations.sum(pyramid.level(height).values(), angle, dx, dy);
+    let sum = if height == 0 {
+        rotations.sum(pyramid.base().values(), angle, dx, dy)
+    } else {
+        let (codes, decoded) = pyramid.pooled(height);
+        rotations.sum_decoded(codes.values(), decoded, angle, dx, dy)
+    };
     let penalty = match prior {
         None => 0.0,
         Some(prior) if height == 0 => prior.penalty(angle, dx, dy),

@@ -478,7 +478,7 @@ pub(crate) fn match_points(
         angles[best.angle],
     );
 
-    let table = pyramid.level(0);
+    let table = pyramid.base();
     let half_box = Vector3::new(resolution, resolution, angular_step);
     let refined =
         refine::gauss_newton(table, resolution, points, correlative, half_box, config.max_refine_iterations);
