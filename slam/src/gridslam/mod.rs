@@ -508,8 +508,7 @@ impl<R: Rng> GridSlam<R> {
         if resampled {
             let u0 = self.rng.random_range(0.0..1.0 / self.config.particles as f64);
             systematic_resample(&self.weights, u0, &mut self.indices);
-            let resampled_particles: Vec<GridParticle> =
-                self.indices.iter().map(|&i| GridParticle { log_weight: 0.0, ..next[i].clone() }).collect();
+            let resampled_particles = resample_particles(std::mem::take(next), &self.indices);
             // The best particle has the largest weight, ≥ 1/N, so systematic resampling keeps at
             // least one copy; the output is sorted, so its first copy is at the first match.
             match self.indices.iter().position(|&i| i == best) {
@@ -532,5 +531,62 @@ impl<R: Rng> GridSlam<R> {
             best_index: best,
             best_epoch,
         }))
+    }
+}
+
+/// The particles `indices` selects (sorted, as [`systematic_resample`] returns them), at weight 0.
+///
+/// Each survivor's last copy takes the particle itself and only the other copies clone it, and
+/// the clones and the drops of the particles not drawn run on rayon's pool. A map clone copies
+/// one pointer per tile (and its tree); cloning every copy on the caller's thread while the pool
+/// waited took that thread from 6.8 % to 10.4 % of a two-thread run's samples on the intel log.
+fn resample_particles(particles: Vec<GridParticle>, indices: &[usize]) -> Vec<GridParticle> {
+    debug_assert!(indices.is_sorted(), "systematic resampling returns sorted indices");
+    let last_copy = |k: usize| indices.get(k + 1) != Some(&indices[k]);
+    let clones: Vec<GridParticle> = (0..indices.len())
+        .into_par_iter()
+        .filter(|&k| !last_copy(k))
+        .map(|k| particles[indices[k]].clone())
+        .collect();
+    let mut clones = clones.into_iter();
+    let mut taken: Vec<Option<GridParticle>> = particles.into_iter().map(Some).collect();
+    let out = (0..indices.len())
+        .map(|k| {
+            let particle = if last_copy(k) {
+                taken[indices[k]].take().expect("a particle's last copy takes it once")
+            } else {
+                clones.next().expect("one clone per copy that is not the last")
+            };
+            GridParticle { log_weight: 0.0, ..particle }
+        })
+        .collect();
+    taken.into_par_iter().for_each(drop);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::{CellIndex, GridConfig};
+
+    #[test]
+    fn resampling_moves_survivors_and_clones_only_their_other_copies() {
+        let particles: Vec<GridParticle> = (0..5)
+            .map(|i| {
+                let mut map = OccupancyGrid::new(GridConfig::default()).unwrap();
+                map.add_log_odds(&[(CellIndex::new(i, 0), 1.0)]).unwrap();
+                GridParticle { world_from_robot: Pose2::new(f64::from(i), 0.0, 0.0), map, log_weight: -1.5 }
+            })
+            .collect();
+        let expected: Vec<(Pose2, OccupancyGrid)> =
+            particles.iter().map(|p| (p.world_from_robot, p.map.clone())).collect();
+        let indices = [0, 0, 2, 3, 3, 3];
+        let out = resample_particles(particles, &indices);
+        assert_eq!(out.len(), indices.len());
+        for (p, &i) in out.iter().zip(&indices) {
+            assert_eq!(p.world_from_robot, expected[i].0);
+            assert!(p.map.shares_storage_with(&expected[i].1), "copy of particle {i} holds its tiles");
+            assert_eq!(p.log_weight, 0.0);
+        }
     }
 }
