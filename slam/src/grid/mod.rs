@@ -401,19 +401,22 @@ fn fill_from_tiles<T: Copy>(
     }
 }
 
-/// `clamp(old + delta_by_mark[mark])` for a marked cell ([`sensor_model::FREE`] or
-/// [`sensor_model::OCCUPIED`]), `old` for an unmarked one: what a scan's marks make of one cell.
-/// Selects rather than branches, so that the loops below vectorize (the unmarked case keeps `old`
-/// itself, not `old + 0`, which would turn −0 into +0).
+/// `clamp(old + delta)` for a marked cell, `delta` the free or the occupied one of `deltas` by its
+/// mark ([`sensor_model::FREE`] or [`sensor_model::OCCUPIED`]), `old` for an unmarked one: what a
+/// scan's marks make of one cell. Selects rather than branches, so that the loops below vectorize
+/// (the unmarked case keeps `old` itself, not `old + 0`, which would turn −0 into +0). The two
+/// deltas come as values, not as the table `delta_by_mark`: a read of the table by mark compiled
+/// to one scalar load per cell even in the vector loop.
 #[inline(always)]
-fn marked_value(old: f32, mark: u8, delta_by_mark: &[f32; 3], (l_min, l_max): (f32, f32)) -> f32 {
-    let delta = if mark == sensor_model::OCCUPIED {
-        delta_by_mark[usize::from(sensor_model::OCCUPIED)]
-    } else {
-        delta_by_mark[usize::from(sensor_model::FREE)]
-    };
+fn marked_value(old: f32, mark: u8, (free, occupied): (f32, f32), (l_min, l_max): (f32, f32)) -> f32 {
+    let delta = if mark == sensor_model::OCCUPIED { occupied } else { free };
     let new = (old + delta).clamp(l_min, l_max);
     if mark == sensor_model::UNMARKED { old } else { new }
+}
+
+/// The free and the occupied entries of a scan's `delta_by_mark`.
+fn mark_deltas(delta_by_mark: &[f32; 3]) -> (f32, f32) {
+    (delta_by_mark[usize::from(sensor_model::FREE)], delta_by_mark[usize::from(sensor_model::OCCUPIED)])
 }
 
 /// Whether `block`'s marks change any value of `log_odds` ([`marked_value`]). In runs of 64
@@ -426,10 +429,12 @@ fn marks_change(
     delta_by_mark: &[f32; 3],
     clamps: (f32, f32),
 ) -> bool {
+    let deltas = mark_deltas(delta_by_mark);
     block.chunks(64).zip(log_odds.chunks(64)).any(|(marks, old)| {
-        marks.iter().zip(old).fold(false, |changed, (&mark, &old)| {
-            changed | (marked_value(old, mark, delta_by_mark, clamps) != old)
-        })
+        marks
+            .iter()
+            .zip(old)
+            .fold(false, |changed, (&mark, &old)| changed | (marked_value(old, mark, deltas, clamps) != old))
     })
 }
 
@@ -437,7 +442,8 @@ fn marks_change(
 /// at run time.
 #[multiversion::multiversion(targets("x86_64+avx2"))]
 fn write_marks(block: &[u8], log_odds: &mut [f32; TILE_CELLS], delta_by_mark: &[f32; 3], clamps: (f32, f32)) {
+    let deltas = mark_deltas(delta_by_mark);
     for (cell, &mark) in log_odds.iter_mut().zip(block) {
-        *cell = marked_value(*cell, mark, delta_by_mark, clamps);
+        *cell = marked_value(*cell, mark, deltas, clamps);
     }
 }
