@@ -169,7 +169,10 @@ impl TileMarks {
         }
     }
 
-    /// Marks `cell` (within the footprint) with `mark` unless it already holds a mark.
+    /// Marks `cell` (within the footprint) with `mark` unless it already holds a mark. Inlined
+    /// into the ray walk, which calls it once per cell: as a call it spent more on saving and
+    /// restoring registers than on marking.
+    #[inline(always)]
     fn mark_if_unmarked(&mut self, cell: CellIndex, mark: u8) {
         let slot = self.mark_mut(cell);
         if *slot == UNMARKED {
@@ -179,13 +182,20 @@ impl TileMarks {
     }
 
     /// The mark of `cell` (within the footprint), creating its tile's block if needed.
+    #[inline(always)]
     fn mark_mut(&mut self, cell: CellIndex) -> &mut u8 {
         let tile = cell.tile();
-        if let Some((last, first)) = self.last
-            && last == tile
-        {
-            return &mut self.blocks[first + cell.index_in_tile()];
-        }
+        let first = match self.last {
+            Some((last, first)) if last == tile => first,
+            _ => self.enter_tile(tile),
+        };
+        &mut self.blocks[first + cell.index_in_tile()]
+    }
+
+    /// Makes `tile` the last one marked, creating its block if needed; returns the block's first
+    /// mark. Out of line: a ray enters a tile once per tens of cells.
+    #[inline(never)]
+    fn enter_tile(&mut self, tile: TileIndex) -> usize {
         let slot =
             (tile.y - self.tile_min.y) as usize * self.tiles_wide + (tile.x - self.tile_min.x) as usize;
         let block = match self.slots[slot] {
@@ -199,7 +209,7 @@ impl TileMarks {
             block => block as usize,
         };
         self.last = Some((tile, block * TILE_CELLS));
-        &mut self.blocks[block * TILE_CELLS + cell.index_in_tile()]
+        block * TILE_CELLS
     }
 
     /// Every tile with a block and its marks, laid out as the tile's cells.
