@@ -564,7 +564,7 @@ impl GridCore {
 /// [`proto::grid::quantize_log_odds`] of every cell (the grid's and the wire's tiles share the
 /// row-major layout `iy · 32 + ix`).
 pub fn quantized_cells(log_odds: &[f32; TILE_CELLS]) -> proto::TileCells {
-    log_odds.map(proto::grid::quantize_log_odds)
+    proto::grid::quantize_tile(log_odds)
 }
 
 /// The weighted covariance of the particles' poses `[xx, xy, xθ, yy, yθ, θθ]` (heading

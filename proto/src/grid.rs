@@ -43,16 +43,38 @@ const DEFLATE_LEVEL: u8 = 6;
 
 /// Quantizes log-odds `l` to a cell value: `round(16·l)` (halves away from zero), saturated to
 /// the `i8` range; NaN becomes `0` (unknown).
-#[inline]
+#[inline(always)]
 pub fn quantize_log_odds(l: f32) -> i8 {
     // `f32::round` is a libm call on x86-64 without SSE4.1, once per cell of every published
     // tile (1.7 % of the agent's time on the intel log). `trunc(|y| + ½)` is the same rounding:
     // in f64 the sum is exact for every f32 `y` below 2⁵² (an f32 rounding of it would carry
-    // 0.49999997 up to 1). `as` saturates and maps NaN to 0.
+    // 0.49999997 up to 1). Capped at 128 (NaN becomes 128 and is handled below), it is floored
+    // and turned into an integer by adding 2⁵², where a double's unit is 1: the sum rounds to
+    // the nearest whole number, one less if that overshot, and its low mantissa bits are that
+    // number. Only IEEE additions, compares and selects, so that a loop over cells vectorizes
+    // ([`quantize_tile`]; conversions to integers do not) and needs no libm `trunc`.
+    const UNIT_ONE: f64 = 4_503_599_627_370_496.0; // 2⁵²
     let y = f64::from(l) * f64::from(LOG_ODDS_STEPS_PER_UNIT);
-    let magnitude = (y.abs() + 0.5) as i64;
+    let x = (y.abs() + 0.5).min(128.0);
+    let nearest = (x + UNIT_ONE) - UNIT_ONE;
+    let floor = if nearest > x { nearest - 1.0 } else { nearest };
+    let magnitude = (floor + UNIT_ONE).to_bits() as u32 as i32;
     let rounded = if y < 0.0 { -magnitude } else { magnitude };
-    rounded.clamp(i64::from(i8::MIN), i64::from(i8::MAX)) as i8
+    let value = rounded.clamp(i32::from(i8::MIN), i32::from(i8::MAX)) as i8;
+    if y.is_nan() { 0 } else { value }
+}
+
+/// [`quantize_log_odds`] of every cell of a tile. Also compiled for AVX2 and picked at run time
+/// (the same operations, so the same values): the agent quantizes every tile a lineage switch
+/// puts in question, hundreds per switch on the intel log, on the thread that waits for nothing
+/// else.
+#[multiversion::multiversion(targets("x86_64+avx2"))]
+pub fn quantize_tile(log_odds: &[f32; GRID_TILE_CELL_COUNT]) -> TileCells {
+    let mut cells = [0i8; GRID_TILE_CELL_COUNT];
+    for (q, &l) in cells.iter_mut().zip(log_odds) {
+        *q = quantize_log_odds(l);
+    }
+    cells
 }
 
 /// The log-odds a cell value stands for: `q / 16`.
@@ -229,6 +251,25 @@ mod tests {
                 assert_eq!(quantize_log_odds(l), reference_quantization(l), "{l:e}");
             }
         }
+    }
+
+    #[test]
+    fn a_tile_quantizes_as_its_cells_do() {
+        // Half steps and their neighbours, NaN, infinities, zeros of both signs, saturation.
+        let specials =
+            [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 0.0, -0.0, 1e30, -1e30, 7.96875, -8.03125];
+        let mut log_odds = [0.0f32; GRID_TILE_CELL_COUNT];
+        for (i, l) in log_odds.iter_mut().enumerate() {
+            let half_step = ((i as f32 - 512.0) / 4.0 + 0.5) / LOG_ODDS_STEPS_PER_UNIT;
+            *l = match i % 4 {
+                0 => specials[i / 4 % specials.len()],
+                1 => half_step,
+                2 => f32::from_bits(half_step.to_bits() + 1),
+                _ => f32::from_bits(half_step.to_bits() - 1),
+            };
+        }
+        let expected = log_odds.map(reference_quantization);
+        assert_eq!(quantize_tile(&log_odds), expected);
     }
 
     #[test]
