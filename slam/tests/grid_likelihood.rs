@@ -17,7 +17,7 @@ const THRESHOLD: f32 = 0.0;
 
 #[test]
 fn distance_transform_and_grid_search_match_the_naive_nearest_obstacle() {
-    for seed in 0..25u64 {
+    for seed in 0..35u64 {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut grid = OccupancyGrid::new(GridConfig::default()).unwrap();
         // Cells above and below the threshold, over several tiles on both sides of zero and
@@ -33,8 +33,9 @@ fn distance_transform_and_grid_search_match_the_naive_nearest_obstacle() {
         let occupied: Vec<CellIndex> =
             updates.iter().map(|&(c, _)| c).filter(|&c| grid.log_odds(c) > THRESHOLD).collect();
         let region = CellRect::spanning(CellIndex::new(-50, -30), CellIndex::new(30, 40));
-        // Caps of 0, 1, 4, 12 cells take the windowed row pass, 30 cells the lower envelope.
-        let max_distance_m = [0.0, 0.07, 0.2, 0.6, 1.5][seed as usize % 5];
+        // Caps of 0, 1, 4, 10 cells take the windowed row pass in bytes, 11 and 12 cells in
+        // i16, 30 cells the lower envelope.
+        let max_distance_m = [0.0, 0.07, 0.2, 0.52, 0.57, 0.6, 1.5][seed as usize % 7];
         let field = LikelihoodField::compute(&grid, region, max_distance_m, THRESHOLD).unwrap();
         let search = NearestObstacleSearch::new(&grid, max_distance_m, THRESHOLD).unwrap();
         let resolution = grid.resolution_m();

@@ -283,7 +283,7 @@ pub(crate) fn squared_distance_transform_int(
 /// `occupied` mask of `w` × `h` cells: capped at `far` cells, then squared, with `unreached` for
 /// cells at or beyond the cap. Sweeps down, then up taking the minimum, one whole row at a time
 /// so that memory is read in order. Generic over the integer width (i32 for the envelope path,
-/// i16 for the windowed one).
+/// u8 or i16 for the windowed one).
 #[inline(always)]
 fn squared_column_distances<T>(occupied: &[bool], w: usize, h: usize, far: T, one: T, unreached: T) -> Vec<T>
 where
@@ -300,7 +300,10 @@ where
             }
         } else {
             for ((v, &o), &a) in row.iter_mut().zip(mask).zip(&done[(y - 1) * w..]) {
-                *v = if o { zero } else { (a + one).min(far) };
+                // Computed before the select, not in its branch: with the addition inside the
+                // branch the loop stayed scalar.
+                let from_above = (a + one).min(far);
+                *v = if o { zero } else { from_above };
             }
         }
     }
@@ -316,10 +319,15 @@ where
     values
 }
 
-/// [`squared_distance_transform_int`] for a cap of at most [`WINDOWED_MAX_RADIUS`] cells, the same
-/// values computed in `i16` (every value is at most `(radius + 1)² + radius²` < 2¹⁰), which
-/// vectorizes twice as wide as `i32` and has a native minimum on every x86-64.
-#[multiversion::multiversion(targets("x86_64+avx2"))]
+/// Caps up to this many cells run the windowed transform in bytes: every value it holds is at
+/// most `(radius + 1)² + radius²` = 221 < 2⁸.
+const BYTE_MAX_RADIUS: usize = 10;
+
+/// [`squared_distance_transform_int`] for a cap of at most [`WINDOWED_MAX_RADIUS`] cells: in
+/// `u8` up to [`BYTE_MAX_RADIUS`], else in `i16` (every value is at most
+/// `(radius + 1)² + radius²` < 2¹⁰). Narrow integers vectorize wider than `i32` (32 or 16 lanes
+/// of AVX2) and have a native minimum on every x86-64; the values are the same whole numbers in
+/// every width.
 fn windowed_squared_distance_transform(
     occupied: &Raster<bool>,
     cap_sq: f64,
@@ -327,18 +335,68 @@ fn windowed_squared_distance_transform(
     output: CellRect,
 ) -> (Raster<i32>, i32) {
     debug_assert!(radius <= WINDOWED_MAX_RADIUS);
+    if radius <= BYTE_MAX_RADIUS {
+        windowed_in_bytes(occupied, cap_sq, radius, output)
+    } else {
+        windowed_in_i16(occupied, cap_sq, radius, output)
+    }
+}
+
+/// [`windowed_transform`] in `u8`; also compiled for AVX2 and picked at run time.
+#[multiversion::multiversion(targets("x86_64+avx2"))]
+fn windowed_in_bytes(
+    occupied: &Raster<bool>,
+    cap_sq: f64,
+    radius: usize,
+    output: CellRect,
+) -> (Raster<i32>, i32) {
+    let unreached = cap_sq.floor() as u8 + 1;
+    windowed_transform(occupied, radius, output, radius as u8 + 1, 1u8, unreached)
+}
+
+/// [`windowed_transform`] in `i16`; also compiled for AVX2 and picked at run time.
+#[multiversion::multiversion(targets("x86_64+avx2"))]
+fn windowed_in_i16(
+    occupied: &Raster<bool>,
+    cap_sq: f64,
+    radius: usize,
+    output: CellRect,
+) -> (Raster<i32>, i32) {
+    let unreached = cap_sq.floor() as i16 + 1;
+    windowed_transform(occupied, radius, output, radius as i16 + 1, 1i16, unreached)
+}
+
+/// The windowed transform in an integer type `T` wide enough for `(radius + 1)² + radius²`:
+/// [`squared_column_distances`], then per row the minimum over `|dx| ≤ radius` of the column
+/// value `dx` cells away plus `dx²`.
+#[inline(always)]
+fn windowed_transform<T>(
+    occupied: &Raster<bool>,
+    radius: usize,
+    output: CellRect,
+    far: T,
+    one: T,
+    unreached: T,
+) -> (Raster<i32>, i32)
+where
+    T: Copy
+        + Ord
+        + Default
+        + std::ops::Add<Output = T>
+        + std::ops::Mul<Output = T>
+        + Into<i32>
+        + TryFrom<usize>,
+{
     let rect = occupied.rect();
     let (w, h) = (rect.width(), rect.height());
-    let unreached = cap_sq.floor() as i16 + 1;
-    let far = radius as i16 + 1;
     let occupied = occupied.values();
 
-    let mut values = squared_column_distances(occupied, w, h, far, 1, unreached);
-    let mut row_in = vec![0i16; w];
+    let mut values = squared_column_distances(occupied, w, h, far, one, unreached);
+    let mut row_in = vec![T::default(); w];
     for row in values.chunks_exact_mut(w) {
         row_in.copy_from_slice(row);
         for dx in 1..=radius.min(w.saturating_sub(1)) {
-            let step = (dx * dx) as i16;
+            let Ok(step) = T::try_from(dx * dx) else { unreachable!("dx² fits T for the radii given it") };
             for (out, &f) in row[dx..].iter_mut().zip(&row_in[..w - dx]) {
                 *out = (*out).min(f + step);
             }
@@ -352,10 +410,10 @@ fn windowed_squared_distance_transform(
     for (y, out_row) in (output.min.y..=output.max.y).zip(out.values_mut().chunks_exact_mut(run)) {
         let start = rect.index_of_unchecked(CellIndex::new(output.min.x, y));
         for (o, &v) in out_row.iter_mut().zip(&values[start..start + run]) {
-            *o = i32::from(v);
+            *o = v.into();
         }
     }
-    (out, i32::from(unreached))
+    (out, unreached.into())
 }
 
 fn wide(x: i64) -> i128 {
