@@ -13,7 +13,9 @@
 //! Hess et al., "Real-Time Loop Closure in 2D LIDAR SLAM", ICRA 2016): a pose's score on level `h`
 //! bounds from above the level-0 score of every pose whose translation lies in that block.
 //! Cells beyond the table read as 0, which is below every kernel value, so the bound holds
-//! at the edges too.
+//! at the edges too. The pooled levels are stored as byte codes of the squared distance
+//! ([`LookupPyramid`]); for a kernel wider than the codes (σ above 5 cells) they hold upper
+//! bounds of those maxima instead, which keeps the search exact.
 
 use crate::grid::distance::{SquaredDistances, squared_distances_int};
 use crate::grid::{CellRect, GridError, OccupancyGrid, Raster};
