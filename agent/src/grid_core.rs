@@ -354,7 +354,7 @@ impl GridCore {
             let mut all: Vec<(u32, TileIndex)> = Vec::new();
             for (index, tile) in map.tiles() {
                 let same_storage = |p: &Published| {
-                    p.origin.as_ref().zip(map.shared_tile(index)).is_some_and(|(a, b)| Arc::ptr_eq(a, &b))
+                    p.origin.as_ref().is_some_and(|origin| map.holds_tile_storage(index, origin))
                 };
                 match self.published.get_mut(&index) {
                     Some(p) if same_storage(p) || *p.cells == quantized_cells(tile.log_odds()) => {

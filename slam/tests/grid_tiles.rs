@@ -124,3 +124,53 @@ fn log_odds_raster_reads_across_tiles() {
     }
     assert_eq!(raster.values().iter().filter(|&&l| l != 0.0).count(), cells.len());
 }
+
+/// `shares_storage_with` by its definition: the same revision and configuration, and the very
+/// same storage for every tile (the grid's token is only a shortcut for this).
+fn shares_every_tile(a: &OccupancyGrid, b: &OccupancyGrid) -> bool {
+    let (ta, tb) = (tile_set(a), tile_set(b));
+    a.revision() == b.revision()
+        && a.config() == b.config()
+        && ta == tb
+        && ta.iter().all(|&i| a.shares_tile_with(b, i))
+}
+
+#[test]
+fn sharing_storage_is_exactly_sharing_every_tile_under_clones_and_writes() {
+    use rand::Rng;
+    let mut rng = ChaCha8Rng::seed_from_u64(19);
+    let mut grids = vec![OccupancyGrid::new(GridConfig::default()).unwrap()];
+    let (mut shared, mut apart) = (0, 0);
+    for _ in 0..400 {
+        let k = rng.random_range(0..grids.len());
+        match rng.random_range(0..5) {
+            // A clone, which shares everything.
+            0 if grids.len() < 12 => grids.push(grids[k].clone()),
+            // A write that changes a cell, one clamped so that it changes nothing, or one with no
+            // cells: all take a revision, only the first copies a tile.
+            1 => {
+                let cell = CellIndex::new(rng.random_range(-40..40), rng.random_range(-40..40));
+                grids[k].add_log_odds(&[(cell, 0.7)]).unwrap();
+            }
+            2 => {
+                grids[k].add_log_odds(&[(CellIndex::new(0, 0), -100.0)]).unwrap();
+            }
+            3 => {
+                grids[k].add_log_odds(&[]).unwrap();
+            }
+            _ => {
+                let pose = Pose2::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), 0.3);
+                let scan = raycast(&room(), &pose, &LIDAR, &mut rng);
+                grids[k].integrate_scan(&InverseSensorModel::default(), &pose, &scan).unwrap();
+            }
+        }
+        for a in &grids {
+            for b in &grids {
+                let expected = shares_every_tile(a, b);
+                assert_eq!(a.shares_storage_with(b), expected);
+                if expected { shared += 1 } else { apart += 1 }
+            }
+        }
+    }
+    assert!(shared > 1000 && apart > 1000, "both cases exercised: {shared} shared, {apart} apart");
+}

@@ -120,13 +120,18 @@ pub struct OccupancyGrid {
     config: GridConfig,
     tiles: BTreeMap<TileIndex, Arc<Tile>>,
     revision: u32,
+    /// Shared by grids cloned from one another for as long as none of them changes a tile: a
+    /// grid that creates or copies a tile while its token is shared takes a new one. So grids
+    /// with the same token hold the same storage for every tile, known without walking them
+    /// ([`Self::shares_storage_with`]).
+    storage: Arc<()>,
 }
 
 impl OccupancyGrid {
     /// An empty grid (every cell at the prior, p = 0.5) at revision 0.
     pub fn new(config: GridConfig) -> Result<Self, GridError> {
         config.validate()?;
-        Ok(Self { config, tiles: BTreeMap::new(), revision: 0 })
+        Ok(Self { config, tiles: BTreeMap::new(), revision: 0, storage: Arc::new(()) })
     }
 
     /// A grid holding the given tiles' log-odds (each clamped to the config's range), at
@@ -234,6 +239,12 @@ impl OccupancyGrid {
         self.tiles.get(&index).cloned()
     }
 
+    /// Whether tile `index`'s current storage is `storage` (a handle from [`Self::shared_tile`]),
+    /// without taking a handle of it.
+    pub fn holds_tile_storage(&self, index: TileIndex, storage: &Arc<Tile>) -> bool {
+        self.tiles.get(&index).is_some_and(|tile| Arc::ptr_eq(tile, storage))
+    }
+
     /// Every allocated tile, row by row.
     pub fn tiles(&self) -> impl Iterator<Item = (TileIndex, &Tile)> {
         self.tiles.iter().map(|(&i, t)| (i, &**t))
@@ -265,8 +276,25 @@ impl OccupancyGrid {
     pub fn shares_storage_with(&self, other: &OccupancyGrid) -> bool {
         self.revision == other.revision
             && self.config == other.config
-            && self.tiles.len() == other.tiles.len()
-            && self.tiles.iter().zip(&other.tiles).all(|((i, a), (j, b))| i == j && Arc::ptr_eq(a, b))
+            && (Arc::ptr_eq(&self.storage, &other.storage)
+                || self.tiles.len() == other.tiles.len()
+                    && self
+                        .tiles
+                        .iter()
+                        .zip(&other.tiles)
+                        .all(|((i, a), (j, b))| i == j && Arc::ptr_eq(a, b)))
+    }
+
+    /// Tile `index` for writing at `revision`: created if absent, copied if shared, stamped with
+    /// `revision`. Takes a new storage token if this grid's is shared.
+    fn tile_for_write(&mut self, index: TileIndex, revision: u32) -> &mut Tile {
+        if Arc::get_mut(&mut self.storage).is_none() {
+            self.storage = Arc::new(());
+        }
+        let arc = self.tiles.entry(index).or_insert_with(|| Arc::new(Tile::unobserved(revision)));
+        let tile = Arc::make_mut(arc);
+        tile.version = revision;
+        tile
     }
 
     /// Adds each `(cell, Δl)` to the cell's log-odds, clamping after each addition; one
@@ -293,11 +321,7 @@ impl OccupancyGrid {
             let old = self.log_odds(cell);
             let new = (old + delta).clamp(l_min, l_max);
             if new != old {
-                let arc =
-                    self.tiles.entry(cell.tile()).or_insert_with(|| Arc::new(Tile::unobserved(revision)));
-                let tile = Arc::make_mut(arc);
-                tile.version = revision;
-                tile.log_odds[cell.index_in_tile()] = new;
+                self.tile_for_write(cell.tile(), revision).log_odds[cell.index_in_tile()] = new;
             }
         }
         self.revision = revision;
@@ -366,9 +390,7 @@ impl OccupancyGrid {
             if !changes {
                 continue;
             }
-            let arc = self.tiles.entry(tile_index).or_insert_with(|| Arc::new(Tile::unobserved(revision)));
-            let tile = Arc::make_mut(arc);
-            tile.version = revision;
+            let tile = self.tile_for_write(tile_index, revision);
             write_marks(block, &mut tile.log_odds, delta_by_mark, clamps);
             tiles_changed += 1;
         }
