@@ -16,7 +16,9 @@
 //! Each tile sits behind an [`Arc`]: cloning a grid copies one pointer per tile, and a write
 //! copies only the tile it changes, and only if no other grid still shares it
 //! ([`Arc::make_mut`]). A grid Rao-Blackwellized particle filter clones particle maps at
-//! every resampling; the particles then share every tile none of them has changed since.
+//! every resampling; the particles then share every tile none of them has changed since. A
+//! storage token, shared by clones until one of them creates or copies a tile, says so without
+//! walking the tiles ([`OccupancyGrid::shares_storage_with`]).
 //!
 //! Tile side 32 (32 × 32 f32 = 4 KiB, one page; 1.6 m at 5 cm): a scan touches a region of
 //! tiles whose area is set by the sensor range, and a copy-on-write copies whole tiles, so
