@@ -66,8 +66,8 @@ pub fn quantize_log_odds(l: f32) -> i8 {
 
 /// [`quantize_log_odds`] of every cell of a tile. Also compiled for AVX2 and picked at run time
 /// (the same operations, so the same values): the agent quantizes every tile a lineage switch
-/// puts in question, hundreds per switch on the intel log, on the thread that waits for nothing
-/// else.
+/// puts in question, hundreds per switch on the intel log, on its own thread, between the
+/// filter's parallel steps.
 #[multiversion::multiversion(targets("x86_64+avx2"))]
 pub fn quantize_tile(log_odds: &[f32; GRID_TILE_CELL_COUNT]) -> TileCells {
     let mut cells = [0i8; GRID_TILE_CELL_COUNT];
