@@ -39,6 +39,7 @@
 //! room republishes nothing. [`OccupancyGrid::tiles_changed_since`] lists the tiles changed
 //! after a given revision: a publisher keeps the revision it last published and sends those.
 
+mod agreement;
 pub(crate) mod distance;
 mod error;
 mod index;
@@ -49,6 +50,7 @@ mod scan;
 mod sensor_model;
 mod tile;
 
+pub use agreement::{OCCUPIED_PROBABILITY, OccupiedAgreement, occupied_agreement};
 pub use distance::{LikelihoodField, NearestObstacleSearch, ObstacleDistance};
 pub use error::GridError;
 pub use index::{
