@@ -23,6 +23,10 @@
 //! - ATE RMSE: after every scan, the best particle's current pose (the online estimate, as
 //!   published) against that scan's corrected pose; no alignment.
 //! - Dead reckoning: the same noisy increments chained from the same start, same ATE.
+//! - The map: the best particle's final grid against the grid the same scans make at the
+//!   corrected poses with the same sensor model ([`reference_map`]), as the precision and recall
+//!   of their obstacle cells within [`MAP_TOLERANCE_CELLS`] ([`occupied_agreement`]; no
+//!   alignment, same start). Built after the replay, so the speed figures do not include it.
 //! - Speed: wall time of the replay, scans/s, and the mean and p99 wall time of the
 //!   *processed* updates (scans skipped for too little motion cost almost nothing).
 //! - Publisher: every message [`GridCore::poll_outbound`] produced, encoded; count, largest
@@ -37,10 +41,12 @@ use crate::eval_dataset::{
 };
 use crate::grid_core::{GridCore, GridCoreConfig};
 use crate::progress::Progress;
-use crate::report::{AteSample, GrayImage, PlotData};
+use crate::report::{AteSample, GrayImage, OverlayImage, PlotData};
 use anyhow::Context;
 use fleetmap_proto as proto;
-use fleetmap_slam::grid::{InverseSensorModel, Scan};
+use fleetmap_slam::grid::{
+    GridConfig, InverseSensorModel, OCCUPIED_PROBABILITY, OccupancyGrid, Scan, occupied_agreement,
+};
 use fleetmap_slam::gridslam::{GridSlamConfig, UpdateOutcome};
 use fleetmap_slam::metrics::Rmse;
 use fleetmap_slam::{OdometryMotionModel, Pose2};
@@ -52,6 +58,10 @@ pub const MIN_RANGE_M: f64 = 0.02;
 
 /// Readings beyond this are integrated as free space up to it, not as hits \[m\].
 pub const USABLE_RANGE_M: f64 = 30.0;
+
+/// Tolerance of the map comparison ([`GridEvalStats::map_precision`]) \[cells\]: one cell, the
+/// quantization of either map.
+pub const MAP_TOLERANCE_CELLS: i32 = 1;
 
 /// Scan period assumed when the log's timestamps are unusable \[s\].
 pub const NOMINAL_SCAN_PERIOD_S: f64 = 0.2;
@@ -90,6 +100,13 @@ pub struct GridEvalStats {
     pub rpe_translation_rmse_m: Option<f64>,
     /// The same relative errors' rotation RMSE \[rad\].
     pub rpe_rotation_rmse_rad: Option<f64>,
+    /// Of the final map's obstacle cells, the share with an obstacle of the reference map (the
+    /// same scans integrated at the corrected poses) within [`MAP_TOLERANCE_CELLS`]
+    /// ([`occupied_agreement`]): doubled or smeared walls lower it.
+    pub map_precision: Option<f64>,
+    /// Of the reference map's obstacle cells, the share the final map has within the same
+    /// tolerance: misplaced or missing walls lower it.
+    pub map_recall: Option<f64>,
 }
 
 /// A CARMEN scan as the grid filter's [`Scan`] (see the module docs).
@@ -184,6 +201,7 @@ pub fn evaluate_carmen(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalRepo
     let times = scan_times(&log);
     let time_of = |index: usize, _: &LaserScan| times[index];
     let slam_config = carmen_slam_config(args.particles);
+    let (grid_config, sensor_model) = (slam_config.grid, slam_config.sensor_model);
     let config = GridCoreConfig { robot_id: "r1".into(), ..GridCoreConfig::default() };
     let mut core = GridCore::new(
         config.clone(),
@@ -266,6 +284,10 @@ pub fn evaluate_carmen(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalRepo
     grid.tiles = core.map().tile_count();
     grid.ate_rigid_fit_rmse_m = rigid_fit_ate(&estimates, &references);
     (grid.rpe_translation_rmse_m, grid.rpe_rotation_rmse_rad) = relative_pose_error(&estimates, &references);
+    let reference_map = reference_map(grid_config, &sensor_model, &log.scans[..scans as usize])?;
+    let agreement = occupied_agreement(core.map(), &reference_map, OCCUPIED_PROBABILITY, MAP_TOLERANCE_CELLS);
+    grid.map_precision = agreement.map(|a| a.precision);
+    grid.map_recall = agreement.map(|a| a.recall);
     plot.title = format!(
         "CARMEN {}, grid-rbpf {} particles: ATE {} m (dead reckoning {} m)",
         log.name(),
@@ -304,7 +326,24 @@ pub fn evaluate_carmen(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalRepo
         grid: Some(grid),
         plot,
         map_image: Some(GrayImage::of_grid(core.map())),
+        reference_map_image: Some(GrayImage::of_grid(&reference_map)),
+        map_overlay_image: Some(OverlayImage::of_grids(core.map(), &reference_map)),
     })
+}
+
+/// The grid `scans` make at their corrected poses (mapping with known poses) with the filter's
+/// grid and sensor model: what the filter's map is compared with.
+pub fn reference_map(
+    grid: GridConfig,
+    sensor_model: &InverseSensorModel,
+    scans: &[LaserScan],
+) -> anyhow::Result<OccupancyGrid> {
+    let mut map = OccupancyGrid::new(grid)?;
+    for scan in scans {
+        map.integrate_scan(sensor_model, &scan.world_from_laser, &carmen_scan(scan))
+            .with_context(|| format!("reference map: the scan of line {}", scan.line))?;
+    }
+    Ok(map)
 }
 
 /// ATE RMSE after the best rigid fit of `estimates`' positions onto `references`'.

@@ -43,7 +43,7 @@ use crate::datasets::{PoseTrack, ReplayEvent, TimedPose};
 use crate::eval_carmen::GridEvalStats;
 use crate::filters::{FilterKind, FilterParams, build_estimator};
 use crate::progress::Progress;
-use crate::report::{AteSample, GrayImage, PlotData};
+use crate::report::{AteSample, GrayImage, OverlayImage, PlotData};
 use anyhow::Context;
 use fleetmap_proto as proto;
 use fleetmap_slam::metrics::{Mean, Rmse, pose_nees};
@@ -226,6 +226,14 @@ pub struct DatasetEvalReport {
     /// The final occupancy grid as an image, for `map.png` (grid runs; not serialized).
     #[serde(skip)]
     pub map_image: Option<GrayImage>,
+    /// The grid the same scans make at the reference poses, for `map_reference.png` (CARMEN
+    /// grid runs; not serialized).
+    #[serde(skip)]
+    pub reference_map_image: Option<GrayImage>,
+    /// The final grid's obstacles over the reference grid's, for `map_overlay.png` (CARMEN grid
+    /// runs; not serialized).
+    #[serde(skip)]
+    pub map_overlay_image: Option<OverlayImage>,
 }
 
 /// Runs the dataset evaluation, prints its report (a table, or one JSON object with
@@ -479,6 +487,8 @@ fn evaluate_mrclam(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalReport> 
         grid: None,
         plot,
         map_image: None,
+        reference_map_image: None,
+        map_overlay_image: None,
     })
 }
 
@@ -629,6 +639,8 @@ fn evaluate_victoria(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalReport
         grid: None,
         plot,
         map_image: None,
+        reference_map_image: None,
+        map_overlay_image: None,
     })
 }
 

@@ -120,8 +120,9 @@ struct EvalCli {
     /// Print one JSON object on stdout instead of a table.
     #[arg(long)]
     json: bool,
-    /// Datasets: also write `DIR/metrics.json`, `DIR/ate.csv` and `DIR/trajectory.png` (and
-    /// `DIR/map.png` for grid-rbpf).
+    /// Datasets: also write `DIR/metrics.json`, `DIR/ate.csv` and `DIR/trajectory.png` (and, for
+    /// grid-rbpf, `DIR/map.png`, `DIR/map_reference.png` from the corrected poses and
+    /// `DIR/map_overlay.png` of the two).
     #[arg(long, value_name = "DIR")]
     report: Option<PathBuf>,
     /// Datasets: replay at most this many seconds from the start.

@@ -3,7 +3,9 @@
 //! comes from), and `DIR/trajectory.png`, a plot of the estimated against the reference trajectory (ground
 //! truth or GPS), dead reckoning, and the estimated against the surveyed landmarks, with a
 //! colour key and axes in metres at equal scale. Grid runs also write `DIR/map.png`, the
-//! final occupancy grid in grayscale ([`GrayImage`]).
+//! final occupancy grid in grayscale ([`GrayImage`]), `DIR/map_reference.png`, the grid the
+//! same scans make at the reference poses, and `DIR/map_overlay.png`, the two grids' obstacles
+//! over each other ([`OverlayImage`]).
 //!
 //! The plot is drawn with `plotters`' bitmap backend, built without any font feature so that
 //! it needs no system library (fontconfig/freetype). Text — title, tick labels, key — is drawn
@@ -72,7 +74,8 @@ pub struct AteSample {
 }
 
 /// Writes `dir/metrics.json`, `dir/ate.csv`, `dir/trajectory.png` and, for grid runs,
-/// `dir/map.png` for `report` (creating `dir`).
+/// `dir/map.png`, `dir/map_reference.png` and `dir/map_overlay.png` for `report` (creating
+/// `dir`).
 pub fn write_report(dir: &Path, report: &DatasetEvalReport) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating report directory {}", dir.display()))?;
     let json = serde_json::to_string_pretty(report)?;
@@ -83,6 +86,12 @@ pub fn write_report(dir: &Path, report: &DatasetEvalReport) -> anyhow::Result<()
         .with_context(|| format!("writing {}", ate.display()))?;
     if let Some(image) = &report.map_image {
         image.write_png(&dir.join("map.png"))?;
+    }
+    if let Some(image) = &report.reference_map_image {
+        image.write_png(&dir.join("map_reference.png"))?;
+    }
+    if let Some(image) = &report.map_overlay_image {
+        image.write_png(&dir.join("map_overlay.png"))?;
     }
     plot_trajectory(&dir.join("trajectory.png"), &report.plot)
 }
@@ -106,34 +115,71 @@ pub struct GrayImage {
     pub pixels: Vec<u8>,
 }
 
+/// The cell rectangle an image of `grids` covers (the union of their tiles' bounding boxes),
+/// the grid cells per pixel that keep it within [`MAX_MAP_PIXELS`], and its size in pixels;
+/// `None` if no grid has a tile.
+fn image_frame(
+    grids: &[&fleetmap_slam::grid::OccupancyGrid],
+) -> Option<(fleetmap_slam::grid::CellRect, usize, usize, usize)> {
+    use fleetmap_slam::grid::{CellIndex, CellRect, TILE_SIDE};
+    let rect = CellRect::bounding(grids.iter().flat_map(|grid| grid.tiles()).flat_map(|(index, _)| {
+        let min = index.min_cell();
+        [min, CellIndex { x: min.x + TILE_SIDE - 1, y: min.y + TILE_SIDE - 1 }]
+    }))?;
+    let (w_cells, h_cells) = (rect.width(), rect.height());
+    let mut step = 1usize;
+    while w_cells.div_ceil(step) * h_cells.div_ceil(step) > MAX_MAP_PIXELS {
+        step += 1;
+    }
+    Some((rect, step, w_cells.div_ceil(step), h_cells.div_ceil(step)))
+}
+
+/// The pixel `(column, row)` of `cell` in a frame from [`image_frame`] (`None` for the cells a
+/// coarser image skips), row 0 at the top.
+fn pixel_of(
+    cell: fleetmap_slam::grid::CellIndex,
+    rect: &fleetmap_slam::grid::CellRect,
+    step: usize,
+    height: usize,
+) -> Option<(usize, usize)> {
+    let (dx, dy) = ((cell.x - rect.min.x) as usize, (cell.y - rect.min.y) as usize);
+    (dx % step == 0 && dy % step == 0).then(|| (dx / step, height - 1 - dy / step))
+}
+
+/// Writes a `width × height` PNG whose pixel `k` (row by row from the top) is `colour(k)`.
+fn write_png_with(
+    path: &Path,
+    width: u32,
+    height: u32,
+    colour: impl Fn(usize) -> RGBColor,
+) -> anyhow::Result<()> {
+    let draw = || -> DrawResult<()> {
+        let mut backend = BitMapBackend::new(path, (width, height));
+        for k in 0..(width * height) as usize {
+            let (x, y) = ((k as u32 % width) as i32, (k as u32 / width) as i32);
+            backend.draw_pixel((x, y), colour(k).to_backend_color())?;
+        }
+        backend.present()?;
+        Ok(())
+    };
+    draw().map_err(|e| anyhow::anyhow!("drawing {}: {e}", path.display()))
+}
+
 impl GrayImage {
     /// The image of `grid` over the bounding box of its tiles (a 1 × 1 unknown pixel if it
     /// has none).
     pub fn of_grid(grid: &fleetmap_slam::grid::OccupancyGrid) -> Self {
-        use fleetmap_slam::grid::{CellIndex, TILE_SIDE, probability_from_log_odds};
-        let Some(rect) = fleetmap_slam::grid::CellRect::bounding(grid.tiles().flat_map(|(index, _)| {
-            let min = index.min_cell();
-            [min, CellIndex { x: min.x + TILE_SIDE - 1, y: min.y + TILE_SIDE - 1 }]
-        })) else {
+        use fleetmap_slam::grid::probability_from_log_odds;
+        let Some((rect, step, width, height)) = image_frame(&[grid]) else {
             return Self { width: 1, height: 1, cells_per_px: 1, pixels: vec![127] };
         };
-        let (w_cells, h_cells) = (rect.width(), rect.height());
-        let mut step = 1usize;
-        while w_cells.div_ceil(step) * h_cells.div_ceil(step) > MAX_MAP_PIXELS {
-            step += 1;
-        }
-        let (width, height) = (w_cells.div_ceil(step), h_cells.div_ceil(step));
         let mut pixels = vec![127u8; width * height];
         for (index, tile) in grid.tiles() {
             for (k, &l) in tile.log_odds().iter().enumerate() {
-                let cell = index.cell_at(k);
-                let (dx, dy) = ((cell.x - rect.min.x) as usize, (cell.y - rect.min.y) as usize);
-                if dx % step != 0 || dy % step != 0 {
-                    continue;
+                if let Some((col, row)) = pixel_of(index.cell_at(k), &rect, step, height) {
+                    let p = probability_from_log_odds(l);
+                    pixels[row * width + col] = (255.0 * (1.0 - p)).round().clamp(0.0, 255.0) as u8;
                 }
-                let (col, row) = (dx / step, height - 1 - dy / step);
-                let p = probability_from_log_odds(l);
-                pixels[row * width + col] = (255.0 * (1.0 - p)).round().clamp(0.0, 255.0) as u8;
             }
         }
         Self { width: width as u32, height: height as u32, cells_per_px: step as u32, pixels }
@@ -141,16 +187,103 @@ impl GrayImage {
 
     /// Writes the image as a PNG (gray drawn as RGB by `plotters`' bitmap backend).
     pub fn write_png(&self, path: &Path) -> anyhow::Result<()> {
-        let draw = || -> DrawResult<()> {
-            let mut backend = BitMapBackend::new(path, (self.width, self.height));
-            for (k, &v) in self.pixels.iter().enumerate() {
-                let (x, y) = ((k as u32 % self.width) as i32, (k as u32 / self.width) as i32);
-                backend.draw_pixel((x, y), RGBColor(v, v, v).to_backend_color())?;
-            }
-            backend.present()?;
-            Ok(())
+        write_png_with(path, self.width, self.height, |k| {
+            let v = self.pixels[k];
+            RGBColor(v, v, v)
+        })
+    }
+}
+
+/// What an [`OverlayImage`] pixel shows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OverlayPixel {
+    /// Occupied in both maps.
+    Both,
+    /// Occupied in the estimate only.
+    EstimateOnly,
+    /// Occupied in the reference only.
+    ReferenceOnly,
+    /// Observed free in the estimate, occupied in neither.
+    Free,
+    /// Unobserved in the estimate, occupied in neither.
+    Unknown,
+}
+
+impl OverlayPixel {
+    /// Black, red, blue, white and light gray.
+    fn colour(self) -> RGBColor {
+        match self {
+            Self::Both => RGBColor(0, 0, 0),
+            Self::EstimateOnly => RGBColor(214, 39, 40),
+            Self::ReferenceOnly => RGBColor(31, 119, 180),
+            Self::Free => RGBColor(255, 255, 255),
+            Self::Unknown => RGBColor(200, 200, 200),
+        }
+    }
+}
+
+/// Two occupancy grids in the same frame drawn over each other: the obstacles
+/// (p ≥ [`OCCUPIED_PROBABILITY`](fleetmap_slam::grid::OCCUPIED_PROBABILITY)) of both in black,
+/// of the estimate alone in red, of the reference alone in blue. A doubled wall shows as a
+/// red line beside a black or blue one; a bent one as red and blue lines that part.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OverlayImage {
+    /// Width \[px\].
+    pub width: u32,
+    /// Height \[px\].
+    pub height: u32,
+    /// Grid cells per pixel along each axis (1 unless the union exceeds [`MAX_MAP_PIXELS`]).
+    pub cells_per_px: u32,
+    /// Pixels, row by row from the top (largest y); column 0 the smallest x.
+    pub pixels: Vec<OverlayPixel>,
+}
+
+impl OverlayImage {
+    /// The overlay of `estimate` on `reference` over the union of their tiles (a 1 × 1
+    /// unknown pixel if neither has any).
+    pub fn of_grids(
+        estimate: &fleetmap_slam::grid::OccupancyGrid,
+        reference: &fleetmap_slam::grid::OccupancyGrid,
+    ) -> Self {
+        use fleetmap_slam::grid::{OCCUPIED_PROBABILITY, log_odds_from_probability};
+        let Some((rect, step, width, height)) = image_frame(&[estimate, reference]) else {
+            return Self { width: 1, height: 1, cells_per_px: 1, pixels: vec![OverlayPixel::Unknown] };
         };
-        draw().map_err(|e| anyhow::anyhow!("drawing {}: {e}", path.display()))
+        let occupied = log_odds_from_probability(OCCUPIED_PROBABILITY);
+        // Bit 0: the estimate's obstacle, bit 1: the reference's, bit 2: observed free in the
+        // estimate.
+        let mut flags = vec![0u8; width * height];
+        for (grid, occupied_bit, free_bit) in [(estimate, 1u8, 4u8), (reference, 2, 0)] {
+            for (index, tile) in grid.tiles() {
+                for (k, &l) in tile.log_odds().iter().enumerate() {
+                    if let Some((col, row)) = pixel_of(index.cell_at(k), &rect, step, height) {
+                        flags[row * width + col] |= if l >= occupied {
+                            occupied_bit
+                        } else if l < 0.0 {
+                            free_bit
+                        } else {
+                            0
+                        };
+                    }
+                }
+            }
+        }
+        let pixels = flags
+            .iter()
+            .map(|&f| match (f & 1 != 0, f & 2 != 0) {
+                (true, true) => OverlayPixel::Both,
+                (true, false) => OverlayPixel::EstimateOnly,
+                (false, true) => OverlayPixel::ReferenceOnly,
+                (false, false) if f & 4 != 0 => OverlayPixel::Free,
+                (false, false) => OverlayPixel::Unknown,
+            })
+            .collect();
+        Self { width: width as u32, height: height as u32, cells_per_px: step as u32, pixels }
+    }
+
+    /// Writes the image as a PNG.
+    pub fn write_png(&self, path: &Path) -> anyhow::Result<()> {
+        write_png_with(path, self.width, self.height, |k| self.pixels[k].colour())
     }
 }
 
@@ -547,6 +680,40 @@ mod tests {
         assert!((nice_step(0.013) - 0.02).abs() < 1e-12);
         assert_eq!(format_tick(-0.0, 0), "0");
         assert_eq!(format_tick(-2.5, 1), "-2.5");
+    }
+
+    #[test]
+    fn the_overlay_tells_whose_obstacle_each_pixel_is() {
+        use fleetmap_slam::grid::{CellIndex, GridConfig, OccupancyGrid};
+        let grid = |updates: &[((i32, i32), f32)]| {
+            let mut g = OccupancyGrid::new(GridConfig::default()).unwrap();
+            let cells: Vec<_> = updates.iter().map(|&((x, y), l)| (CellIndex::new(x, y), l)).collect();
+            g.add_log_odds(&cells).unwrap();
+            g
+        };
+        // (0, 0) an obstacle in both, (1, 0) in the estimate only, (2, 0) in the reference only,
+        // (3, 0) free in the estimate, (4, 0) faint in the estimate (p < 0.65); the reference
+        // reaches into a second tile column at x = 32.
+        let estimate = grid(&[((0, 0), 3.0), ((1, 0), 3.0), ((3, 0), -1.0), ((4, 0), 0.3)]);
+        let reference = grid(&[((0, 0), 3.0), ((2, 0), 3.0), ((32, 0), -1.0)]);
+        let overlay = OverlayImage::of_grids(&estimate, &reference);
+        assert_eq!((overlay.width, overlay.height, overlay.cells_per_px), (64, 32, 1));
+        // Row 31 is the tile's lowest row, y = 0.
+        let at = |x: usize| overlay.pixels[31 * 64 + x];
+        assert_eq!(at(0), OverlayPixel::Both);
+        assert_eq!(at(1), OverlayPixel::EstimateOnly);
+        assert_eq!(at(2), OverlayPixel::ReferenceOnly);
+        assert_eq!(at(3), OverlayPixel::Free);
+        assert_eq!(at(4), OverlayPixel::Unknown);
+        // Free in the reference alone is not the estimate's free space.
+        assert_eq!(at(32), OverlayPixel::Unknown);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("overlay.png");
+        overlay.write_png(&path).unwrap();
+        assert_eq!(&std::fs::read(&path).unwrap()[..8], b"\x89PNG\r\n\x1a\n");
+
+        let empty = OccupancyGrid::new(GridConfig::default()).unwrap();
+        assert_eq!(OverlayImage::of_grids(&empty, &empty).pixels, vec![OverlayPixel::Unknown]);
     }
 
     #[test]

@@ -53,7 +53,9 @@ fn grid_rbpf_on_the_intel_excerpt_beats_dead_reckoning_and_writes_the_map() {
 
     let dir = tempfile::tempdir().unwrap();
     write_report(dir.path(), &report).unwrap();
-    for file in ["metrics.json", "ate.csv", "trajectory.png", "map.png"] {
+    for file in
+        ["metrics.json", "ate.csv", "trajectory.png", "map.png", "map_reference.png", "map_overlay.png"]
+    {
         let len = std::fs::metadata(dir.path().join(file)).map(|m| m.len()).unwrap_or(0);
         assert!(len > 0, "{file} missing or empty");
     }
@@ -67,6 +69,49 @@ fn grid_rbpf_on_the_intel_excerpt_beats_dead_reckoning_and_writes_the_map() {
     assert!(image.pixels.iter().any(|&p| p < 64), "no occupied pixel");
     assert!(image.pixels.iter().any(|&p| p > 192), "no free pixel");
     assert!(image.pixels.contains(&127), "no unknown pixel");
+
+    // The map comparison: shares, and the reference map drawn from the same scans.
+    for share in [grid.map_precision, grid.map_recall] {
+        assert!(share.is_some_and(|s| (0.0..=1.0).contains(&s)), "{grid:?}");
+    }
+    let reference = report.reference_map_image.as_ref().unwrap();
+    assert!(reference.pixels.iter().any(|&p| p < 64), "no occupied pixel in the reference map");
+    let overlay = report.map_overlay_image.as_ref().unwrap();
+    assert_eq!(overlay.pixels.len(), (overlay.width * overlay.height) as usize);
+    assert!(overlay.width >= image.width && overlay.height >= image.height, "the overlay covers both maps");
+}
+
+/// The map comparison is against the scans at the corrected poses, so a map made at those
+/// very poses agrees with it exactly, and one made at dead-reckoned poses does not.
+#[test]
+fn the_reference_map_is_the_scans_at_the_corrected_poses() {
+    use fleetmap_agent::datasets::carmen::CarmenLog;
+    use fleetmap_agent::eval_carmen::{carmen_slam_config, reference_map};
+    use fleetmap_slam::grid::{OCCUPIED_PROBABILITY, occupied_agreement};
+    let log = CarmenLog::load(&fixture()).unwrap();
+    let config = carmen_slam_config(1);
+    let reference = reference_map(config.grid, &config.sensor_model, &log.scans).unwrap();
+    let again = reference_map(config.grid, &config.sensor_model, &log.scans).unwrap();
+    let same = occupied_agreement(&again, &reference, OCCUPIED_PROBABILITY, 0).unwrap();
+    assert_eq!((same.precision, same.recall), (1.0, 1.0));
+    assert!(same.reference_cells > 1000, "{same:?}");
+
+    // The same scans 0.5 m and 3° off from the 60th on: the walls seen from there move.
+    let shifted: Vec<_> = log
+        .scans
+        .iter()
+        .enumerate()
+        .map(|(k, s)| {
+            let mut s = s.clone();
+            if k >= 60 {
+                s.world_from_laser = fleetmap_slam::Pose2::new(0.5, 0.0, 0.05).compose(&s.world_from_laser);
+            }
+            s
+        })
+        .collect();
+    let moved = reference_map(config.grid, &config.sensor_model, &shifted).unwrap();
+    let off = occupied_agreement(&moved, &reference, OCCUPIED_PROBABILITY, 1).unwrap();
+    assert!(off.precision < 0.9 && off.recall < 0.9, "{off:?}");
 }
 
 #[test]
