@@ -284,7 +284,8 @@ pub fn evaluate_carmen(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalRepo
     grid.tiles = core.map().tile_count();
     grid.ate_rigid_fit_rmse_m = rigid_fit_ate(&estimates, &references);
     (grid.rpe_translation_rmse_m, grid.rpe_rotation_rmse_rad) = relative_pose_error(&estimates, &references);
-    let reference_map = reference_map(grid_config, &sensor_model, &log.scans[..scans as usize])?;
+    let reference_map =
+        reference_map(grid_config, &sensor_model, &log.scans[..scans as usize], &Pose2::identity())?;
     let agreement = occupied_agreement(core.map(), &reference_map, OCCUPIED_PROBABILITY, MAP_TOLERANCE_CELLS);
     grid.map_precision = agreement.map(|a| a.precision);
     grid.map_recall = agreement.map(|a| a.recall);
@@ -332,15 +333,18 @@ pub fn evaluate_carmen(args: &DatasetEvalArgs) -> anyhow::Result<DatasetEvalRepo
 }
 
 /// The grid `scans` make at their corrected poses (mapping with known poses) with the filter's
-/// grid and sensor model: what the filter's map is compared with.
-pub fn reference_map(
+/// grid and sensor model, in the frame `frame_from_log` maps the log's into (the identity for
+/// the log's own frame): what a filter's map is compared with.
+pub fn reference_map<'a>(
     grid: GridConfig,
     sensor_model: &InverseSensorModel,
-    scans: &[LaserScan],
+    scans: impl IntoIterator<Item = &'a LaserScan>,
+    frame_from_log: &Pose2,
 ) -> anyhow::Result<OccupancyGrid> {
     let mut map = OccupancyGrid::new(grid)?;
     for scan in scans {
-        map.integrate_scan(sensor_model, &scan.world_from_laser, &carmen_scan(scan))
+        let pose = frame_from_log.compose(&scan.world_from_laser);
+        map.integrate_scan(sensor_model, &pose, &carmen_scan(scan))
             .with_context(|| format!("reference map: the scan of line {}", scan.line))?;
     }
     Ok(map)

@@ -90,8 +90,12 @@ fn the_reference_map_is_the_scans_at_the_corrected_poses() {
     use fleetmap_slam::grid::{OCCUPIED_PROBABILITY, occupied_agreement};
     let log = CarmenLog::load(&fixture()).unwrap();
     let config = carmen_slam_config(1);
-    let reference = reference_map(config.grid, &config.sensor_model, &log.scans).unwrap();
-    let again = reference_map(config.grid, &config.sensor_model, &log.scans).unwrap();
+    let reference =
+        reference_map(config.grid, &config.sensor_model, &log.scans, &fleetmap_slam::Pose2::identity())
+            .unwrap();
+    let again =
+        reference_map(config.grid, &config.sensor_model, &log.scans, &fleetmap_slam::Pose2::identity())
+            .unwrap();
     let same = occupied_agreement(&again, &reference, OCCUPIED_PROBABILITY, 0).unwrap();
     assert_eq!((same.precision, same.recall), (1.0, 1.0));
     assert!(same.reference_cells > 1000, "{same:?}");
@@ -109,7 +113,8 @@ fn the_reference_map_is_the_scans_at_the_corrected_poses() {
             s
         })
         .collect();
-    let moved = reference_map(config.grid, &config.sensor_model, &shifted).unwrap();
+    let moved = reference_map(config.grid, &config.sensor_model, &shifted, &fleetmap_slam::Pose2::identity())
+        .unwrap();
     let off = occupied_agreement(&moved, &reference, OCCUPIED_PROBABILITY, 1).unwrap();
     assert!(off.precision < 0.9 && off.recall < 0.9, "{off:?}");
 }

@@ -27,21 +27,29 @@
 //! - *time until aligned*, the candidate kind that aligned it, its grid-alignment counters
 //!   (attempts, accepted, refusals by reason), tiles, messages and bytes.
 //!
+//! For the fleet: the merged grid's obstacle cells against the map the robots' scans make at
+//! their corrected poses in the anchor's frame, as precision and recall within one cell
+//! (`merged_map_precision`, `merged_map_recall`; with `--report`, `merged_overlay.png`).
+//!
 //! An alignment whose start error exceeds 1 m or 10°, or any alignment of a mirrored robot,
 //! counts as *wrong* (the issue's definition).
 
+use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
 use fleetmap_agent::datasets::carmen::{CarmenLog, DEFAULT_ODOMETRY_ALPHA, OdometryNoise, noisy_odometry};
 pub use fleetmap_agent::eval_carmen::pieces;
-use fleetmap_agent::eval_carmen::{carmen_scan, carmen_slam_config, scan_times};
+use fleetmap_agent::eval_carmen::{
+    MAP_TOLERANCE_CELLS, carmen_scan, carmen_slam_config, reference_map, scan_times,
+};
 use fleetmap_agent::grid_core::{GridCore, GridCoreConfig};
 use fleetmap_agent::progress::Progress;
+use fleetmap_agent::report::OverlayImage;
 use fleetmap_proto::{self as proto, keys::TopicKind};
 use fleetmap_slam::geometry::wrap_angle;
-use fleetmap_slam::grid::Scan;
+use fleetmap_slam::grid::{OCCUPIED_PROBABILITY, Scan, occupied_agreement};
 use fleetmap_slam::metrics::Rmse;
 use fleetmap_slam::{OdometryMotionModel, Pose2};
 use rand::SeedableRng;
@@ -50,6 +58,7 @@ use crate::alignment::{AlignmentConfig, StartPoseMode};
 use crate::core::{CoreConfig, ServerCore};
 use crate::eval::{AlignmentWatch, FleetEvalArgs, fmt_opt};
 use crate::grid_alignment::GridAlignmentCounts;
+use crate::grid_alignment::layer_grid;
 use crate::grid_render::{GridQuery, Plan};
 
 /// An alignment farther than this from the truth is wrong \[m\].
@@ -122,6 +131,14 @@ pub struct GridFleetReport {
     pub alignment_poll_max_ms: f64,
     /// Tiles of the merged grid.
     pub merged_tiles: usize,
+    /// Of the merged grid's obstacle cells, the share with an obstacle of the reference map
+    /// within one cell: the map the scans of every robot not mirrored make at their corrected
+    /// poses, in the anchor's start frame (`fleetmap_slam::grid::occupied_agreement`). A robot
+    /// placed wrong, or a map drawn twice, lowers it. `None` without a merged grid.
+    pub merged_map_precision: Option<f64>,
+    /// Of the reference map's obstacle cells, the share the merged grid has within one cell:
+    /// robots left unaligned, or placed wrong, lower it.
+    pub merged_map_recall: Option<f64>,
     /// Robots aligned (the anchor included).
     pub aligned: usize,
     /// Wrong alignments.
@@ -340,8 +357,26 @@ pub fn evaluate(args: &FleetEvalArgs) -> anyhow::Result<GridFleetReport> {
             grid_alignment: server.grid_alignment_counts(&run.id).unwrap_or_default(),
         });
     }
+    // The merged grid against the scans at their corrected poses.
+    let slam_config = carmen_slam_config(args.particles);
+    let scans_mapped: BTreeSet<usize> =
+        runs.iter().filter(|r| !r.mirrored).flat_map(|r| r.range.clone()).collect();
+    let reference = reference_map(
+        slam_config.grid,
+        &slam_config.sensor_model,
+        scans_mapped.iter().map(|&k| &log.scans[k]),
+        &world_from_log,
+    )?;
+    let merged = grid.resolution_mm.and_then(|mm| layer_grid(&grid.merged, mm));
+    let agreement = merged
+        .as_ref()
+        .and_then(|m| occupied_agreement(m, &reference, OCCUPIED_PROBABILITY, MAP_TOLERANCE_CELLS));
     if let Some(dir) = &args.report {
         write_images(dir, &mut server, &runs)?;
+        if let Some(merged) = &merged {
+            let path = dir.join("merged_overlay.png");
+            OverlayImage::of_grids(merged, &reference).write_png(&path)?;
+        }
     }
     Ok(GridFleetReport {
         dataset: "carmen",
@@ -354,6 +389,8 @@ pub fn evaluate(args: &FleetEvalArgs) -> anyhow::Result<GridFleetReport> {
         alignment_s,
         alignment_poll_max_ms: alignment_poll_max_s * 1e3,
         merged_tiles: grid.merged.tiles.len(),
+        merged_map_precision: agreement.map(|a| a.precision),
+        merged_map_recall: agreement.map(|a| a.recall),
         aligned: results.iter().filter(|r| r.aligned).count(),
         wrong_alignments: results.iter().filter(|r| r.wrong).count(),
         robots: results,
@@ -435,7 +472,13 @@ pub fn print_table(r: &GridFleetReport) {
         );
     }
     println!(
-        "merged grid: {} tiles; wrong alignments: {}; alignment polls {:.1} s in all, longest {:.0} ms",
-        r.merged_tiles, r.wrong_alignments, r.alignment_s, r.alignment_poll_max_ms
+        "merged grid: {} tiles, precision {} and recall {} against the corrected poses' map; \
+         wrong alignments: {}; alignment polls {:.1} s in all, longest {:.0} ms",
+        r.merged_tiles,
+        fmt_opt(r.merged_map_precision, 3),
+        fmt_opt(r.merged_map_recall, 3),
+        r.wrong_alignments,
+        r.alignment_s,
+        r.alignment_poll_max_ms
     );
 }

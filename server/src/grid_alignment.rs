@@ -36,12 +36,12 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use fleetmap_proto::GRID_TILE_CELL_COUNT;
+use fleetmap_proto::{GRID_TILE_CELL_COUNT, TileCells};
 use fleetmap_slam::alignment::{GridAlignmentConfig, GridAlignmentOutcome, GridRefusalReason, align_grids};
 use fleetmap_slam::grid::{GridConfig, OccupancyGrid, TILE_CELLS, TileIndex};
 
 use crate::alignment::Aligner;
-use crate::grid::GridStore;
+use crate::grid::{GridStore, Layer, TileKey};
 
 /// When grid alignment runs, and its settings.
 #[derive(Debug, Clone, PartialEq)]
@@ -386,6 +386,20 @@ impl GridAligner {
 /// A robot's stored tiles as an [`OccupancyGrid`] of dequantized log-odds (the wire's and the
 /// grid's tiles have the same side and cell order).
 pub fn store_grid(grids: &GridStore, robot: u32, resolution_mm: u16) -> Option<OccupancyGrid> {
+    grid_of_tiles(grids.robot_tiles(robot).map(|(key, _, cells)| (key, cells)), resolution_mm)
+}
+
+/// A layer of a grid snapshot (the merged grid, or one robot's) as an [`OccupancyGrid`], as
+/// [`store_grid`] makes one.
+pub fn layer_grid(layer: &Layer, resolution_mm: u16) -> Option<OccupancyGrid> {
+    grid_of_tiles(layer.tiles.iter().map(|(&key, cells)| (key, &**cells)), resolution_mm)
+}
+
+/// Quantized tiles as an [`OccupancyGrid`] whose clamps hold every quantized value.
+fn grid_of_tiles<'a>(
+    tiles: impl Iterator<Item = (TileKey, &'a TileCells)>,
+    resolution_mm: u16,
+) -> Option<OccupancyGrid> {
     const _: () = assert!(TILE_CELLS == GRID_TILE_CELL_COUNT);
     let limit = fleetmap_proto::grid::dequantize_log_odds(i8::MAX);
     let config = GridConfig {
@@ -393,11 +407,8 @@ pub fn store_grid(grids: &GridStore, robot: u32, resolution_mm: u16) -> Option<O
         log_odds_min: -limit - 1.0,
         log_odds_max: limit + 1.0,
     };
-    let tiles: BTreeMap<TileIndex, [f32; TILE_CELLS]> = grids
-        .robot_tiles(robot)
-        .map(|((x, y), _, cells)| {
-            (TileIndex::new(x, y), cells.map(fleetmap_proto::grid::dequantize_log_odds))
-        })
+    let tiles: BTreeMap<TileIndex, [f32; TILE_CELLS]> = tiles
+        .map(|((x, y), cells)| (TileIndex::new(x, y), cells.map(fleetmap_proto::grid::dequantize_log_odds)))
         .collect();
     OccupancyGrid::from_tiles(config, tiles).ok()
 }

@@ -344,6 +344,29 @@ fn the_carmen_fleet_eval_refuses_bad_arguments_naming_them() {
     assert!(err.contains("MR.CLAM"), "{err}");
 }
 
+/// The fleet's merged grid is scored against the map its robots' scans make at the corrected
+/// poses; a robot seen in a mirror is left out of that reference.
+#[test]
+fn the_carmen_fleet_eval_scores_the_merged_grid_against_the_corrected_poses_map() {
+    let excerpt =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../agent/tests/data/carmen/intel-excerpt.log");
+    let dir = tempfile::tempdir().unwrap();
+    let args = fleetmap_server::eval::FleetEvalArgs {
+        dataset: fleetmap_server::eval::FleetDataset::Carmen,
+        filter: FilterKind::GridRbpf,
+        particles: 5,
+        report: Some(dir.path().to_path_buf()),
+        ..eval_args(excerpt)
+    };
+    let report = fleetmap_server::eval_grid::evaluate(&args).unwrap();
+    assert!(report.merged_tiles > 0, "{report:?}");
+    for share in [report.merged_map_precision, report.merged_map_recall] {
+        assert!(share.is_some_and(|s| s > 0.0 && s <= 1.0), "{report:?}");
+    }
+    let png = std::fs::read(dir.path().join("merged_overlay.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+}
+
 #[test]
 fn a_log_is_cut_into_overlapping_pieces_that_cover_it() {
     use fleetmap_server::eval_grid::pieces;
