@@ -26,7 +26,9 @@ fn args(path: PathBuf) -> DatasetEvalArgs {
 /// Derivation (release build, this fixture, 10 particles): seeds 1, 2, 3 gave ATE 0.99, 0.38,
 /// 0.67 m against dead reckoning 4.38, 13.67, 7.22 m, i.e. ratios 0.23, 0.03, 0.09 (30
 /// particles, seed 1: 0.71 m, ratio 0.16). The worst of them has 2× headroom under 0.5, and a
-/// filter that follows its odometry (lost scan matching) scores ≈ 1.
+/// filter that follows its odometry (lost scan matching) scores ≈ 1. Re-measured 2026-12-25
+/// (session 20), the same seeds give 0.115, 0.977, 0.330 m, ratios 0.026, 0.071, 0.046 (30
+/// particles, seed 1: 0.106 m); the bound was left where it was derived.
 const ATE_OVER_DEAD_RECKONING_MAX: f64 = 0.5;
 
 #[test]
