@@ -249,7 +249,7 @@ impl OverlayImage {
         let Some((rect, step, width, height)) = image_frame(&[estimate, reference]) else {
             return Self { width: 1, height: 1, cells_per_px: 1, pixels: vec![OverlayPixel::Unknown] };
         };
-        let occupied = log_odds_from_probability(OCCUPIED_PROBABILITY);
+        let occupied = log_odds_from_probability(OCCUPIED_PROBABILITY as f32);
         // Bit 0: the estimate's obstacle, bit 1: the reference's, bit 2: observed free in the
         // estimate.
         let mut flags = vec![0u8; width * height];

@@ -57,8 +57,7 @@ use rand::SeedableRng;
 use crate::alignment::{AlignmentConfig, StartPoseMode};
 use crate::core::{CoreConfig, ServerCore};
 use crate::eval::{AlignmentWatch, FleetEvalArgs, fmt_opt};
-use crate::grid_alignment::GridAlignmentCounts;
-use crate::grid_alignment::layer_grid;
+use crate::grid_alignment::{GridAlignmentCounts, layer_grid};
 use crate::grid_render::{GridQuery, Plan};
 
 /// An alignment farther than this from the truth is wrong \[m\].

@@ -35,8 +35,9 @@ pub const MAX_GRID_PIXELS: u64 = 1 << 25;
 /// coordinate bound).
 pub const MAX_REGION_COORDINATE_M: f64 = proto::validate::MAX_COORDINATE_M;
 
-/// `map_server`'s `occupied_thresh`, written into the YAML.
-pub const OCCUPIED_THRESH: f64 = 0.65;
+/// `map_server`'s `occupied_thresh`, written into the YAML: the obstacle threshold the
+/// evaluations' map comparison uses too ([`fleetmap_slam::grid::OCCUPIED_PROBABILITY`]).
+pub const OCCUPIED_THRESH: f64 = fleetmap_slam::grid::OCCUPIED_PROBABILITY;
 /// `map_server`'s `free_thresh`, written into the YAML.
 pub const FREE_THRESH: f64 = 0.196;
 

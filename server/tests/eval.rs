@@ -345,7 +345,7 @@ fn the_carmen_fleet_eval_refuses_bad_arguments_naming_them() {
 }
 
 /// The fleet's merged grid is scored against the map its robots' scans make at the corrected
-/// poses; a robot seen in a mirror is left out of that reference.
+/// poses, and `--report` draws the two over each other.
 #[test]
 fn the_carmen_fleet_eval_scores_the_merged_grid_against_the_corrected_poses_map() {
     let excerpt =

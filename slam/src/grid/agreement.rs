@@ -19,8 +19,9 @@
 use super::{CellIndex, OccupancyGrid, log_odds_from_probability};
 use std::collections::HashSet;
 
-/// ROS `map_server`'s default `occupied_thresh`: a cell is an obstacle at p ≥ 0.65.
-pub const OCCUPIED_PROBABILITY: f32 = 0.65;
+/// ROS `map_server`'s default `occupied_thresh`: a cell is an obstacle at p ≥ 0.65 (also the
+/// threshold the server's `grid.yaml` declares and its images use).
+pub const OCCUPIED_PROBABILITY: f64 = 0.65;
 
 /// The two fractions of [`occupied_agreement`], each in `[0, 1]`, with the counts behind them.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -38,8 +39,8 @@ pub struct OccupiedAgreement {
 }
 
 /// The cells of `grid` whose occupancy probability is at least `min_probability`.
-fn occupied_cells(grid: &OccupancyGrid, min_probability: f32) -> HashSet<CellIndex> {
-    let min_log_odds = log_odds_from_probability(min_probability);
+fn occupied_cells(grid: &OccupancyGrid, min_probability: f64) -> HashSet<CellIndex> {
+    let min_log_odds = log_odds_from_probability(min_probability as f32);
     grid.tiles()
         .flat_map(|(index, tile)| {
             tile.log_odds()
@@ -74,7 +75,7 @@ fn share_near(cells: &HashSet<CellIndex>, other: &HashSet<CellIndex>, tolerance:
 pub fn occupied_agreement(
     estimate: &OccupancyGrid,
     reference: &OccupancyGrid,
-    min_probability: f32,
+    min_probability: f64,
     tolerance_cells: i32,
 ) -> Option<OccupiedAgreement> {
     if estimate.resolution_m() != reference.resolution_m()
@@ -157,7 +158,7 @@ mod tests {
         let reference = grid_with(&wall(0, 0..10));
         let coarse = OccupancyGrid::new(GridConfig { resolution_m: 0.1, ..GridConfig::default() }).unwrap();
         assert!(occupied_agreement(&coarse, &reference, OCCUPIED_PROBABILITY, 1).is_none());
-        for p in [0.0, 1.0, f32::NAN] {
+        for p in [0.0, 1.0, f64::NAN] {
             assert!(occupied_agreement(&reference, &reference, p, 1).is_none(), "{p}");
         }
         assert!(occupied_agreement(&reference, &reference, OCCUPIED_PROBABILITY, -1).is_none());
